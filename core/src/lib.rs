@@ -1,0 +1,40 @@
+//! qbatch-core: the learning library shared by the server and the robot agent.
+//!
+//! Neural Fitted Q iteration with the Q-Batch update rule (Cunha et al., "Batch Reinforcement
+//! Learning for Robotic Soccer Using the Q-Batch Update-Rule"), in cost form. Pure and
+//! synchronous: no I/O, no async; deterministic given a seed (and a thread count).
+//!
+//! Layout:
+//! - [`spec`]: task specs (state bounds, actions, network, γ, rule, K, E, hints), validated once;
+//!   [`presets`]: the paper's three tasks as data.
+//! - [`episode`]: stored episodes, validated against a spec.
+//! - [`mlp`], [`activation`]: the Q-network; [`kernel`]: the fast batched f32 passes;
+//!   [`linalg`]: the f64 faer reference they are checked against.
+//! - [`rprop`]: full-batch iRprop⁻; [`fit`]: one E-epoch fit.
+//! - [`targets`]: the update rules (batch Q-learning, Q-Batch); [`fitted_q`]: one phase of K loops.
+//! - [`scaling`]: input scaling; [`greedy`]: the argmin policy with ε-greedy exploration.
+//! - [`policy`]: the versioned, hashed policy document that travels to the robots.
+
+pub mod activation;
+pub mod episode;
+pub mod fit;
+pub mod fitted_q;
+pub mod greedy;
+pub mod kernel;
+pub mod linalg;
+pub mod mlp;
+pub mod policy;
+pub mod presets;
+pub mod rprop;
+pub mod scaling;
+pub mod spec;
+pub mod targets;
+
+pub use activation::Activation;
+pub use episode::{Episode, EpisodeError};
+pub use fitted_q::{FitOptions, FittedQ, PhaseOutcome};
+pub use greedy::GreedyPolicy;
+pub use mlp::Mlp;
+pub use policy::{PolicyDocument, PolicyError};
+pub use spec::{SpecError, TaskSpec};
+pub use targets::UpdateRule;

@@ -1,0 +1,344 @@
+//! The policy document: a self-describing, versioned Q-network that any client can evaluate.
+//!
+//! The document carries the layer sizes and activations, the weights and biases, the input
+//! scaling and the action features, plus a SHA-256 content hash over a canonical binary
+//! encoding (specified in `docs/protocol.md`, reproduced by [`PolicyDocument::digest`]), so a
+//! robot can check what it received before it runs it. Weights cross the wire as plain
+//! numbers, never as library types.
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::activation::Activation;
+use crate::fitted_q::network_activations;
+use crate::mlp::{Mlp, layer_shapes};
+use crate::scaling::InputScaling;
+use crate::spec::TaskSpec;
+
+/// The value of the `format` field.
+pub const FORMAT: &str = "qbatch-policy";
+/// The document format version this library writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// One dense layer: `outputs × inputs` weights (row per unit) and `outputs` biases.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LayerDocument {
+    /// Inputs to the layer.
+    pub inputs: usize,
+    /// Units in the layer.
+    pub outputs: usize,
+    /// The units' activation.
+    pub activation: Activation,
+    /// One row of `inputs` weights per unit.
+    pub weights: Vec<Vec<f32>>,
+    /// One bias per unit.
+    pub biases: Vec<f32>,
+}
+
+/// A policy as it travels between the server and the robots.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyDocument {
+    /// Always `qbatch-policy`.
+    pub format: String,
+    /// Always 1 for this layout.
+    pub format_version: u32,
+    /// The task's name.
+    pub task: String,
+    /// The policy version, numbered per run from 1; never goes backwards.
+    pub version: u64,
+    /// Observed state size; network inputs are the state followed by the action features.
+    pub state_dim: usize,
+    /// The action set's feature vectors, in index order.
+    pub actions: Vec<Vec<f32>>,
+    /// `x' = (x − offset) · scale` per network input.
+    pub input_scaling: InputScaling,
+    /// The layers from input to output; the last has one unit, Q̂(s, a).
+    pub layers: Vec<LayerDocument>,
+    /// `sha256:` and the hex digest of the canonical encoding.
+    pub content_hash: String,
+}
+
+/// Why a policy document is refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PolicyError {
+    /// Not JSON of this format.
+    #[error("the document does not decode: {0}")]
+    Decode(String),
+    /// An unknown `format` or `format_version`.
+    #[error("unsupported format {0}")]
+    Format(String),
+    /// The stated hash is not the hash of the content.
+    #[error("content hash mismatch: stated {stated}, computed {computed}")]
+    Hash {
+        /// The hash in the document.
+        stated: String,
+        /// The hash of the content.
+        computed: String,
+    },
+    /// Layer sizes, weights, scaling or actions do not fit together or the expected task.
+    #[error("shape: {0}")]
+    Shape(String),
+    /// A weight, bias, scaling value or action feature is NaN or infinite.
+    #[error("non-finite value in {0}")]
+    NonFinite(String),
+    /// The version is older than the one already in use.
+    #[error("version {got} is older than the version {current} in use")]
+    Stale {
+        /// The document's version.
+        got: u64,
+        /// The version in use.
+        current: u64,
+    },
+}
+
+impl PolicyDocument {
+    /// The document of a network learned for `spec`, as version `version`, with its hash.
+    pub fn from_network(spec: &TaskSpec, network: &Mlp, version: u64) -> Self {
+        let params = network.params();
+        let layers = layer_shapes(network.sizes())
+            .into_iter()
+            .zip(network.activations())
+            .map(|(s, &activation)| LayerDocument {
+                inputs: s.inputs,
+                outputs: s.outputs,
+                activation,
+                weights: (0..s.outputs)
+                    .map(|j| {
+                        params[s.weights + j * s.inputs..s.weights + (j + 1) * s.inputs].to_vec()
+                    })
+                    .collect(),
+                biases: params[s.biases..s.biases + s.outputs].to_vec(),
+            })
+            .collect();
+        let mut doc = Self {
+            format: FORMAT.into(),
+            format_version: FORMAT_VERSION,
+            task: spec.name.clone(),
+            version,
+            state_dim: spec.state_dim(),
+            actions: spec.actions.clone(),
+            input_scaling: InputScaling::for_spec(spec),
+            layers,
+            content_hash: String::new(),
+        };
+        doc.content_hash = doc.digest();
+        doc
+    }
+
+    /// Decodes and fully checks a document received as bytes (see [`PolicyDocument::verify`]).
+    pub fn decode(bytes: &[u8]) -> Result<Self, PolicyError> {
+        let doc: Self =
+            serde_json::from_slice(bytes).map_err(|e| PolicyError::Decode(e.to_string()))?;
+        doc.check()?;
+        Ok(doc)
+    }
+
+    /// The canonical SHA-256 digest, `sha256:<hex>`, of everything but the hash field.
+    ///
+    /// Encoding (little-endian): the bytes `qbatch-policy/1\n`; the task name as u32 length and
+    /// UTF-8; version u64; state_dim u32; action count u32 and feature count u32, then every
+    /// feature f32 in order; input count u32, then every offset f32, then every scale f32;
+    /// layer count u32, then per layer inputs u32, outputs u32, activation name as u32 length
+    /// and UTF-8, weights f32 row by row, biases f32.
+    pub fn digest(&self) -> String {
+        let mut h = Sha256::new();
+        let u32le = |h: &mut Sha256, v: usize| h.update((v as u32).to_le_bytes());
+        let f32s = |h: &mut Sha256, vs: &[f32]| {
+            for v in vs {
+                h.update(v.to_le_bytes());
+            }
+        };
+        h.update(format!("{}/{}\n", self.format, self.format_version).as_bytes());
+        u32le(&mut h, self.task.len());
+        h.update(self.task.as_bytes());
+        h.update(self.version.to_le_bytes());
+        u32le(&mut h, self.state_dim);
+        u32le(&mut h, self.actions.len());
+        u32le(&mut h, self.actions.first().map_or(0, Vec::len));
+        for a in &self.actions {
+            f32s(&mut h, a);
+        }
+        u32le(&mut h, self.input_scaling.offset.len());
+        f32s(&mut h, &self.input_scaling.offset);
+        f32s(&mut h, &self.input_scaling.scale);
+        u32le(&mut h, self.layers.len());
+        for l in &self.layers {
+            u32le(&mut h, l.inputs);
+            u32le(&mut h, l.outputs);
+            let name = l.activation.name();
+            u32le(&mut h, name.len());
+            h.update(name.as_bytes());
+            for row in &l.weights {
+                f32s(&mut h, row);
+            }
+            f32s(&mut h, &l.biases);
+        }
+        format!("sha256:{}", hex::encode(h.finalize()))
+    }
+
+    /// Checks the format, the hash, that every part fits together and that every number is finite.
+    pub fn check(&self) -> Result<(), PolicyError> {
+        if self.format != FORMAT || self.format_version != FORMAT_VERSION {
+            return Err(PolicyError::Format(format!(
+                "{}/{}",
+                self.format, self.format_version
+            )));
+        }
+        let computed = self.digest();
+        if computed != self.content_hash {
+            return Err(PolicyError::Hash {
+                stated: self.content_hash.clone(),
+                computed,
+            });
+        }
+        let shape = |m: String| Err(PolicyError::Shape(m));
+        let action_dim = self.actions.first().map_or(0, Vec::len);
+        if self.actions.is_empty() || action_dim == 0 {
+            return shape("the action set is empty".into());
+        }
+        if self.actions.iter().any(|a| a.len() != action_dim) {
+            return shape("actions have different feature counts".into());
+        }
+        let input_dim = self.state_dim + action_dim;
+        if self.input_scaling.offset.len() != input_dim
+            || self.input_scaling.scale.len() != input_dim
+        {
+            return shape(format!("input scaling must have {input_dim} entries"));
+        }
+        if self.layers.is_empty() {
+            return shape("no layers".into());
+        }
+        let mut width = input_dim;
+        for (i, l) in self.layers.iter().enumerate() {
+            if l.inputs != width || l.outputs == 0 {
+                return shape(format!(
+                    "layer {i} takes {} inputs, the previous layer gives {width}",
+                    l.inputs
+                ));
+            }
+            if l.weights.len() != l.outputs
+                || l.weights.iter().any(|r| r.len() != l.inputs)
+                || l.biases.len() != l.outputs
+            {
+                return shape(format!("layer {i} weights or biases do not match its size"));
+            }
+            width = l.outputs;
+        }
+        if width != 1 {
+            return shape("the last layer must have one output".into());
+        }
+        let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
+        if !self.actions.iter().all(|a| finite(a)) {
+            return Err(PolicyError::NonFinite("actions".into()));
+        }
+        if !finite(&self.input_scaling.offset) || !finite(&self.input_scaling.scale) {
+            return Err(PolicyError::NonFinite("input_scaling".into()));
+        }
+        for (i, l) in self.layers.iter().enumerate() {
+            if !l.weights.iter().all(|r| finite(r)) || !finite(&l.biases) {
+                return Err(PolicyError::NonFinite(format!("layers[{i}]")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks the document as [`PolicyDocument::check`] does, and that it is a policy for
+    /// `spec` (same state size, actions and layer sizes) no older than `current_version`.
+    pub fn verify(&self, spec: &TaskSpec, current_version: Option<u64>) -> Result<(), PolicyError> {
+        self.check()?;
+        if self.state_dim != spec.state_dim() || self.actions != spec.actions {
+            return Err(PolicyError::Shape(format!(
+                "not a policy for the task {}: state size or action set differ",
+                spec.name
+            )));
+        }
+        let sizes: Vec<usize> = std::iter::once(self.layers[0].inputs)
+            .chain(self.layers.iter().map(|l| l.outputs))
+            .collect();
+        if sizes != spec.layer_sizes() {
+            return Err(PolicyError::Shape(format!(
+                "layer sizes {sizes:?}, the task needs {:?}",
+                spec.layer_sizes()
+            )));
+        }
+        let acts: Vec<Activation> = self.layers.iter().map(|l| l.activation).collect();
+        if acts != network_activations(spec) {
+            return Err(PolicyError::Shape(
+                "activations differ from the task's".into(),
+            ));
+        }
+        if let Some(current) = current_version {
+            if self.version < current {
+                return Err(PolicyError::Stale {
+                    got: self.version,
+                    current,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The network in the document (call after a successful check).
+    pub fn network(&self) -> Mlp {
+        let mut sizes = vec![self.layers[0].inputs];
+        sizes.extend(self.layers.iter().map(|l| l.outputs));
+        let activations = self.layers.iter().map(|l| l.activation).collect();
+        let params = self
+            .layers
+            .iter()
+            .flat_map(|l| l.weights.iter().flatten().chain(&l.biases).copied())
+            .collect();
+        Mlp::from_parts(sizes, activations, params)
+            .expect("a checked document has a consistent shape")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::presets;
+    use rand::SeedableRng;
+
+    fn document() -> PolicyDocument {
+        let spec = presets::dribble();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let learner = crate::fitted_q::FittedQ::new(&spec, Default::default());
+        PolicyDocument::from_network(&spec, &learner.fresh_network(&mut rng), 7)
+    }
+
+    #[test]
+    fn a_document_round_trips_through_json_with_the_same_network_and_hash() {
+        let doc = document();
+        let bytes = serde_json::to_vec(&doc).unwrap();
+        let back = PolicyDocument::decode(&bytes).unwrap();
+        assert_eq!(back, doc);
+        assert_eq!(back.digest(), doc.content_hash);
+        let spec = presets::dribble();
+        back.verify(&spec, Some(7)).unwrap();
+        let input = [0.1f32; 8];
+        assert_eq!(back.network().output(&input), doc.network().output(&input));
+    }
+
+    #[test]
+    fn tampering_is_detected() {
+        let spec = presets::dribble();
+        let mut doc = document();
+        doc.layers[1].weights[3][4] += 1e-3;
+        assert!(matches!(doc.check(), Err(PolicyError::Hash { .. })));
+
+        let mut doc = document();
+        doc.layers[0].biases[0] = f32::NAN;
+        doc.content_hash = doc.digest();
+        assert!(matches!(doc.check(), Err(PolicyError::NonFinite(_))));
+
+        let doc = document();
+        assert!(matches!(
+            doc.verify(&spec, Some(8)),
+            Err(PolicyError::Stale { .. })
+        ));
+        assert!(matches!(
+            doc.verify(&presets::pass(), None),
+            Err(PolicyError::Shape(_))
+        ));
+    }
+}

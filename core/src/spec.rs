@@ -1,0 +1,337 @@
+//! Task specs: everything the learner needs to know about a task, as plain data.
+//!
+//! A spec is validated once, up front ([`TaskSpec::validate`]); every message names the
+//! field, the allowed range and the value given.
+
+use serde::{Deserialize, Serialize};
+
+use crate::activation::Activation;
+use crate::rprop::RpropConfig;
+use crate::targets::UpdateRule;
+
+/// Limits on the size of a spec, so a spec sent over the network cannot ask for unbounded work.
+pub mod limits {
+    /// Most state dimensions.
+    pub const MAX_STATE_DIM: usize = 64;
+    /// Most actions in the action set.
+    pub const MAX_ACTIONS: usize = 64;
+    /// Most features per action.
+    pub const MAX_ACTION_FEATURES: usize = 16;
+    /// Most hidden layers.
+    pub const MAX_HIDDEN_LAYERS: usize = 4;
+    /// Most units per hidden layer.
+    pub const MAX_HIDDEN_UNITS: usize = 256;
+    /// Most evaluation loops per phase.
+    pub const MAX_LOOPS: u32 = 100;
+    /// Most RProp epochs per fit.
+    pub const MAX_EPOCHS: u32 = 10_000;
+    /// Most episodes per interaction phase.
+    pub const MAX_EPISODES_PER_PHASE: u32 = 10_000;
+    /// Most hint-to-goal states.
+    pub const MAX_HINTS: usize = 64;
+    /// Most repeats of one hint state per action.
+    pub const MAX_HINT_REPEATS: u32 = 10_000;
+    /// Most steps in one episode.
+    pub const MAX_EPISODE_STEPS: usize = 10_000;
+}
+
+/// The inclusive range `[low, high]` a state dimension is expected to lie in; used to scale inputs.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Bounds {
+    /// The lowest expected value.
+    pub low: f32,
+    /// The highest expected value.
+    pub high: f32,
+}
+
+impl Bounds {
+    /// The range `[low, high]`.
+    pub const fn new(low: f32, high: f32) -> Self {
+        Self { low, high }
+    }
+}
+
+/// The shape of the Q-function network (inputs are the state followed by the action features).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NetworkSpec {
+    /// Units per hidden layer, e.g. `[20, 20]`.
+    pub hidden: Vec<usize>,
+    /// Activation of every hidden unit.
+    #[serde(default = "default_hidden_activation")]
+    pub hidden_activation: Activation,
+    /// Activation of the single output unit.
+    #[serde(default = "default_output_activation")]
+    pub output_activation: Activation,
+    /// Initial weights are drawn uniformly from `±init_scale / sqrt(fan_in)`; range (0, 10].
+    #[serde(default = "default_init_scale")]
+    pub init_scale: f32,
+}
+
+fn default_hidden_activation() -> Activation {
+    Activation::Tanh
+}
+fn default_output_activation() -> Activation {
+    Activation::Sigmoid
+}
+fn default_init_scale() -> f32 {
+    1.0
+}
+
+/// Whether each policy-evaluation loop fits a freshly initialised network or continues from the last fit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FitStart {
+    /// New random weights for every loop (the default: warm starts with γ = 1 drift and diverge).
+    Fresh,
+    /// Start every fit from the previous loop's weights.
+    Warm,
+}
+
+/// A hint-to-goal state: added with every action and target 0, `repeat` times per action.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Hint {
+    /// The goal state, in the learner's (observed) state space.
+    pub state: Vec<f32>,
+    /// Copies per action; range [1, 10000].
+    pub repeat: u32,
+}
+
+/// How the agent explores while collecting episodes.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Exploration {
+    /// Probability of a uniformly random action per control cycle; range [0, 1].
+    pub epsilon: f32,
+}
+
+/// Everything the learner needs to know about a task.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TaskSpec {
+    /// A short name, e.g. `rotate`.
+    pub name: String,
+    /// Expected range of each observed state dimension (its length is the state size).
+    pub state_bounds: Vec<Bounds>,
+    /// The action set: one feature vector per action (e.g. commanded velocities), all the same length.
+    pub actions: Vec<Vec<f32>>,
+    /// The Q-network's shape.
+    pub network: NetworkSpec,
+    /// Discount factor γ; range [0, 1].
+    pub gamma: f32,
+    /// The update rule that builds the training targets.
+    pub rule: UpdateRule,
+    /// Policy-evaluation loops K per phase; range [1, 100].
+    pub loops: u32,
+    /// RProp epochs E per fit; range [1, 10000].
+    pub epochs: u32,
+    /// New episodes that trigger a learning phase; range [1, 10000].
+    pub episodes_per_phase: u32,
+    /// Hint-to-goal states (may be empty).
+    #[serde(default)]
+    pub hints: Vec<Hint>,
+    /// Exploration while collecting.
+    pub exploration: Exploration,
+    /// Fresh or warm-started fits.
+    pub fit_start: FitStart,
+    /// Training targets are clipped to this range (needed for a bounded output unit).
+    #[serde(default)]
+    pub target_range: Option<Bounds>,
+    /// Steps after which an episode is truncated; range [1, 10000].
+    pub max_steps: u32,
+    /// RProp parameters.
+    #[serde(default)]
+    pub rprop: RpropConfig,
+}
+
+/// What is wrong with a spec, naming the field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct SpecError {
+    /// The offending field, dotted (`network.hidden[1]`).
+    pub field: String,
+    /// What is wrong, with the allowed range and the value given.
+    pub message: String,
+}
+
+fn err(field: impl Into<String>, message: impl Into<String>) -> SpecError {
+    SpecError {
+        field: field.into(),
+        message: message.into(),
+    }
+}
+
+fn check_range<T: PartialOrd + std::fmt::Display>(
+    field: &str,
+    value: T,
+    low: T,
+    high: T,
+) -> Result<(), SpecError> {
+    if value >= low && value <= high {
+        Ok(())
+    } else {
+        Err(err(
+            field,
+            format!("must be in [{low}, {high}], got {value}"),
+        ))
+    }
+}
+
+impl TaskSpec {
+    /// The number of observed state dimensions.
+    pub fn state_dim(&self) -> usize {
+        self.state_bounds.len()
+    }
+
+    /// The number of features per action.
+    pub fn action_dim(&self) -> usize {
+        self.actions.first().map_or(0, Vec::len)
+    }
+
+    /// The network's input size: state followed by action features.
+    pub fn input_dim(&self) -> usize {
+        self.state_dim() + self.action_dim()
+    }
+
+    /// Layer sizes from input to output, e.g. `[8, 20, 20, 1]`.
+    pub fn layer_sizes(&self) -> Vec<usize> {
+        let mut sizes = vec![self.input_dim()];
+        sizes.extend(&self.network.hidden);
+        sizes.push(1);
+        sizes
+    }
+
+    /// Checks every field; the first problem found is returned.
+    pub fn validate(&self) -> Result<(), SpecError> {
+        use limits::*;
+        if self.name.trim().is_empty() || self.name.len() > 64 {
+            return Err(err("name", "must be 1 to 64 characters"));
+        }
+        check_range("state_bounds", self.state_bounds.len(), 1, MAX_STATE_DIM)
+            .map_err(|e| err(e.field, format!("length {}", e.message)))?;
+        for (i, b) in self.state_bounds.iter().enumerate() {
+            if !(b.low.is_finite() && b.high.is_finite() && b.low < b.high) {
+                return Err(err(
+                    format!("state_bounds[{i}]"),
+                    format!("needs finite low < high, got [{}, {}]", b.low, b.high),
+                ));
+            }
+        }
+        check_range("actions", self.actions.len(), 1, MAX_ACTIONS)
+            .map_err(|e| err(e.field, format!("length {}", e.message)))?;
+        let width = self.action_dim();
+        check_range("actions[0]", width, 1, MAX_ACTION_FEATURES)
+            .map_err(|e| err(e.field, format!("length {}", e.message)))?;
+        for (i, a) in self.actions.iter().enumerate() {
+            if a.len() != width {
+                return Err(err(
+                    format!("actions[{i}]"),
+                    format!(
+                        "must have {width} features like actions[0], got {}",
+                        a.len()
+                    ),
+                ));
+            }
+            if let Some(j) = a.iter().position(|x| !x.is_finite()) {
+                return Err(err(format!("actions[{i}][{j}]"), "must be finite"));
+            }
+        }
+        check_range(
+            "network.hidden",
+            self.network.hidden.len(),
+            1,
+            MAX_HIDDEN_LAYERS,
+        )
+        .map_err(|e| err(e.field, format!("length {}", e.message)))?;
+        for (i, &h) in self.network.hidden.iter().enumerate() {
+            check_range(&format!("network.hidden[{i}]"), h, 1, MAX_HIDDEN_UNITS)?;
+        }
+        let s = self.network.init_scale;
+        if !(s.is_finite() && s > 0.0 && s <= 10.0) {
+            return Err(err(
+                "network.init_scale",
+                format!("must be in (0, 10], got {s}"),
+            ));
+        }
+        if !self.gamma.is_finite() {
+            return Err(err("gamma", "must be finite"));
+        }
+        check_range("gamma", self.gamma, 0.0, 1.0)?;
+        check_range("loops", self.loops, 1, MAX_LOOPS)?;
+        check_range("epochs", self.epochs, 1, MAX_EPOCHS)?;
+        check_range(
+            "episodes_per_phase",
+            self.episodes_per_phase,
+            1,
+            MAX_EPISODES_PER_PHASE,
+        )?;
+        check_range("max_steps", self.max_steps as usize, 1, MAX_EPISODE_STEPS)?;
+        check_range("hints", self.hints.len(), 0, MAX_HINTS)
+            .map_err(|e| err(e.field, format!("length {}", e.message)))?;
+        for (i, h) in self.hints.iter().enumerate() {
+            if h.state.len() != self.state_dim() {
+                return Err(err(
+                    format!("hints[{i}].state"),
+                    format!(
+                        "must have the state size {}, got {}",
+                        self.state_dim(),
+                        h.state.len()
+                    ),
+                ));
+            }
+            if h.state.iter().any(|x| !x.is_finite()) {
+                return Err(err(format!("hints[{i}].state"), "must be finite"));
+            }
+            check_range(&format!("hints[{i}].repeat"), h.repeat, 1, MAX_HINT_REPEATS)?;
+        }
+        let e = self.exploration.epsilon;
+        if !e.is_finite() {
+            return Err(err("exploration.epsilon", "must be finite"));
+        }
+        check_range("exploration.epsilon", e, 0.0, 1.0)?;
+        if let Some(r) = self.target_range {
+            if !(r.low.is_finite() && r.high.is_finite() && r.low < r.high) {
+                return Err(err("target_range", "needs finite low < high"));
+            }
+        }
+        self.rprop.validate().map_err(|m| err("rprop", m))?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::presets;
+
+    #[test]
+    fn built_in_presets_are_valid() {
+        for spec in presets::all() {
+            spec.validate().unwrap();
+        }
+    }
+
+    #[test]
+    fn validation_names_the_field_and_the_range() {
+        let mut spec = presets::rotate();
+        spec.gamma = 1.5;
+        let e = spec.validate().unwrap_err();
+        assert_eq!(e.field, "gamma");
+        assert!(
+            e.message.contains("[0, 1]") && e.message.contains("1.5"),
+            "{e}"
+        );
+
+        let mut spec = presets::rotate();
+        spec.actions[1].push(0.0);
+        assert_eq!(spec.validate().unwrap_err().field, "actions[1]");
+
+        let mut spec = presets::rotate();
+        spec.hints[0].state.pop();
+        assert_eq!(spec.validate().unwrap_err().field, "hints[0].state");
+    }
+
+    #[test]
+    fn layer_sizes_are_state_plus_action_then_hidden_then_one() {
+        assert_eq!(presets::rotate().layer_sizes(), vec![3, 10, 10, 1]);
+        assert_eq!(presets::dribble().layer_sizes(), vec![8, 20, 20, 1]);
+        assert_eq!(presets::pass().layer_sizes(), vec![8, 20, 20, 1]);
+    }
+}

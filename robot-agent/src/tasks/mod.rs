@@ -1,0 +1,100 @@
+//! The learning tasks on the simulated robot: observation (with the symmetry trick), cost,
+//! start distribution, action mapping and the task's hand-coded baseline.
+//!
+//! Layout:
+//! - [`rotate`]: rotate to a point (paper section 4.1).
+
+pub mod rotate;
+
+use qbatch_core::TaskSpec;
+use serde::Serialize;
+
+/// A velocity set-point in the robot frame: `vx` sideways (m/s), `vy` forward (m/s), `omega`
+/// counter-clockwise (rad/s).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Control {
+    /// Sideways velocity set-point, m/s (+x to the robot's right).
+    pub vx: f32,
+    /// Forward velocity set-point, m/s.
+    pub vy: f32,
+    /// Angular velocity set-point, rad/s (counter-clockwise positive).
+    pub omega: f32,
+}
+
+/// What one control cycle cost and whether it ended the episode.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepResult {
+    /// The cost paid for this transition.
+    pub cost: f32,
+    /// Whether the new state is terminal (goal reached or failure).
+    pub terminal: bool,
+}
+
+/// The task's own measures of one episode, for evaluation reports.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct EpisodeMeasures {
+    /// Whether the episode counts as a success (defined per task in `docs/tasks.md`).
+    pub success: bool,
+    /// Named measures, e.g. `("settle_cycles", 23.0)`; averaged by the evaluator.
+    pub values: Vec<(&'static str, f64)>,
+}
+
+/// One point of a trajectory, for figures and the dashboard: world-frame poses.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct TracePoint {
+    /// Robot position x, m.
+    pub robot_x: f32,
+    /// Robot position y, m.
+    pub robot_y: f32,
+    /// Robot heading, rad.
+    pub robot_theta: f32,
+    /// Ball position x, m (NaN-free: 0 when the task has no ball).
+    pub ball_x: f32,
+    /// Ball position y, m.
+    pub ball_y: f32,
+    /// Whether the ball is engaged by the grabber.
+    pub engaged: bool,
+    /// The task's error measure at this point (rotate: |θe| in rad).
+    pub error: f32,
+}
+
+/// A learning task on the simulated robot, one 33 ms control cycle per [`Task::step`].
+pub trait Task: Send {
+    /// The task spec the learner uses (a core preset).
+    fn spec(&self) -> &TaskSpec;
+
+    /// Starts a new episode drawn from the task's start distribution; the whole episode
+    /// (start and every noise draw) is determined by `seed`.
+    fn reset(&mut self, seed: u64);
+
+    /// The learner's observation of the current state (mirrored by the symmetry trick,
+    /// predicted over the actuation delay), of the spec's state size.
+    fn observation(&self) -> Vec<f32>;
+
+    /// The set-point for action `index` of the spec's action set, mirrored back to the
+    /// actual side of the error.
+    fn action_control(&self, index: usize) -> Control;
+
+    /// The hand-coded baseline's set-point for the current situation.
+    fn hand_coded_control(&mut self) -> Control;
+
+    /// Advances one control cycle with this set-point.
+    fn step(&mut self, control: Control) -> StepResult;
+
+    /// The measures of the episode so far (call at its end).
+    fn measures(&self) -> EpisodeMeasures;
+
+    /// Where the robot (and ball) are now.
+    fn trace_point(&self) -> TracePoint;
+}
+
+/// The names of the tasks this agent can simulate.
+pub const TASK_NAMES: [&str; 1] = ["rotate"];
+
+/// The simulated task with this name.
+pub fn by_name(name: &str) -> Option<Box<dyn Task>> {
+    match name {
+        "rotate" => Some(Box::new(rotate::Rotate::new())),
+        _ => None,
+    }
+}
