@@ -14,10 +14,10 @@ import * as overview from './views/overview.js';
 import * as run from './views/run.js';
 
 const ROUTES = [
-  { pattern: /^\/?$/, view: overview, nav: 'overview', title: () => 'Runs' },
-  { pattern: /^\/runs\/([^/]+)\/episodes\/([^/]+)$/, view: episode, nav: 'overview', params: (m) => ({ id: m[1], episodeId: m[2] }), title: () => 'Episode' },
-  { pattern: /^\/runs\/([^/]+)$/, view: run, nav: 'overview', params: (m) => ({ id: m[1] }), title: () => 'Run' },
-  { pattern: /^\/compare$/, view: compare, nav: 'compare', title: () => 'Compare' },
+  { pattern: /^\/?$/, name: 'overview', view: overview, nav: 'overview', title: () => 'Runs' },
+  { pattern: /^\/runs\/([^/]+)\/episodes\/([^/]+)$/, name: 'episode', view: episode, nav: 'overview', params: (m) => ({ id: m[1], episodeId: m[2] }), title: () => 'Episode' },
+  { pattern: /^\/runs\/([^/]+)$/, name: 'run', view: run, nav: 'overview', params: (m) => ({ id: m[1] }), title: () => 'Run' },
+  { pattern: /^\/compare$/, name: 'compare', view: compare, nav: 'compare', title: () => 'Compare' },
 ];
 
 const root = document.getElementById('view');
@@ -37,7 +37,7 @@ async function route() {
   const { path, query } = parseHash();
   const match = ROUTES.map((r) => ({ r, m: path.match(r.pattern) })).find((x) => x.m);
   document.querySelectorAll('[data-nav]').forEach((a) => a.classList.toggle('active', a.dataset.nav === match?.r.nav));
-  root.dataset.view = match ? match.r.nav : 'missing';
+  root.dataset.view = match ? match.r.name : 'missing';
   root.dataset.ready = 'false';
   if (!match) {
     replace(root, h('h1', {}, 'Not found'), h('p', {}, 'No page at ', h('code', {}, path), '. ', h('a', { href: '#/' }, 'Back to the runs.')));
