@@ -87,6 +87,9 @@ export function lineChart(options) {
   let observer = null;
   let useLog = log;
   let builtShape = null;
+  // Lowest and highest drawn value: set on every update, read by the y range.
+  let extent = [null, null];
+  const linearY = yRange(zero);
 
   function build(x, values) {
     const uSeries = [{ label: xLabel, value: (_u, v) => (v == null ? '–' : xFormat(v)) }];
@@ -119,6 +122,9 @@ export function lineChart(options) {
         data.push(v);
       }
     });
+    // The y range covers every drawn value, band edges included.
+    const drawn = data.slice(1).flat().filter((v) => v != null && Number.isFinite(v));
+    extent = drawn.length ? [Math.min(...drawn), Math.max(...drawn)] : [null, null];
     const width = Math.max(200, Math.floor(host.clientWidth || 600));
     const opts = {
       width,
@@ -127,7 +133,9 @@ export function lineChart(options) {
       bands,
       scales: {
         x: { time: false, range: padRange },
-        y: useLog ? { distr: 3 } : { range: yRange(zero) },
+        y: useLog ? { distr: 3 } : {
+          range: (u, min, max) => linearY(u, extent[0] ?? min, extent[1] ?? max),
+        },
       },
       axes: [
         plainAxis(xLabel, integerX ? { incrs: INTEGER_INCRS, values: valuesFormatter(xFormat) } : { values: valuesFormatter(xFormat) }),
