@@ -106,8 +106,11 @@ impl GreedyPolicy {
     fn q(&mut self, state: &[f32], action: usize) -> f32 {
         let d = self.state_dim;
         self.input[d..].copy_from_slice(&self.actions[action][d..]);
-        for k in 0..d {
-            self.input[k] = (state[k] - self.scaling.offset[k]) * self.scaling.scale[k];
+        let scaled = self.input[..d].iter_mut().zip(state);
+        for ((x, s), (off, scale)) in
+            scaled.zip(self.scaling.offset.iter().zip(&self.scaling.scale))
+        {
+            *x = (s - off) * scale;
         }
         self.network
             .forward_one(&self.input, &mut self.scratch_a, &mut self.scratch_b)

@@ -1,1 +1,23 @@
 //! robot-agent: the robot side of qbatch.
+//!
+//! It simulates an omnidirectional soccer robot, defines the paper's three learning tasks on
+//! it with their hand-coded baselines, runs in-process learning experiments with the shared
+//! learning library, and (on the network) executes the newest policy every 33 ms control
+//! cycle while streaming its episodes to the server.
+//!
+//! Layout:
+//! - `sim`: robot (and ball) physics; `tasks`: observation, cost, starts and action mapping
+//!   per task, behind the [`tasks::Task`] trait; `controllers`: the hand-coded baselines.
+//! - [`rollout`]: one episode with a controller; [`evaluation`]: a controller on fixed starts.
+//! - [`experiment`]: in-process learning (collect, fit, evaluate); [`compare`]: the paper's
+//!   Fig. 7 protocol for both update rules.
+//! - [`cli`]: the command line.
+
+pub mod cli;
+pub mod compare;
+pub mod controllers;
+pub mod evaluation;
+pub mod experiment;
+pub mod rollout;
+pub mod sim;
+pub mod tasks;

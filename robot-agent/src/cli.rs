@@ -1,0 +1,230 @@
+//! The `robot-agent` command line.
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand, ValueEnum};
+use qbatch_core::{GreedyPolicy, PolicyDocument, UpdateRule};
+use serde_json::json;
+
+use crate::compare::{self, CompareConfig};
+use crate::evaluation::{evaluate_hand_coded, evaluate_policy, start_seeds};
+use crate::experiment::{self, ExperimentConfig};
+use crate::tasks;
+
+/// The qbatch robot agent: simulated robots, in-process learning experiments, evaluation.
+#[derive(Debug, Parser)]
+#[command(name = "robot-agent", version)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// An update rule on the command line.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum RuleArg {
+    /// Q-Batch (paper Eq. 8).
+    #[value(name = "q-batch")]
+    QBatch,
+    /// Batch Q-learning (paper Eq. 3).
+    #[value(name = "q-learning")]
+    QLearning,
+}
+
+impl From<RuleArg> for UpdateRule {
+    fn from(r: RuleArg) -> Self {
+        match r {
+            RuleArg::QBatch => UpdateRule::QBatch,
+            RuleArg::QLearning => UpdateRule::QLearning,
+        }
+    }
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Learns a task in-process; prints one JSON object per iteration.
+    Learn {
+        /// The task (rotate, dribble, pass).
+        #[arg(long, default_value = "rotate")]
+        task: String,
+        /// The update rule.
+        #[arg(long, value_enum, default_value = "q-batch")]
+        rule: RuleArg,
+        /// Learning iterations.
+        #[arg(long, default_value_t = 38)]
+        iterations: u32,
+        /// Seed of every random draw.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Episodes per iteration (default: the task's).
+        #[arg(long)]
+        episodes_per_phase: Option<u32>,
+        /// Starts in the fixed evaluation set.
+        #[arg(long, default_value_t = 100)]
+        eval_episodes: usize,
+        /// Seed of the evaluation set.
+        #[arg(long, default_value_t = 1000)]
+        eval_seed: u64,
+        /// Threads per fit.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Writes the best-evaluated policy document here.
+        #[arg(long)]
+        save_policy: Option<PathBuf>,
+    },
+    /// Evaluates a controller; prints one JSON object.
+    Eval {
+        /// The task (rotate, dribble, pass).
+        #[arg(long, default_value = "rotate")]
+        task: String,
+        /// `hand-coded`, or the path of a policy document.
+        #[arg(long, default_value = "hand-coded")]
+        controller: String,
+        /// Episodes (starts) to run.
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// Seed of the starts.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Runs the paper's Fig. 7 protocol for both rules and writes CSV, SVG and a summary.
+    CompareRules {
+        /// The task.
+        #[arg(long, default_value = "rotate")]
+        task: String,
+        /// Experiments per rule.
+        #[arg(long, default_value_t = 10)]
+        experiments: u32,
+        /// Iterations per experiment (one episode, then one phase each).
+        #[arg(long, default_value_t = 50)]
+        iterations: u32,
+        /// Base seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Evaluation starts per iteration.
+        #[arg(long, default_value_t = 100)]
+        eval_episodes: usize,
+        /// Experiments run at once.
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+        /// Output directory.
+        #[arg(long, default_value = "compare-rules")]
+        out: PathBuf,
+    },
+}
+
+/// Runs the command line.
+pub fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Learn {
+            task,
+            rule,
+            iterations,
+            seed,
+            episodes_per_phase,
+            eval_episodes,
+            eval_seed,
+            threads,
+            save_policy,
+        } => {
+            let config = ExperimentConfig {
+                task,
+                rule: rule.into(),
+                iterations,
+                seed,
+                episodes_per_phase,
+                eval_episodes,
+                eval_seed,
+                threads,
+            };
+            let stdout = std::io::stdout();
+            let best = experiment::run(&config, |report| {
+                let mut out = stdout.lock();
+                let _ = writeln!(
+                    out,
+                    "{}",
+                    serde_json::to_string(report).expect("serialisable")
+                );
+            })?;
+            if let Some(best) = best {
+                eprintln!(
+                    "{}",
+                    json!({
+                        "best_iteration": best.iteration,
+                        "best_success_rate": best.evaluation.success_rate,
+                        "best_eval_mean_cost_per_cycle": best.evaluation.mean_cost_per_cycle,
+                        "content_hash": best.document.content_hash,
+                    })
+                );
+                if let Some(path) = save_policy {
+                    std::fs::write(&path, serde_json::to_vec_pretty(&best.document)?)
+                        .with_context(|| format!("writing {}", path.display()))?;
+                }
+            }
+            Ok(())
+        }
+        Command::Eval {
+            task,
+            controller,
+            episodes,
+            seed,
+        } => {
+            let mut sim = tasks::by_name(&task).ok_or_else(|| {
+                anyhow::anyhow!("unknown task {task:?}; known: {:?}", tasks::TASK_NAMES)
+            })?;
+            let seeds = start_seeds(seed, episodes);
+            let evaluation = if controller == "hand-coded" {
+                evaluate_hand_coded(sim.as_mut(), &seeds)
+            } else {
+                let bytes = std::fs::read(&controller)
+                    .with_context(|| format!("reading the policy {controller}"))?;
+                let doc = PolicyDocument::decode(&bytes)?;
+                doc.verify(sim.spec(), None)?;
+                let mut policy = GreedyPolicy::from_document(&doc)?;
+                evaluate_policy(sim.as_mut(), &mut policy, &seeds)
+            };
+            let mut out = json!({ "task": task, "controller": controller, "seed": seed });
+            let fields = serde_json::to_value(&evaluation)?;
+            out.as_object_mut()
+                .expect("object")
+                .extend(fields.as_object().expect("object").clone());
+            println!("{out}");
+            Ok(())
+        }
+        Command::CompareRules {
+            task,
+            experiments,
+            iterations,
+            seed,
+            eval_episodes,
+            jobs,
+            out,
+        } => {
+            let config = CompareConfig {
+                task,
+                experiments,
+                iterations,
+                seed,
+                eval_episodes,
+                jobs,
+            };
+            let rows = compare::run(&config)?;
+            let summary = compare::summarize(&config, &rows);
+            compare::write_outputs(&out, &rows, &summary)?;
+            println!(
+                "{}",
+                json!({
+                    "out": out,
+                    "paired_difference_collected": summary.paired_difference_collected,
+                    "paired_difference_evaluated": summary.paired_difference_evaluated,
+                    "iterations_q_learning_better_collected": summary.iterations_q_learning_better_collected,
+                    "iterations_q_learning_better_evaluated": summary.iterations_q_learning_better_evaluated,
+                    "first_95": summary.first_95,
+                })
+            );
+            Ok(())
+        }
+    }
+}
