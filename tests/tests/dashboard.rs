@@ -13,7 +13,7 @@ use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::thread::sleep;
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime};
 
 /// How long the server may take to answer after it starts.
 const SERVER_START: Duration = Duration::from_secs(60);
@@ -90,9 +90,41 @@ fn browser_prerequisites(root: &Path) -> Result<PathBuf, String> {
     Ok(chromium)
 }
 
-/// Builds the server binary into this test's target directory and returns its path.
+/// The newest modification time of any file under `path` (or of `path` itself).
+fn newest_mtime(path: &Path) -> Option<SystemTime> {
+    let meta = std::fs::metadata(path).ok()?;
+    if meta.is_file() {
+        return meta.modified().ok();
+    }
+    std::fs::read_dir(path)
+        .ok()?
+        .filter_map(Result::ok)
+        .filter_map(|entry| newest_mtime(&entry.path()))
+        .max()
+}
+
+/// Whether `binary` is newer than every source it is built from.
+fn up_to_date(binary: &Path, root: &Path) -> bool {
+    let Some(built) = std::fs::metadata(binary).and_then(|m| m.modified()).ok() else {
+        return false;
+    };
+    ["server", "core", "migrations", "Cargo.toml", "Cargo.lock"]
+        .iter()
+        .filter_map(|source| newest_mtime(&root.join(source)))
+        .all(|changed| changed <= built)
+}
+
+/// The server binary in this test's target directory, built first unless it is up to date.
+///
+/// `cargo test --workspace` usually has built it already (for the server's own integration
+/// tests); building it again from here could resolve features differently and rebuild every
+/// dependency, so an up-to-date binary is used as it is.
 fn build_server(root: &Path) -> PathBuf {
     let profile = profile_dir();
+    let binary = profile.join(format!("qbatch-server{}", std::env::consts::EXE_SUFFIX));
+    if up_to_date(&binary, root) {
+        return binary;
+    }
     let target_dir = profile
         .parent()
         .expect("the profile folder is inside the target folder");
@@ -107,7 +139,6 @@ fn build_server(root: &Path) -> PathBuf {
     }
     let status = build.status().expect("cargo runs");
     assert!(status.success(), "building qbatch-server failed: {status}");
-    let binary = profile.join(format!("qbatch-server{}", std::env::consts::EXE_SUFFIX));
     assert!(
         binary.exists(),
         "qbatch-server was built but is not at {}",

@@ -86,7 +86,7 @@ export function trajectoryChart({ trace, withBall }) {
   const series = [
     {},
     { label: 'robot path', stroke: ROBOT, width: 2, paths: uPlot.paths.linear(), points: { show: false } },
-    { label: `robot every ${MARK_EVERY * CYCLE_SECONDS * 1000} ms`, stroke: '#fff', fill: ROBOT, width: 1, paths: markPaths('square', 9), points: { show: false } },
+    { label: `robot, every ${(MARK_EVERY * CYCLE_SECONDS).toFixed(2)} s`, stroke: '#fff', fill: ROBOT, width: 1, paths: markPaths('square', 9), points: { show: false } },
   ];
   const data = [null, robotPath, robotMarks];
   const plotted = {

@@ -110,7 +110,13 @@ export async function render(root, { query }) {
       h('span', { class: 'swatch', style: `--c:${ruleColour(run.rule)}` }),
       h('span', {}, run.name || run.id), h('span', { class: 'muted small' }, ` ${run.task} · ${ruleLabel(run.rule)} · ${int(run.iterations)} it.`)))
       : h('p', { class: 'muted' }, 'No runs on this server yet.'));
-  const controls = h('div', { class: 'controls' },
+  // One-click comparisons: for each task with runs of both rules, all its runs as mean and spread.
+  const tasks = [...new Set(runs.map((r) => r.task))].filter((task) => new Set(runs.filter((r) => r.task === task).map((r) => r.rule)).size > 1);
+  const presets = tasks.length ? h('div', { class: 'presets' }, tasks.map((task) => h('a', {
+    class: 'button secondary small', 'data-preset': task,
+    href: hashFor({ ids: runs.filter((r) => r.task === task).map((r) => r.id), group: true, measure: options.measure }),
+  }, `${task}: Q-Batch vs Q-learning`))) : null;
+  const controls = h('div', { class: 'controls' }, presets,
     h('label', {}, 'Measure ', h('select', { onchange: (e) => go({ measure: e.target.value }) },
       Object.entries(MEASURES).map(([key, m]) => h('option', { value: key, selected: key === options.measure }, m.label)))),
     h('label', { class: 'toggle' }, h('input', { type: 'checkbox', checked: options.group, onchange: (e) => go({ group: e.target.checked }) }),
@@ -134,6 +140,7 @@ export async function render(root, { query }) {
     if (!curves.length) {
       replace(chartHolder, h('p', { class: 'empty' }, 'Choose runs on the left to draw their curves.'));
       replace(summaryHolder);
+      summaryHolder.hidden = true;
       return;
     }
     const x = iterations(curves);
@@ -170,6 +177,7 @@ export async function render(root, { query }) {
     chart.element.dataset.runIds = JSON.stringify(series.map((s) => s.runIds));
     replace(chartHolder, chart.element);
     chart.update(x, values);
+    summaryHolder.hidden = false;
     replace(summaryHolder, h('h2', {}, 'Summary'), h('div', { class: 'table-wrap' }, summaryTable(curves)));
   };
   draw();

@@ -29,11 +29,11 @@ function metricCharts(colour) {
       yFormat: (v) => `${num(v * 100, 3)}`, height: 200, series: [{ label: 'success rate', colour: '#2f9e44' }],
     }),
     episodes: lineChart({
-      name: 'episodes', title: 'Episodes stored', xLabel: 'iteration', yLabel: 'episodes', zero: true,
+      name: 'episodes', title: 'Episodes trained on', xLabel: 'iteration', yLabel: 'episodes', zero: true,
       yFormat: int, height: 200, series: [{ label: 'episodes', colour: '#6e7781' }],
     }),
     transitions: lineChart({
-      name: 'transitions', title: 'Transitions stored', xLabel: 'iteration', yLabel: 'transitions', zero: true,
+      name: 'transitions', title: 'Transitions trained on', xLabel: 'iteration', yLabel: 'transitions', zero: true,
       yFormat: int, height: 200, series: [{ label: 'transitions', colour: '#6e7781' }],
     }),
     loss: lineChart({
@@ -82,13 +82,15 @@ function policiesTable(run, policies, expanded, onToggle) {
     : null;
   return h('div', { class: expanded ? 'table-wrap expanded' : 'table-wrap' }, h('table', { class: 'data', 'data-table': 'policies' },
     h('thead', {}, h('tr', {}, h('th', { class: 'num' }, 'Version'), h('th', {}, 'Content hash'), h('th', { class: 'num' }, 'Iteration'),
-      h('th', { class: 'num' }, 'Cost / cycle'), h('th', {}, 'Created'))),
+      h('th', { class: 'num', title: 'episodes collected with this version' }, 'Episodes'),
+      h('th', { class: 'num', title: 'mean cost per cycle of the episodes collected with this version' }, 'Cost / cycle'), h('th', {}, 'Created'))),
     h('tbody', {}, policies.map((p, i) => h('tr', { 'data-version': p.version, class: i >= POLICIES_SHOWN ? 'more-row' : null },
       h('td', { class: 'num mono' }, `v${p.version}`,
         p.version === run.policy_version ? h('span', { class: 'tag' }, 'newest') : null,
         p.version === run.best_version ? h('span', { class: 'tag tag-best' }, 'best') : null),
       h('td', { class: 'mono', title: p.content_hash }, shortHash(p.content_hash)),
       h('td', { class: 'num' }, int(p.iteration)),
+      h('td', { class: 'num' }, int(p.episodes)),
       h('td', { class: 'num' }, num(p.mean_cost_per_cycle, 4)),
       h('td', {}, time(p.created_at)))))), toggle);
 }
@@ -129,7 +131,8 @@ export async function render(root, { id }) {
     const r = state.run;
     replace(title, r.name || r.id);
     replace(badges, h('span', { class: 'task' }, r.task), ruleBadge(r.rule, ruleLabel(r.rule), colour), trainerBadge(r.trainer),
-      r.trainer?.detail ? h('span', { class: 'muted small' }, r.trainer.detail) : null);
+      r.trainer?.detail ? h('span', { class: 'muted small' }, r.trainer.detail) : null,
+      r.seed != null ? h('span', { class: 'muted small' }, `seed ${r.seed}`) : null);
     replace(stats.iterations.value, int(r.iterations));
     replace(stats.episodes.value, int(r.episodes));
     replace(stats.transitions.value, int(r.transitions));
