@@ -84,7 +84,7 @@ impl Episode {
                 ),
             ));
         }
-        if states.len() % dim != 0 {
+        if !states.len().is_multiple_of(dim) {
             return Err(err("states", format!("rows must have {dim} values")));
         }
         if states.len() / dim != steps + 1 {

@@ -16,7 +16,7 @@ use crate::kernel::{PackedPatterns, TrainKernel};
 use crate::mlp::Mlp;
 use crate::scaling::InputScaling;
 use crate::spec::{FitStart, TaskSpec};
-use crate::targets::episode_targets;
+use crate::successor_values::SuccessorValues;
 
 /// How a phase uses the machine.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -108,9 +108,7 @@ impl FittedQ {
 
         // ---- patterns: the inputs (s_j, a_j) of every transition, then the hints ----------
         let (mut patterns, hint_count) = self.training_patterns(episodes);
-        let value_queries = self.value_queries(episodes);
-        let n_actions = spec.actions.len();
-        let mut q_next = vec![0.0f32; value_queries.len()];
+        let mut successors = SuccessorValues::new(spec, &self.scaling, episodes);
         let mut targets = vec![0.0f32; transitions + hint_count];
         let mut network = start.clone();
         let mut outcome = PhaseOutcome {
@@ -130,33 +128,14 @@ impl FittedQ {
             let began = Instant::now();
 
             // ---- targets: V(s') from the current network, then the update rule -----------
-            self.kernel
-                .forward(network.params(), &value_queries, &mut q_next);
-            let mut state = 0;
-            let mut offset = 0;
-            let mut next_values = Vec::new();
-            for episode in episodes {
-                let t = episode.len();
-                let evaluated = if episode.terminal() { t - 1 } else { t };
-                next_values.clear();
-                for _ in 0..evaluated {
-                    let q = &q_next[state * n_actions..(state + 1) * n_actions];
-                    next_values.push(q.iter().copied().fold(f32::INFINITY, f32::min));
-                    state += 1;
-                }
-                if episode.terminal() {
-                    next_values.push(0.0);
-                }
-                episode_targets(
-                    spec.rule,
-                    spec.gamma,
-                    episode.costs(),
-                    &next_values,
-                    episode.terminal(),
-                    &mut targets[offset..offset + t],
-                );
-                offset += t;
-            }
+            successors.targets(
+                &mut self.kernel,
+                &network,
+                spec.rule,
+                spec.gamma,
+                episodes,
+                &mut targets[..transitions],
+            );
             let mean_target =
                 targets[..transitions].iter().sum::<f32>() / transitions.max(1) as f32;
             if let Some(range) = spec.target_range {
@@ -224,30 +203,6 @@ impl FittedQ {
         }
         let targets = vec![0.0; transitions + hint_count];
         (PackedPatterns::new(dim, &inputs, &targets), hint_count)
-    }
-
-    /// Every (successor state, action) pair whose Q̂ the targets need, packed for the kernel:
-    /// `s_1 .. s_T` of each episode, without `s_T` when it is terminal.
-    fn value_queries(&self, episodes: &[Episode]) -> PackedPatterns {
-        let spec = &self.spec;
-        let dim = spec.input_dim();
-        let mut inputs = Vec::new();
-        let mut row = vec![0.0f32; dim];
-        for episode in episodes {
-            let last = if episode.terminal() {
-                episode.len() - 1
-            } else {
-                episode.len()
-            };
-            for j in 1..=last {
-                for features in &spec.actions {
-                    self.scaling.write(episode.state(j), features, &mut row);
-                    inputs.extend_from_slice(&row);
-                }
-            }
-        }
-        let n = inputs.len() / dim;
-        PackedPatterns::new(dim, &inputs, &vec![0.0; n])
     }
 }
 

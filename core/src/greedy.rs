@@ -2,23 +2,23 @@
 
 use rand::Rng;
 
+use crate::action_values::ActionValues;
 use crate::mlp::Mlp;
 use crate::policy::{PolicyDocument, PolicyError};
 use crate::scaling::InputScaling;
 use crate::spec::TaskSpec;
 
-/// A network ready to decide: scaled action inputs prepared once, scratch buffers owned, so a
-/// decision allocates nothing.
+/// A network ready to decide: scaled action inputs prepared once, every action evaluated in one
+/// vector pass ([`ActionValues`]) with owned buffers, so a decision allocates nothing.
 #[derive(Clone, Debug)]
 pub struct GreedyPolicy {
     network: Mlp,
     scaling: InputScaling,
-    state_dim: usize,
     /// Per action, its full raw input row with the state part left to fill.
     actions: Vec<Vec<f32>>,
+    /// The scaled state of the current decision.
     input: Vec<f32>,
-    scratch_a: Vec<f32>,
-    scratch_b: Vec<f32>,
+    values: ActionValues,
     version: u64,
 }
 
@@ -55,7 +55,6 @@ impl GreedyPolicy {
         version: u64,
     ) -> Self {
         let dim = network.input_dim();
-        let widest = network.widest();
         // Pre-scale the action part of each input row.
         let actions = actions
             .iter()
@@ -67,15 +66,19 @@ impl GreedyPolicy {
                 }
                 row
             })
+            .collect::<Vec<Vec<f32>>>();
+        let scaled: Vec<Vec<f32>> = actions
+            .iter()
+            .map(|row| row[state_dim..].to_vec())
             .collect();
+        let values = ActionValues::new(&network, state_dim, &scaled)
+            .expect("a checked network has one input per state and action feature");
         Self {
             network,
             scaling,
-            state_dim,
             actions,
-            input: vec![0.0; dim],
-            scratch_a: vec![0.0; widest],
-            scratch_b: vec![0.0; widest],
+            input: vec![0.0; state_dim],
+            values,
             version,
         }
     }
@@ -97,35 +100,24 @@ impl GreedyPolicy {
 
     /// Q̂(state, a) for every action, written to `out`.
     pub fn q_values(&mut self, state: &[f32], out: &mut [f32]) {
-        for (a, q) in out.iter_mut().enumerate().take(self.actions.len()) {
-            *q = self.q(state, a);
-        }
+        self.scale(state);
+        self.values.evaluate(&self.input, out);
     }
 
-    #[inline]
-    fn q(&mut self, state: &[f32], action: usize) -> f32 {
-        let d = self.state_dim;
-        self.input[d..].copy_from_slice(&self.actions[action][d..]);
-        let scaled = self.input[..d].iter_mut().zip(state);
+    /// Scales `state` into the input buffer.
+    fn scale(&mut self, state: &[f32]) {
+        let scaled = self.input.iter_mut().zip(state);
         for ((x, s), (off, scale)) in
             scaled.zip(self.scaling.offset.iter().zip(&self.scaling.scale))
         {
             *x = (s - off) * scale;
         }
-        self.network
-            .forward_one(&self.input, &mut self.scratch_a, &mut self.scratch_b)
     }
 
     /// The index of the action of least Q̂ (the first on ties).
     pub fn decide(&mut self, state: &[f32]) -> usize {
-        let mut best = (0, f32::INFINITY);
-        for a in 0..self.actions.len() {
-            let q = self.q(state, a);
-            if q < best.1 {
-                best = (a, q);
-            }
-        }
-        best.0
+        self.scale(state);
+        self.values.argmin(&self.input)
     }
 
     /// With probability `epsilon` a uniformly random action, else the greedy one.

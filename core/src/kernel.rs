@@ -3,17 +3,29 @@
 //! Layers of 10 to 20 units are far too narrow for a general matrix product to pay off (per-call
 //! overhead and memory traffic dominate), so patterns are packed once into blocks of
 //! [`BLOCK`] patterns, stored feature-major inside each block, and every layer is computed for
-//! a whole block with the pattern index in the innermost loop, where it vectorises. The
-//! activations of a block stay in a small per-thread workspace, so nothing is allocated per
-//! epoch. Threads split the blocks and sum their gradients at the end.
+//! a whole block with the pattern index in the vector lanes ([`layers`] has the register-tiled
+//! loops, with the activation fused into the product). The loops are compiled for AVX-512 and
+//! for AVX2 + FMA and chosen at run time ([`simd`]). The activations of a block stay in a
+//! small per-thread workspace, so nothing is allocated per epoch. Threads split the blocks and
+//! sum their gradients at the end.
 //!
 //! [`crate::linalg`] holds the f64 reference this kernel is tested against.
+
+mod layers;
+pub mod simd;
+mod values;
+
+use std::ops::Range;
+
+pub(crate) use layers::{activate as layer_activate, dense_tile as layer_dense_tile};
+pub use simd::Isa;
+use simd::{Portable, Simd};
 
 use crate::activation::Activation;
 use crate::mlp::{LayerShape, layer_shapes, param_count};
 
 /// Patterns per block: the SIMD lanes of the inner loops.
-pub const BLOCK: usize = 32;
+pub const BLOCK: usize = 64;
 
 /// A pattern set packed for the kernel: inputs feature-major per block, padded to whole blocks.
 #[derive(Clone, Debug)]
@@ -83,7 +95,16 @@ impl PackedPatterns {
     }
 }
 
-/// Per-thread buffers: the activations of every layer for one block, and a gradient accumulator.
+/// The network description the block routines need.
+#[derive(Clone, Debug)]
+struct Net {
+    shapes: Vec<LayerShape>,
+    activations: Vec<Activation>,
+    params: usize,
+}
+
+/// Per-thread buffers: the activations of every layer for one block, the deltas, and the
+/// per-lane gradient accumulators. Allocated once per kernel, so an epoch allocates nothing.
 #[derive(Clone, Debug)]
 struct Workspace {
     /// `outputs[l]` holds layer l's activations, unit-major (`units × BLOCK`).
@@ -91,8 +112,12 @@ struct Workspace {
     /// Back-propagated deltas for the current and the previous layer.
     delta: Vec<f32>,
     delta_prev: Vec<f32>,
-    grad: Vec<f32>,
+    /// `lanes[p·LANES + k]`: lane k's share of parameter p's gradient.
+    lanes: Vec<f32>,
 }
+
+/// The widest vector any instruction set uses, which sizes the lane accumulators.
+const MAX_LANES: usize = 16;
 
 impl Workspace {
     fn new(sizes: &[usize]) -> Self {
@@ -101,7 +126,7 @@ impl Workspace {
             outputs: sizes[1..].iter().map(|&n| vec![0.0; n * BLOCK]).collect(),
             delta: vec![0.0; widest * BLOCK],
             delta_prev: vec![0.0; widest * BLOCK],
-            grad: vec![0.0; param_count(sizes)],
+            lanes: vec![0.0; param_count(sizes) * MAX_LANES],
         }
     }
 }
@@ -110,13 +135,16 @@ impl Workspace {
 #[derive(Clone, Debug)]
 pub struct TrainKernel {
     sizes: Vec<usize>,
-    shapes: Vec<LayerShape>,
-    activations: Vec<Activation>,
+    net: Net,
+    isa: Isa,
     workspaces: Vec<Workspace>,
+    /// The first layer's per-action terms of [`TrainKernel::min_over_actions`], kept to reuse.
+    action_terms: Vec<f32>,
 }
 
 impl TrainKernel {
-    /// A kernel for this network shape using `threads` threads (at least 1).
+    /// A kernel for this network shape using `threads` threads (at least 1), on the best
+    /// instruction set this CPU has.
     pub fn new(sizes: &[usize], activations: &[Activation], threads: usize) -> Self {
         assert_eq!(
             activations.len() + 1,
@@ -126,15 +154,38 @@ impl TrainKernel {
         let threads = threads.max(1);
         Self {
             sizes: sizes.to_vec(),
-            shapes: layer_shapes(sizes),
-            activations: activations.to_vec(),
+            net: Net {
+                shapes: layer_shapes(sizes),
+                activations: activations.to_vec(),
+                params: param_count(sizes),
+            },
+            isa: Isa::detect(),
             workspaces: (0..threads).map(|_| Workspace::new(sizes)).collect(),
+            action_terms: Vec::new(),
         }
+    }
+
+    /// The same kernel on another instruction set; `None` when this CPU lacks it.
+    pub fn with_isa(mut self, isa: Isa) -> Option<Self> {
+        isa.is_supported().then(|| {
+            self.isa = isa;
+            self
+        })
+    }
+
+    /// The instruction set the kernel runs on.
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// The number of threads the batch is split over.
+    pub fn threads(&self) -> usize {
+        self.workspaces.len()
     }
 
     /// The number of parameters of the network shape.
     pub fn param_count(&self) -> usize {
-        param_count(&self.sizes)
+        self.net.params
     }
 
     /// The gradient of ½·Σ(y − t)² with respect to `params`, written to `grad`; returns Σ(y − t)².
@@ -148,43 +199,40 @@ impl TrainKernel {
         assert_eq!(grad.len(), self.param_count());
         assert_eq!(patterns.dim(), self.sizes[0], "pattern width");
         let blocks = patterns.blocks();
-        let threads = self.workspaces.len().min(blocks.max(1));
-        let per_thread = blocks.div_ceil(threads.max(1));
-        let (shapes, activations) = (&self.shapes, &self.activations);
-        let work = &mut self.workspaces[..threads];
-        let sse = if threads <= 1 {
-            let ws = &mut work[0];
-            ws.grad.fill(0.0);
-            (0..blocks)
-                .map(|b| block_pass(shapes, activations, params, patterns, b, ws, true))
-                .sum()
-        } else {
-            std::thread::scope(|scope| {
-                let handles: Vec<_> = work
-                    .iter_mut()
-                    .enumerate()
-                    .map(|(t, ws)| {
-                        scope.spawn(move || {
-                            ws.grad.fill(0.0);
-                            let end = ((t + 1) * per_thread).min(blocks);
-                            (t * per_thread..end)
-                                .map(|b| {
-                                    block_pass(shapes, activations, params, patterns, b, ws, true)
-                                })
-                                .sum::<f64>()
-                        })
+        let threads = self.workspaces.len().min(blocks).max(1);
+        let per_thread = blocks.div_ceil(threads);
+        let (net, isa) = (&self.net, self.isa);
+        let (first, rest) = self.workspaces[..threads].split_at_mut(1);
+        let sse = std::thread::scope(|scope| {
+            let helpers: Vec<_> = rest
+                .iter_mut()
+                .enumerate()
+                .map(|(t, ws)| {
+                    let range = (t + 1) * per_thread..((t + 2) * per_thread).min(blocks);
+                    scope.spawn(move || {
+                        run_blocks(isa, net, params, patterns, range, ws, Pass::Train)
                     })
-                    .collect();
-                handles
-                    .into_iter()
-                    .map(|h| h.join().expect("kernel thread panicked"))
-                    .sum()
-            })
-        };
-        grad.copy_from_slice(&work[0].grad);
-        for ws in &work[1..] {
-            for (g, w) in grad.iter_mut().zip(&ws.grad) {
-                *g += w;
+                })
+                .collect();
+            let own = run_blocks(
+                isa,
+                net,
+                params,
+                patterns,
+                0..per_thread.min(blocks),
+                &mut first[0],
+                Pass::Train,
+            );
+            own + helpers
+                .into_iter()
+                .map(|h| h.join().expect("kernel thread panicked"))
+                .sum::<f64>()
+        });
+        let lanes = isa_lanes(isa);
+        grad.fill(0.0);
+        for ws in &self.workspaces[..threads] {
+            for (g, chunk) in grad.iter_mut().zip(ws.lanes.chunks_exact(lanes)) {
+                *g += chunk.iter().sum::<f32>();
             }
         }
         sse
@@ -192,64 +240,249 @@ impl TrainKernel {
 
     /// The network's output for every pattern, written to `out` (one value per pattern).
     pub fn forward(&mut self, params: &[f32], patterns: &PackedPatterns, out: &mut [f32]) {
-        assert_eq!(out.len(), patterns.len());
-        let last = self.shapes.len() - 1;
-        let ws = &mut self.workspaces[0];
-        for b in 0..patterns.blocks() {
-            block_pass(
-                &self.shapes,
-                &self.activations,
-                params,
-                patterns,
-                b,
-                ws,
-                false,
-            );
-            let start = b * BLOCK;
-            let n = BLOCK.min(patterns.len() - start);
-            out[start..start + n].copy_from_slice(&ws.outputs[last][..n]);
+        assert_eq!(patterns.dim(), self.sizes[0], "pattern width");
+        self.per_pattern(params, patterns, out, Output::Forward);
+    }
+
+    /// `V(s) = min_a Q̂(s, a)` for every state of `states` (scaled state inputs, packed with
+    /// `dim` = the network's state part), where action `a`'s scaled input features are
+    /// `actions[a·k .. (a+1)·k]` with `k` = network inputs − state size. Written to `out`.
+    ///
+    /// The state's share of the first layer is computed once per state, not once per action.
+    pub fn min_over_actions(
+        &mut self,
+        params: &[f32],
+        states: &PackedPatterns,
+        actions: &[f32],
+        out: &mut [f32],
+    ) {
+        let state_dim = states.dim();
+        let inputs = self.sizes[0];
+        assert!(state_dim <= inputs, "states wider than the network input");
+        let features = inputs - state_dim;
+        assert!(
+            (features == 0 && actions.is_empty())
+                || (features > 0 && !actions.is_empty() && actions.len().is_multiple_of(features)),
+            "actions must hold whole rows of {features} features"
+        );
+        let first = self.net.shapes[0];
+        self.action_terms.clear();
+        for action in actions.chunks(features.max(1)) {
+            for j in 0..first.outputs {
+                let row = &params[first.weights + j * inputs..first.weights + (j + 1) * inputs];
+                let term: f32 = row[state_dim..]
+                    .iter()
+                    .zip(action)
+                    .map(|(w, x)| w * x)
+                    .sum();
+                self.action_terms.push(params[first.biases + j] + term);
+            }
         }
+        if actions.is_empty() {
+            self.action_terms
+                .extend_from_slice(&params[first.biases..first.biases + first.outputs]);
+        }
+        let terms = std::mem::take(&mut self.action_terms);
+        self.per_pattern(
+            params,
+            states,
+            out,
+            Output::MinOverActions(state_dim, &terms),
+        );
+        self.action_terms = terms;
+    }
+
+    /// Runs a forward-only pass that yields one value per pattern, split over the threads.
+    fn per_pattern(
+        &mut self,
+        params: &[f32],
+        patterns: &PackedPatterns,
+        out: &mut [f32],
+        output: Output<'_>,
+    ) {
+        assert_eq!(params.len(), self.param_count());
+        assert_eq!(out.len(), patterns.len(), "one output per pattern");
+        let blocks = patterns.blocks();
+        let threads = self.workspaces.len().min(blocks).max(1);
+        let per_thread = blocks.div_ceil(threads);
+        let (net, isa) = (&self.net, self.isa);
+        let (first, rest) = self.workspaces[..threads].split_at_mut(1);
+        let (own_out, mut rest_out) = out.split_at_mut((per_thread * BLOCK).min(out.len()));
+        std::thread::scope(|scope| {
+            for (t, ws) in rest.iter_mut().enumerate() {
+                let range = (t + 1) * per_thread..((t + 2) * per_thread).min(blocks);
+                let n = (range.len() * BLOCK).min(rest_out.len());
+                let (chunk, tail) = std::mem::take(&mut rest_out).split_at_mut(n);
+                rest_out = tail;
+                let pass = Pass::PerPattern(output, chunk);
+                scope.spawn(move || run_blocks(isa, net, params, patterns, range, ws, pass));
+            }
+            let range = 0..per_thread.min(blocks);
+            let pass = Pass::PerPattern(output, own_out);
+            run_blocks(isa, net, params, patterns, range, &mut first[0], pass);
+        });
     }
 }
 
-/// Forward (and optionally backward) pass of one block; returns the block's Σ(y − t)².
-#[inline]
-fn block_pass(
-    shapes: &[LayerShape],
-    activations: &[Activation],
+/// What a forward-only pass yields per pattern.
+#[derive(Clone, Copy, Debug)]
+enum Output<'a> {
+    /// The network output.
+    Forward,
+    /// The least output over the actions: the state width and the first layer's action terms.
+    MinOverActions(usize, &'a [f32]),
+}
+
+/// The work of one thread over its blocks.
+#[derive(Debug)]
+enum Pass<'a> {
+    /// Forward and backward: Σ(y − t)² returned, the gradient left in the lane accumulators.
+    Train,
+    /// Forward only, one value per pattern written to the slice (the blocks' patterns in order).
+    PerPattern(Output<'a>, &'a mut [f32]),
+}
+
+fn isa_lanes(isa: Isa) -> usize {
+    match isa {
+        Isa::Avx512 => 16,
+        Isa::Avx2 | Isa::Portable => 8,
+    }
+}
+
+/// Runs the blocks of `range` on `isa`: with `out`, the forward pass written to `out` (the
+/// range's patterns, in order); without, the forward and backward pass into `ws.lanes`,
+/// returning Σ(y − t)².
+fn run_blocks(
+    isa: Isa,
+    net: &Net,
     params: &[f32],
     patterns: &PackedPatterns,
-    block: usize,
+    range: Range<usize>,
     ws: &mut Workspace,
-    backward: bool,
+    pass: Pass<'_>,
 ) -> f64 {
-    let inputs = patterns.block_inputs(block);
-    // Forward: outputs[l][j][lane] = act(b_j + Σ_i w_ji · in[i][lane]).
-    for (l, (shape, &act)) in shapes.iter().zip(activations).enumerate() {
-        let (before, rest) = ws.outputs.split_at_mut(l);
-        let input: &[f32] = if l == 0 { inputs } else { &before[l - 1] };
-        dense_forward(params, shape, act, input, &mut rest[0]);
+    #[cfg(target_arch = "x86_64")]
+    {
+        use simd::{Avx2, Avx512};
+        if isa == Isa::Avx512
+            && let Some(s) = Avx512::new()
+        {
+            // SAFETY: the token proves the CPU has AVX-512F (which implies AVX2 and FMA).
+            return unsafe { run_avx512(s, net, params, patterns, range, ws, pass) };
+        }
+        if matches!(isa, Isa::Avx512 | Isa::Avx2)
+            && let Some(s) = Avx2::new()
+        {
+            // SAFETY: the token proves the CPU has AVX2 and FMA.
+            return unsafe { run_avx2(s, net, params, patterns, range, ws, pass) };
+        }
     }
-    let last = shapes.len() - 1;
-    let range = block * BLOCK..(block + 1) * BLOCK;
-    let (targets, mask) = (&patterns.targets[range.clone()], &patterns.mask[range]);
-    let y = &ws.outputs[last][..BLOCK];
-    let mut sse = 0.0f32;
-    for lane in 0..BLOCK {
-        let e = (y[lane] - targets[lane]) * mask[lane];
-        sse += e * e;
-        ws.delta[lane] = e * activations[last].derivative_from_output(y[lane]);
+    let _ = isa;
+    run_generic::<Portable, 2, 2>(Portable, net, params, patterns, range, ws, pass)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+fn run_avx512(
+    s: simd::Avx512,
+    net: &Net,
+    params: &[f32],
+    patterns: &PackedPatterns,
+    range: Range<usize>,
+    ws: &mut Workspace,
+    pass: Pass<'_>,
+) -> f64 {
+    // 32 registers: 4 × 2 forward accumulators, 4 × 4 gradient accumulators.
+    run_generic::<simd::Avx512, 2, 4>(s, net, params, patterns, range, ws, pass)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn run_avx2(
+    s: simd::Avx2,
+    net: &Net,
+    params: &[f32],
+    patterns: &PackedPatterns,
+    range: Range<usize>,
+    ws: &mut Workspace,
+    pass: Pass<'_>,
+) -> f64 {
+    // 16 registers: 4 × 2 forward accumulators, 2 × 4 gradient accumulators.
+    run_generic::<simd::Avx2, 2, 2>(s, net, params, patterns, range, ws, pass)
+}
+
+#[inline(always)]
+fn run_generic<S: Simd, const C: usize, const JG: usize>(
+    s: S,
+    net: &Net,
+    params: &[f32],
+    patterns: &PackedPatterns,
+    range: Range<usize>,
+    ws: &mut Workspace,
+    pass: Pass<'_>,
+) -> f64 {
+    let layers = net.shapes.len();
+    let last = layers - 1;
+    let first = range.start;
+    let out = match pass {
+        Pass::Train => None,
+        Pass::PerPattern(output, out) => Some((output, out)),
+    };
+    if let Some((output, out)) = out {
+        for block in range {
+            let inputs = patterns.block_inputs(block);
+            let start = (block - first) * BLOCK;
+            let n = BLOCK.min(out.len() - start);
+            let values: &[f32] = match output {
+                Output::Forward => {
+                    forward_block::<S, C>(s, net, params, inputs, &mut ws.outputs);
+                    &ws.outputs[last]
+                }
+                Output::MinOverActions(state_dim, terms) => {
+                    let mut scratch = std::mem::take(&mut ws.delta_prev);
+                    values::min_over_actions::<S, C>(
+                        s,
+                        net,
+                        params,
+                        state_dim,
+                        inputs,
+                        terms,
+                        ws,
+                        &mut scratch,
+                    );
+                    ws.delta_prev = scratch;
+                    &ws.delta_prev
+                }
+            };
+            out[start..start + n].copy_from_slice(&values[..n]);
+        }
+        return 0.0;
     }
-    if backward {
-        for l in (0..shapes.len()).rev() {
-            let shape = &shapes[l];
+    let lanes = &mut ws.lanes[..net.params * S::LANES];
+    lanes.fill(0.0);
+    let mut sse = 0.0f64;
+    for block in range {
+        let inputs = patterns.block_inputs(block);
+        forward_block::<S, C>(s, net, params, inputs, &mut ws.outputs);
+        let at = block * BLOCK..(block + 1) * BLOCK;
+        sse += layers::output_error(
+            s,
+            net.activations[last],
+            &ws.outputs[last],
+            &patterns.targets[at.clone()],
+            &patterns.mask[at],
+            &mut ws.delta,
+        ) as f64;
+        for l in (0..layers).rev() {
+            let shape = &net.shapes[l];
             let input: &[f32] = if l == 0 { inputs } else { &ws.outputs[l - 1] };
-            accumulate_gradient(shape, &ws.delta, input, &mut ws.grad);
+            layers::accumulate_gradient::<S, JG>(s, shape, &ws.delta, input, lanes);
             if l > 0 {
-                back_propagate(
+                layers::back_propagate::<S, C>(
+                    s,
                     params,
                     shape,
-                    activations[l - 1],
+                    net.activations[l - 1],
                     &ws.delta,
                     input,
                     &mut ws.delta_prev,
@@ -258,118 +491,68 @@ fn block_pass(
             }
         }
     }
-    sse as f64
+    sse
 }
 
+/// Every layer's forward pass for one block, into the workspace.
 #[inline(always)]
-fn dense_forward(
+fn forward_block<S: Simd, const C: usize>(
+    s: S,
+    net: &Net,
     params: &[f32],
-    shape: &LayerShape,
-    act: Activation,
-    input: &[f32],
-    output: &mut [f32],
+    inputs: &[f32],
+    outputs: &mut [Vec<f32>],
 ) {
-    let w = &params[shape.weights..shape.biases];
-    let bias = &params[shape.biases..shape.biases + shape.outputs];
-    for j in 0..shape.outputs {
-        let mut z = [bias[j]; BLOCK];
-        for i in 0..shape.inputs {
-            let wji = w[j * shape.inputs + i];
-            let x: &[f32; BLOCK] = input[i * BLOCK..(i + 1) * BLOCK].try_into().unwrap();
-            for lane in 0..BLOCK {
-                z[lane] += wji * x[lane];
-            }
-        }
-        let out: &mut [f32; BLOCK] = (&mut output[j * BLOCK..(j + 1) * BLOCK])
-            .try_into()
-            .unwrap();
-        for lane in 0..BLOCK {
-            out[lane] = activate(act, z[lane]);
-        }
+    for l in 0..net.shapes.len() {
+        let (before, rest) = outputs.split_at_mut(l);
+        let input: &[f32] = if l == 0 { inputs } else { &before[l - 1] };
+        layers::forward::<S, C>(
+            s,
+            params,
+            &net.shapes[l],
+            net.activations[l],
+            input,
+            &mut rest[0],
+        );
     }
 }
 
-#[inline(always)]
-fn activate(act: Activation, x: f32) -> f32 {
-    match act {
-        Activation::Tanh => fast_tanh(x),
-        other => other.apply(x),
-    }
-}
-
-#[inline(always)]
-fn accumulate_gradient(shape: &LayerShape, delta: &[f32], input: &[f32], grad: &mut [f32]) {
-    for j in 0..shape.outputs {
-        let d: &[f32; BLOCK] = delta[j * BLOCK..(j + 1) * BLOCK].try_into().unwrap();
-        grad[shape.biases + j] += d.iter().sum::<f32>();
-        for i in 0..shape.inputs {
-            let x: &[f32; BLOCK] = input[i * BLOCK..(i + 1) * BLOCK].try_into().unwrap();
-            let mut acc = 0.0f32;
-            for lane in 0..BLOCK {
-                acc += d[lane] * x[lane];
-            }
-            grad[shape.weights + j * shape.inputs + i] += acc;
-        }
-    }
-}
-
-#[inline(always)]
-fn back_propagate(
-    params: &[f32],
-    shape: &LayerShape,
-    input_act: Activation,
-    delta: &[f32],
-    input: &[f32],
-    delta_prev: &mut [f32],
-) {
-    let w = &params[shape.weights..shape.biases];
-    for i in 0..shape.inputs {
-        let mut acc = [0.0f32; BLOCK];
-        for j in 0..shape.outputs {
-            let wji = w[j * shape.inputs + i];
-            let d: &[f32; BLOCK] = delta[j * BLOCK..(j + 1) * BLOCK].try_into().unwrap();
-            for lane in 0..BLOCK {
-                acc[lane] += wji * d[lane];
-            }
-        }
-        let x: &[f32; BLOCK] = input[i * BLOCK..(i + 1) * BLOCK].try_into().unwrap();
-        let out: &mut [f32; BLOCK] = (&mut delta_prev[i * BLOCK..(i + 1) * BLOCK])
-            .try_into()
-            .unwrap();
-        for lane in 0..BLOCK {
-            out[lane] = acc[lane] * input_act.derivative_from_output(x[lane]);
-        }
-    }
+/// The coefficients of the rational tanh, shared by the scalar and the vector versions
+/// (written as published, hence more digits than an f32 holds).
+#[allow(clippy::excessive_precision)]
+mod tanh_coefficients {
+    pub const CLAMP: f32 = 7.998_811_7;
+    pub const A1: f32 = 4.893_524_6e-3;
+    pub const A3: f32 = 6.372_619_3e-4;
+    pub const A5: f32 = 1.485_722_4e-5;
+    pub const A7: f32 = 5.122_297e-8;
+    pub const A9: f32 = -8.604_671_5e-11;
+    pub const A11: f32 = 2.000_188e-13;
+    pub const A13: f32 = -2.760_768_5e-16;
+    pub const B0: f32 = 4.893_525_2e-3;
+    pub const B2: f32 = 2.268_434_7e-3;
+    pub const B4: f32 = 1.185_347_1e-4;
+    pub const B6: f32 = 1.198_258_4e-6;
 }
 
 /// tanh as a rational function that vectorises (the libm call does not); accurate to a few
 /// f32 ulps over the whole line (the constants are the minimax fit used by Eigen and XLA).
+/// Plain multiplies and adds, not `mul_add`, which is a slow library call on baseline x86-64.
 #[inline(always)]
 pub fn fast_tanh(x: f32) -> f32 {
-    const CLAMP: f32 = 7.998_811_7;
-    const A1: f32 = 4.893_524_6e-3;
-    const A3: f32 = 6.372_619_3e-4;
-    const A5: f32 = 1.485_722_4e-5;
-    const A7: f32 = 5.122_297e-8;
-    const A9: f32 = -8.604_671_5e-11;
-    const A11: f32 = 2.000_188e-13;
-    const A13: f32 = -2.760_768_5e-16;
-    const B0: f32 = 4.893_525_2e-3;
-    const B2: f32 = 2.268_434_7e-3;
-    const B4: f32 = 1.185_347_1e-4;
-    const B6: f32 = 1.198_258_4e-6;
+    use tanh_coefficients::*;
     let x = x.clamp(-CLAMP, CLAMP);
     let x2 = x * x;
-    let p = x2.mul_add(A13, A11);
-    let p = x2.mul_add(p, A9);
-    let p = x2.mul_add(p, A7);
-    let p = x2.mul_add(p, A5);
-    let p = x2.mul_add(p, A3);
-    let p = x2.mul_add(p, A1);
+    let p = x2 * A13 + A11;
+    let p = x2 * p + A9;
+    let p = x2 * p + A7;
+    let p = x2 * p + A5;
+    let p = x2 * p + A3;
+    let p = x2 * p + A1;
     let p = x * p;
-    let q = x2.mul_add(B6, B4);
-    let q = x2.mul_add(q, B2);
-    let q = x2.mul_add(q, B0);
+    let q = x2 * B6 + B4;
+    let q = x2 * q + B2;
+    let q = x2 * q + B0;
     p / q
 }
 
@@ -401,8 +584,13 @@ mod tests {
             let inputs: Vec<f32> = (0..n * 8).map(|_| rng.random_range(-1.0..1.0)).collect();
             let targets: Vec<f32> = (0..n).map(|_| rng.random_range(0.0..1.0)).collect();
             let packed = PackedPatterns::new(8, &inputs, &targets);
-            for threads in [1, 2, 3] {
-                let mut kernel = TrainKernel::new(&sizes, &acts, threads);
+            for (threads, isa) in [1, 2, 3]
+                .into_iter()
+                .flat_map(|t| Isa::supported().into_iter().map(move |isa| (t, isa)))
+            {
+                let mut kernel = TrainKernel::new(&sizes, &acts, threads)
+                    .with_isa(isa)
+                    .expect("a supported instruction set");
                 let mut grad = vec![0.0; kernel.param_count()];
                 let sse = kernel.loss_and_gradient(mlp.params(), &packed, &mut grad);
                 let (ref_sse, ref_grad) = linalg::loss_and_gradient(&mlp, &inputs, &targets);
@@ -413,7 +601,7 @@ mod tests {
                 for (k, (g, r)) in grad.iter().zip(&ref_grad).enumerate() {
                     assert!(
                         (*g as f64 - r).abs() < 1e-4 * (1.0 + r.abs()),
-                        "parameter {k}: kernel {g} reference {r}"
+                        "{isa:?}, {threads} threads, parameter {k}: kernel {g} reference {r}"
                     );
                 }
                 let mut out = vec![0.0; n];
@@ -427,14 +615,15 @@ mod tests {
 
     #[test]
     fn packing_pads_the_last_block_and_keeps_the_order() {
-        let inputs: Vec<f32> = (0..2 * 40).map(|v| v as f32).collect();
-        let targets: Vec<f32> = (0..40).map(|v| v as f32).collect();
+        let n = BLOCK + 8;
+        let inputs: Vec<f32> = (0..2 * n).map(|v| v as f32).collect();
+        let targets: Vec<f32> = (0..n).map(|v| v as f32).collect();
         let packed = PackedPatterns::new(2, &inputs, &targets);
         assert_eq!(packed.blocks(), 2);
-        // Pattern 33 is lane 1 of block 1: feature 0 = 66, feature 1 = 67.
+        // Pattern BLOCK + 1 is lane 1 of block 1; its features are 2·(BLOCK + 1) and one more.
         let block = packed.block_inputs(1);
-        assert_eq!(block[1], 66.0);
-        assert_eq!(block[BLOCK + 1], 67.0);
-        assert_eq!(packed.mask.iter().sum::<f32>(), 40.0);
+        assert_eq!(block[1], 2.0 * (BLOCK + 1) as f32);
+        assert_eq!(block[BLOCK + 1], 2.0 * (BLOCK + 1) as f32 + 1.0);
+        assert_eq!(packed.mask.iter().sum::<f32>(), n as f32);
     }
 }

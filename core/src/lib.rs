@@ -11,10 +11,13 @@
 //! - [`mlp`], [`activation`]: the Q-network; [`kernel`]: the fast batched f32 passes;
 //!   [`linalg`]: the f64 faer reference they are checked against.
 //! - [`rprop`]: full-batch iRprop⁻; [`fit`]: one E-epoch fit.
-//! - [`targets`]: the update rules (batch Q-learning, Q-Batch); [`fitted_q`]: one phase of K loops.
-//! - [`scaling`]: input scaling; [`greedy`]: the argmin policy with ε-greedy exploration.
+//! - [`targets`]: the update rules (batch Q-learning, Q-Batch); [`successor_values`]: the
+//!   batched `V(s')` and the targets of a phase; [`fitted_q`]: one phase of K loops.
+//! - [`scaling`]: input scaling; [`greedy`]: the argmin policy with ε-greedy exploration;
+//!   [`action_values`]: every action's Q̂ of one state in one vector pass (the decision path).
 //! - [`policy`]: the versioned, hashed policy document that travels to the robots.
 
+pub mod action_values;
 pub mod activation;
 pub mod episode;
 pub mod fit;
@@ -28,6 +31,7 @@ pub mod presets;
 pub mod rprop;
 pub mod scaling;
 pub mod spec;
+pub mod successor_values;
 pub mod targets;
 
 pub use activation::Activation;

@@ -267,13 +267,13 @@ impl PolicyDocument {
                 "activations differ from the task's".into(),
             ));
         }
-        if let Some(current) = current_version {
-            if self.version < current {
-                return Err(PolicyError::Stale {
-                    got: self.version,
-                    current,
-                });
-            }
+        if let Some(current) = current_version
+            && self.version < current
+        {
+            return Err(PolicyError::Stale {
+                got: self.version,
+                current,
+            });
         }
         Ok(())
     }

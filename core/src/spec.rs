@@ -286,10 +286,10 @@ impl TaskSpec {
             return Err(err("exploration.epsilon", "must be finite"));
         }
         check_range("exploration.epsilon", e, 0.0, 1.0)?;
-        if let Some(r) = self.target_range {
-            if !(r.low.is_finite() && r.high.is_finite() && r.low < r.high) {
-                return Err(err("target_range", "needs finite low < high"));
-            }
+        if let Some(r) = self.target_range
+            && !(r.low.is_finite() && r.high.is_finite() && r.low < r.high)
+        {
+            return Err(err("target_range", "needs finite low < high"));
         }
         self.rprop.validate().map_err(|m| err("rprop", m))?;
         Ok(())
@@ -298,7 +298,6 @@ impl TaskSpec {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
     use crate::presets;
 
     #[test]

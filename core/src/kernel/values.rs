@@ -1,0 +1,86 @@
+//! `V(s) = min_a Q̂(s, a)` for a block of states, sharing the state's part of the first layer.
+//!
+//! The first layer's pre-activation splits as `W_s·s + (W_a·a + b)`: the state product is
+//! computed once per state and the action term once per action for the whole batch, so each
+//! extra action costs only the layers above the first.
+
+use super::BLOCK;
+use super::layers::{activate, forward};
+use super::simd::Simd;
+use super::{Net, Workspace};
+
+/// Writes `min_a` of the network output over the actions to `out` (one value per block lane).
+///
+/// `states` is the block's state inputs (`state_dim × BLOCK`); `action_terms[a·h + j]` is
+/// `b_j + Σ_f w_j,(state_dim+f) · action_a[f]` for the first layer's `h` units.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub fn min_over_actions<S: Simd, const C: usize>(
+    s: S,
+    net: &Net,
+    params: &[f32],
+    state_dim: usize,
+    states: &[f32],
+    action_terms: &[f32],
+    ws: &mut Workspace,
+    out: &mut [f32],
+) {
+    let first = &net.shapes[0];
+    let (units, stride) = (first.outputs, first.inputs);
+    let w = &params[first.weights..first.biases];
+    // The state product W_s·s, kept in the delta buffer (unused in a forward pass).
+    let product = &mut ws.delta;
+    let mut col = 0;
+    while col < BLOCK {
+        for j in 0..units {
+            let mut acc = [s.splat(0.0); C];
+            for i in 0..state_dim {
+                let wv = s.splat(w[j * stride + i]);
+                for (c, a) in acc.iter_mut().enumerate() {
+                    *a = s.fma(wv, s.load(&states[i * BLOCK + col + c * S::LANES..]), *a);
+                }
+            }
+            for (c, &a) in acc.iter().enumerate() {
+                s.store(&mut product[j * BLOCK + col + c * S::LANES..], a);
+            }
+        }
+        col += C * S::LANES;
+    }
+    let last = net.shapes.len() - 1;
+    let mut col = 0;
+    while col < BLOCK {
+        s.store(&mut out[col..], s.splat(f32::INFINITY));
+        col += S::LANES;
+    }
+    for terms in action_terms.chunks_exact(units) {
+        let hidden = &mut ws.outputs[0];
+        for (j, &term) in terms.iter().enumerate() {
+            let t = s.splat(term);
+            let mut col = 0;
+            while col < BLOCK {
+                let k = j * BLOCK + col;
+                let z = s.add(s.load(&product[k..]), t);
+                s.store(&mut hidden[k..], activate(s, net.activations[0], z));
+                col += S::LANES;
+            }
+        }
+        for l in 1..net.shapes.len() {
+            let (before, rest) = ws.outputs.split_at_mut(l);
+            forward::<S, C>(
+                s,
+                params,
+                &net.shapes[l],
+                net.activations[l],
+                &before[l - 1],
+                &mut rest[0],
+            );
+        }
+        let y = &ws.outputs[last];
+        let mut col = 0;
+        while col < BLOCK {
+            let m = s.min(s.load(&out[col..]), s.load(&y[col..]));
+            s.store(&mut out[col..], m);
+            col += S::LANES;
+        }
+    }
+}

@@ -1,0 +1,223 @@
+//! The training targets of a phase: `V(s') = min_b Q̂(s', b)` for every stored successor state,
+//! then the update rule per episode.
+//!
+//! The successor states never change within a phase, so they are scaled and packed once
+//! ([`SuccessorValues::new`]); each loop then costs one batched pass of
+//! [`TrainKernel::min_over_actions`] (the state's part of the first layer shared by all
+//! actions) and one sweep of [`episode_targets`] per episode. Nothing is allocated per loop.
+
+use crate::episode::Episode;
+use crate::kernel::{PackedPatterns, TrainKernel};
+use crate::mlp::Mlp;
+use crate::scaling::InputScaling;
+use crate::spec::TaskSpec;
+use crate::targets::{UpdateRule, episode_targets};
+
+/// The packed successor states of a set of episodes and the buffers to turn them into targets.
+#[derive(Clone, Debug)]
+pub struct SuccessorValues {
+    /// `s_1 .. s_T` of every episode (without `s_T` when terminal), scaled and packed.
+    states: PackedPatterns,
+    /// Every action's scaled input features, row after row.
+    actions: Vec<f32>,
+    /// `V(s')` per packed state.
+    values: Vec<f32>,
+    /// One episode's `V(s_{j+1})`, with 0 for a terminal last state.
+    next: Vec<f32>,
+    /// Stored transitions.
+    transitions: usize,
+}
+
+impl SuccessorValues {
+    /// Packs the successor states of `episodes` for `spec`, scaled with `scaling`.
+    pub fn new(spec: &TaskSpec, scaling: &InputScaling, episodes: &[Episode]) -> Self {
+        let state_dim = spec.state_dim();
+        let mut inputs = Vec::new();
+        let mut longest = 0;
+        for episode in episodes {
+            longest = longest.max(episode.len());
+            let last = if episode.terminal() {
+                episode.len() - 1
+            } else {
+                episode.len()
+            };
+            for j in 1..=last {
+                for (k, x) in episode.state(j).iter().enumerate() {
+                    inputs.push((x - scaling.offset[k]) * scaling.scale[k]);
+                }
+            }
+        }
+        let count = inputs.len() / state_dim.max(1);
+        let mut actions = Vec::with_capacity(spec.actions.len() * spec.action_dim());
+        for features in &spec.actions {
+            for (f, x) in features.iter().enumerate() {
+                let k = state_dim + f;
+                actions.push((x - scaling.offset[k]) * scaling.scale[k]);
+            }
+        }
+        Self {
+            states: PackedPatterns::new(state_dim, &inputs, &vec![0.0; count]),
+            actions,
+            values: vec![0.0; count],
+            next: Vec::with_capacity(longest),
+            transitions: episodes.iter().map(Episode::len).sum(),
+        }
+    }
+
+    /// The number of successor states whose value a loop evaluates.
+    pub fn states(&self) -> usize {
+        self.states.len()
+    }
+
+    /// The stored transitions (one target each).
+    pub fn transitions(&self) -> usize {
+        self.transitions
+    }
+
+    /// Evaluates `V(s')` with `network` and writes one target per transition to `out`, episode
+    /// after episode. `episodes` must be the ones given to [`SuccessorValues::new`].
+    pub fn targets(
+        &mut self,
+        kernel: &mut TrainKernel,
+        network: &Mlp,
+        rule: UpdateRule,
+        gamma: f32,
+        episodes: &[Episode],
+        out: &mut [f32],
+    ) {
+        assert_eq!(out.len(), self.transitions, "one target per transition");
+        kernel.min_over_actions(
+            network.params(),
+            &self.states,
+            &self.actions,
+            &mut self.values,
+        );
+        let mut state = 0;
+        let mut offset = 0;
+        for episode in episodes {
+            let t = episode.len();
+            let evaluated = if episode.terminal() { t - 1 } else { t };
+            self.next.clear();
+            self.next
+                .extend_from_slice(&self.values[state..state + evaluated]);
+            state += evaluated;
+            if episode.terminal() {
+                self.next.push(0.0);
+            }
+            episode_targets(
+                rule,
+                gamma,
+                episode.costs(),
+                &self.next,
+                episode.terminal(),
+                &mut out[offset..offset + t],
+            );
+            offset += t;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fitted_q::network_activations;
+    use crate::presets;
+    use rand::{Rng, SeedableRng};
+
+    fn episodes(spec: &TaskSpec, rng: &mut impl Rng) -> Vec<Episode> {
+        (0..13)
+            .map(|e| {
+                let steps = 1 + e * 7 % 40;
+                let dim = spec.state_dim();
+                let states = (0..(steps + 1) * dim)
+                    .map(|k| {
+                        let b = spec.state_bounds[k % dim];
+                        rng.random_range(b.low..=b.high)
+                    })
+                    .collect();
+                let actions = (0..steps)
+                    .map(|_| rng.random_range(0..spec.actions.len() as u32))
+                    .collect();
+                let costs = (0..steps).map(|_| rng.random_range(0.0..0.02)).collect();
+                Episode::from_flat(spec, states, actions, costs, e % 3 == 0).unwrap()
+            })
+            .collect()
+    }
+
+    /// The straightforward version: every (successor state, action) through
+    /// [`Mlp::output`] one at a time, the minimum, then [`episode_targets`].
+    fn reference_targets(
+        spec: &TaskSpec,
+        network: &Mlp,
+        rule: UpdateRule,
+        episodes: &[Episode],
+    ) -> Vec<f32> {
+        let scaling = InputScaling::for_spec(spec);
+        let mut row = vec![0.0; spec.input_dim()];
+        let mut all = Vec::new();
+        for episode in episodes {
+            let t = episode.len();
+            let next: Vec<f32> = (1..=t)
+                .map(|j| {
+                    if j == t && episode.terminal() {
+                        return 0.0;
+                    }
+                    spec.actions
+                        .iter()
+                        .map(|a| {
+                            scaling.write(episode.state(j), a, &mut row);
+                            network.output(&row)
+                        })
+                        .fold(f32::INFINITY, f32::min)
+                })
+                .collect();
+            let mut out = vec![0.0; t];
+            episode_targets(
+                rule,
+                spec.gamma,
+                episode.costs(),
+                &next,
+                episode.terminal(),
+                &mut out,
+            );
+            all.extend(out);
+        }
+        all
+    }
+
+    #[test]
+    fn fast_targets_match_the_one_at_a_time_reference() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        for spec in [presets::dribble(), presets::rotate(), presets::pass()] {
+            let eps = episodes(&spec, &mut rng);
+            let scaling = InputScaling::for_spec(&spec);
+            let network = Mlp::random(
+                spec.layer_sizes(),
+                network_activations(&spec),
+                1.0,
+                &mut rng,
+            );
+            for threads in [1, 2] {
+                for isa in crate::kernel::Isa::supported() {
+                    let mut kernel =
+                        TrainKernel::new(&spec.layer_sizes(), &network_activations(&spec), threads)
+                            .with_isa(isa)
+                            .unwrap();
+                    let mut values = SuccessorValues::new(&spec, &scaling, &eps);
+                    for rule in [UpdateRule::QLearning, UpdateRule::QBatch] {
+                        let mut fast = vec![0.0; values.transitions()];
+                        values.targets(&mut kernel, &network, rule, spec.gamma, &eps, &mut fast);
+                        let slow = reference_targets(&spec, &network, rule, &eps);
+                        for (k, (f, r)) in fast.iter().zip(&slow).enumerate() {
+                            assert!(
+                                (f - r).abs() < 1e-5,
+                                "{} {rule:?} {isa:?}: target {k} fast {f} reference {r}",
+                                spec.name
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
