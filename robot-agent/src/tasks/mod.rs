@@ -3,8 +3,17 @@
 //!
 //! Layout:
 //! - [`rotate`]: rotate to a point (paper section 4.1).
+//! - [`dribble`]: dribble the ball into a new direction (section 4.2).
+//! - [`pass`]: receive a pass (section 4.3).
+//! - [`cost`]: the smooth cost of Eq. 9; [`runner`]: whole episodes and their summaries.
 
+#[cfg(test)]
+mod calibration;
+pub mod cost;
+pub mod dribble;
+pub mod pass;
 pub mod rotate;
+pub mod runner;
 
 use qbatch_core::TaskSpec;
 use serde::Serialize;
@@ -19,6 +28,12 @@ pub struct Control {
     pub vy: f32,
     /// Angular velocity set-point, rad/s (counter-clockwise positive).
     pub omega: f32,
+}
+
+impl From<Control> for crate::sim::Velocity {
+    fn from(c: Control) -> Self {
+        Self::new(c.vx, c.vy, c.omega)
+    }
 }
 
 /// What one control cycle cost and whether it ended the episode.
@@ -89,12 +104,14 @@ pub trait Task: Send {
 }
 
 /// The names of the tasks this agent can simulate.
-pub const TASK_NAMES: [&str; 1] = ["rotate"];
+pub const TASK_NAMES: [&str; 3] = ["rotate", "dribble", "pass"];
 
 /// The simulated task with this name.
 pub fn by_name(name: &str) -> Option<Box<dyn Task>> {
     match name {
         "rotate" => Some(Box::new(rotate::Rotate::new())),
+        "dribble" => Some(Box::new(dribble::Dribble::new())),
+        "pass" => Some(Box::new(pass::Pass::new())),
         _ => None,
     }
 }
