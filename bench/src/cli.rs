@@ -1,0 +1,82 @@
+//! The command line: one subcommand per workload, each printing one JSON object per figure.
+//!
+//! `ingest` and `stream` (the server-side workloads) are further variants of [`Command`]; each
+//! workload module owns its `clap::Args` struct and a `run` returning its figures.
+
+use clap::{Parser, Subcommand, ValueEnum};
+use qbatch_core::kernel::Isa;
+use serde_json::Value;
+
+use crate::{decision, fit, phase, targets};
+
+/// Benchmarks of the qbatch trainer and policy; every figure is one JSON line on stdout.
+#[derive(Debug, Parser)]
+#[command(name = "qbatch-bench", version, about)]
+pub struct Cli {
+    /// The workload to measure.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The workloads.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// One full-batch RProp fit of the 8-20-20-1 network, repeated.
+    Fit(fit::FitArgs),
+    /// Building the Q-Batch and Q-learning targets of a stored transition set.
+    Targets(targets::TargetsArgs),
+    /// One control-cycle decision of the greedy policy.
+    Decision(decision::DecisionArgs),
+    /// One learning phase (K loops of targets + fit) end to end.
+    Phase(phase::PhaseArgs),
+}
+
+/// Which instruction set the kernel uses.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum)]
+pub enum IsaChoice {
+    /// The best one this CPU has.
+    #[default]
+    Auto,
+    /// AVX-512F.
+    Avx512,
+    /// AVX2 with FMA.
+    Avx2,
+    /// Plain Rust (baseline x86-64).
+    Portable,
+}
+
+impl IsaChoice {
+    /// The instruction set, or an error naming what the CPU lacks.
+    pub fn resolve(self) -> anyhow::Result<Isa> {
+        let isa = match self {
+            IsaChoice::Auto => return Ok(Isa::detect()),
+            IsaChoice::Avx512 => Isa::Avx512,
+            IsaChoice::Avx2 => Isa::Avx2,
+            IsaChoice::Portable => Isa::Portable,
+        };
+        anyhow::ensure!(
+            isa.is_supported(),
+            "this CPU cannot run {}; it supports {:?}",
+            isa.name(),
+            Isa::supported()
+                .iter()
+                .map(|i| i.name())
+                .collect::<Vec<_>>()
+        );
+        Ok(isa)
+    }
+}
+
+/// Runs the chosen workload and prints its figures, one JSON object per line.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    let figures: Vec<Value> = match cli.command {
+        Command::Fit(args) => fit::run(&args)?,
+        Command::Targets(args) => targets::run(&args)?,
+        Command::Decision(args) => decision::run(&args)?,
+        Command::Phase(args) => phase::run(&args)?,
+    };
+    for figure in figures {
+        println!("{figure}");
+    }
+    Ok(())
+}

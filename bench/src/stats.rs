@@ -1,0 +1,81 @@
+//! Summaries of timing samples: median, extremes and tail percentiles.
+
+use serde_json::{Value, json};
+
+/// The summary of a set of samples (any unit; the caller names it).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Summary {
+    /// The median (the mean of the two middle samples for an even count).
+    pub median: f64,
+    /// The smallest sample.
+    pub min: f64,
+    /// The largest sample.
+    pub max: f64,
+    /// The 99th percentile (nearest rank).
+    pub p99: f64,
+    /// The number of samples.
+    pub n: usize,
+}
+
+impl Summary {
+    /// Summarises `samples`; `None` when there are none or one is not a number.
+    pub fn of(samples: &[f64]) -> Option<Self> {
+        if samples.is_empty() || samples.iter().any(|s| s.is_nan()) {
+            return None;
+        }
+        let mut s = samples.to_vec();
+        s.sort_by(f64::total_cmp);
+        let n = s.len();
+        let median = if n % 2 == 1 {
+            s[n / 2]
+        } else {
+            0.5 * (s[n / 2 - 1] + s[n / 2])
+        };
+        let rank = ((0.99 * n as f64).ceil() as usize).clamp(1, n);
+        Some(Self {
+            median,
+            min: s[0],
+            max: s[n - 1],
+            p99: s[rank - 1],
+            n,
+        })
+    }
+
+    /// `{median, min, max, n}`, for figures with few repeats.
+    pub fn to_json(&self) -> Value {
+        json!({"median": self.median, "min": self.min, "max": self.max, "n": self.n})
+    }
+
+    /// `{median, min, max, p99, n}`, for figures with many samples.
+    pub fn to_json_with_p99(&self) -> Value {
+        json!({"median": self.median, "min": self.min, "max": self.max, "p99": self.p99, "n": self.n})
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_odd_count_has_the_middle_sample_as_median() {
+        let s = Summary::of(&[3.0, 1.0, 2.0]).unwrap();
+        assert_eq!((s.median, s.min, s.max, s.n), (2.0, 1.0, 3.0, 3));
+    }
+
+    #[test]
+    fn an_even_count_averages_the_middle_pair() {
+        assert_eq!(Summary::of(&[4.0, 1.0, 2.0, 3.0]).unwrap().median, 2.5);
+    }
+
+    #[test]
+    fn p99_of_a_hundred_samples_is_the_ninety_ninth() {
+        let samples: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!(Summary::of(&samples).unwrap().p99, 99.0);
+    }
+
+    #[test]
+    fn no_samples_or_nan_give_no_summary() {
+        assert!(Summary::of(&[]).is_none());
+        assert!(Summary::of(&[1.0, f64::NAN]).is_none());
+    }
+}
