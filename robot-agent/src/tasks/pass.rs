@@ -47,7 +47,7 @@ pub const START_DISTANCE: (f32, f32) = (4.0, 6.0);
 pub const AIM_RADIUS: f32 = 1.0;
 /// Range of the speed the ball would have on reaching its aim point, m/s; its starting speed
 /// follows from the distance and the rolling deceleration.
-pub const ARRIVAL_SPEED: (f32, f32) = (1.6, 2.8);
+pub const ARRIVAL_SPEED: (f32, f32) = (1.6, 2.75);
 /// Cycles the ball rolls (and is tracked) before the episode starts.
 pub const LEAD_IN_CYCLES: usize = 8;
 /// Below this estimated speed the ball counts as stopped (x then points to the robot), m/s.
