@@ -1,1 +1,99 @@
-fn main() {}
+//! `qbatch-server`: the training server's command line (serves by default).
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::Parser;
+use server::{Application, Settings};
+
+/// The qbatch training server: runs, episode ingestion, the background trainer and the dashboard.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Args {
+    /// The SQLite database file (created when missing).
+    #[arg(long, env = "QBATCH_DB", default_value = "./qbatch.sqlite")]
+    db: PathBuf,
+    /// The address to listen on.
+    #[arg(long, env = "QBATCH_BIND", default_value = "127.0.0.1:8080")]
+    bind: SocketAddr,
+    /// The admin token (creating runs); generated and printed once when absent.
+    #[arg(long, env = "QBATCH_ADMIN_TOKEN", hide_env_values = true)]
+    admin_token: Option<String>,
+    /// The dashboard's static files.
+    #[arg(long, env = "QBATCH_WEB_DIR", default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../web"))]
+    web_dir: PathBuf,
+    /// Threads each fit may use.
+    #[arg(long, env = "QBATCH_FIT_THREADS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=256))]
+    fit_threads: u16,
+    /// Fits that may run at the same time, across runs.
+    #[arg(long, env = "QBATCH_MAX_CONCURRENT_FITS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64))]
+    max_concurrent_fits: u16,
+    /// Require the admin token for reads too (reads are open by default, for a loopback dashboard).
+    #[arg(long, env = "QBATCH_PRIVATE_READS")]
+    private_reads: bool,
+    /// Most bytes in one request body.
+    #[arg(long, env = "QBATCH_MAX_BODY_BYTES", default_value_t = server::Limits::default().max_body_bytes)]
+    max_body_bytes: usize,
+    /// Requests per second allowed per token.
+    #[arg(long, env = "QBATCH_RATE_LIMIT", default_value_t = server::Limits::default().requests_per_second)]
+    rate_limit: f64,
+    /// Cap the database at this many pages (SQLite max_page_count), e.g. to test a full disk.
+    #[arg(long, env = "QBATCH_MAX_DB_PAGES")]
+    max_db_pages: Option<u64>,
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,sqlx=warn,tower_http=info".into()),
+        )
+        .init();
+    let args = Args::parse();
+    let admin_token = match args.admin_token {
+        Some(t) if !t.trim().is_empty() => t,
+        _ => {
+            let t = server::auth::generate("qbatch_admin_");
+            // Printed once, to stdout only, so the operator can copy it; never logged.
+            println!("admin token (pass --admin-token or QBATCH_ADMIN_TOKEN to keep it): {t}");
+            t
+        }
+    };
+    let mut settings = Settings::for_database(args.db);
+    settings.bind = args.bind;
+    settings.admin_token = admin_token;
+    settings.web_dir = args.web_dir;
+    settings.fit_threads = args.fit_threads.into();
+    settings.max_concurrent_fits = args.max_concurrent_fits.into();
+    settings.open_reads = !args.private_reads;
+    settings.limits.max_body_bytes = args.max_body_bytes;
+    settings.limits.requests_per_second = args.rate_limit;
+    settings.max_db_pages = args.max_db_pages;
+    let app = Application::build(settings).await?;
+    println!("listening on http://{}", app.local_addr());
+    app.run_until(shutdown_signal()).await
+}
+
+/// Ctrl-C or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = terminate => {}
+    }
+    tracing::info!("shutdown requested");
+}

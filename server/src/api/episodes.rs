@@ -1,0 +1,125 @@
+//! `/api/runs/{id}/episodes`: upload whole episodes (agent token), list and show them.
+
+use axum::extract::{FromRequest, Request, State};
+use axum::http::HeaderMap;
+use axum::routing::get;
+use axum::{Json, Router};
+use serde::Deserialize;
+use utoipa::IntoParams;
+
+use crate::db;
+use crate::error::{ApiError, ApiJson, ApiPath, ApiQuery, ErrorBody};
+use crate::ingest;
+use crate::state::AppState;
+use crate::wire::{EpisodeDetail, EpisodeList, UploadRequest, UploadResult};
+
+/// Most episodes in one listing page.
+pub const MAX_PAGE: u32 = 1000;
+
+/// The routes of this module.
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/runs/{id}/episodes", get(list).post(upload))
+        .route("/runs/{id}/episodes/{episode_id}", get(show))
+}
+
+/// Upload episodes (the run's agent token). Answered after the commit; idempotent per episode id.
+#[utoipa::path(post, path = "/api/runs/{id}/episodes", tag = "episodes",
+    params(("id" = String, Path, description = "run id")), request_body = UploadRequest,
+    security(("agent" = [])),
+    responses((status = 200, body = UploadResult), (status = 400, body = ErrorBody), (status = 401, body = ErrorBody),
+        (status = 403, body = ErrorBody), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody),
+        (status = 413, body = ErrorBody), (status = 503, body = ErrorBody), (status = 507, body = ErrorBody)))]
+pub async fn upload(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    ApiPath(id): ApiPath<String>,
+    request: Request,
+) -> Result<Json<UploadResult>, ApiError> {
+    let access = state.agent(&headers, &id).await?;
+    let ApiJson(body) = ApiJson::<UploadRequest>::from_request(request, &()).await?;
+    let max = state.settings.limits.max_episodes_per_upload;
+    if body.episodes.is_empty() {
+        return Err(ApiError::invalid(
+            "invalid_request",
+            "episodes",
+            "episodes: at least one episode is needed",
+        ));
+    }
+    if body.episodes.len() > max {
+        return Err(ApiError::TooLarge(format!(
+            "episodes: at most {max} per upload, got {}",
+            body.episodes.len()
+        )));
+    }
+    let valid = body
+        .episodes
+        .into_iter()
+        .enumerate()
+        .map(|(i, e)| ingest::validate_upload(&access.spec, e, &format!("episodes[{i}]")))
+        .collect::<Result<Vec<_>, _>>()?;
+    let statuses = state
+        .writer
+        .store_episodes(id, valid)
+        .await
+        .map_err(|e| e.into_api(state.settings.limits.retry_after))?;
+    let stored = statuses.iter().filter(|s| s.status == "stored").count() as u64;
+    Ok(Json(UploadResult {
+        stored,
+        duplicates: statuses.len() as u64 - stored,
+        episodes: statuses,
+    }))
+}
+
+/// Paging of the episode listing.
+#[derive(Debug, Deserialize, IntoParams)]
+pub struct Page {
+    /// Most episodes to return (default 50, at most 1000).
+    pub limit: Option<u32>,
+    /// Only episodes with an index below this one.
+    pub before: Option<u64>,
+}
+
+/// The run's episodes, newest first.
+#[utoipa::path(get, path = "/api/runs/{id}/episodes", tag = "episodes",
+    params(("id" = String, Path, description = "run id"), Page),
+    responses((status = 200, body = EpisodeList), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+pub async fn list(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    ApiPath(id): ApiPath<String>,
+    ApiQuery(page): ApiQuery<Page>,
+) -> Result<Json<EpisodeList>, ApiError> {
+    state.reader(&headers)?;
+    state.spec(&id).await?;
+    let limit = page.limit.unwrap_or(50);
+    if limit == 0 || limit > MAX_PAGE {
+        return Err(ApiError::invalid(
+            "invalid_request",
+            "limit",
+            format!("limit: must be in [1, {MAX_PAGE}], got {limit}"),
+        ));
+    }
+    let episodes = db::episodes::list(&state.readers, &id, limit, page.before).await?;
+    Ok(Json(EpisodeList { episodes }))
+}
+
+/// One stored episode in full.
+#[utoipa::path(get, path = "/api/runs/{id}/episodes/{episode_id}", tag = "episodes",
+    params(("id" = String, Path, description = "run id"), ("episode_id" = String, Path, description = "episode id")),
+    responses((status = 200, body = EpisodeDetail), (status = 404, body = ErrorBody)))]
+pub async fn show(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    ApiPath((id, episode_id)): ApiPath<(String, String)>,
+) -> Result<Json<EpisodeDetail>, ApiError> {
+    state.reader(&headers)?;
+    state.spec(&id).await?;
+    let episode_id = uuid::Uuid::parse_str(&episode_id)
+        .map(|u| u.to_string())
+        .map_err(|_| ApiError::NotFound(format!("no episode {episode_id}")))?;
+    db::episodes::detail(&state.readers, &id, &episode_id)
+        .await?
+        .map(Json)
+        .ok_or_else(|| ApiError::NotFound(format!("no episode {episode_id} in run {id}")))
+}

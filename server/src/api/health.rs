@@ -1,0 +1,28 @@
+//! `/healthz`: liveness, with the bundled SQLite version.
+
+use axum::extract::State;
+use axum::routing::get;
+use axum::{Json, Router};
+
+use crate::error::ApiError;
+use crate::state::AppState;
+use crate::wire::Health;
+
+/// The routes of this module.
+pub fn router() -> Router<AppState> {
+    Router::new().route("/healthz", get(health))
+}
+
+/// `ok` when the server answers and the database reads.
+#[utoipa::path(get, path = "/healthz", tag = "health", responses((status = 200, body = Health)))]
+pub async fn health(State(state): State<AppState>) -> Result<Json<Health>, ApiError> {
+    let _: i64 = sqlx::query_scalar("SELECT 1")
+        .fetch_one(&state.readers)
+        .await
+        .map_err(anyhow::Error::from)?;
+    Ok(Json(Health {
+        status: "ok".into(),
+        version: env!("CARGO_PKG_VERSION").into(),
+        sqlite_version: state.sqlite_version.to_string(),
+    }))
+}

@@ -1,0 +1,57 @@
+//! The HTTP surface: one module per resource, merged here.
+//!
+//! | route | module | access |
+//! |---|---|---|
+//! | `GET /healthz` | [`health`] | open |
+//! | `POST /api/runs`, `GET /api/runs`, `GET /api/runs/{id}`, `POST /api/runs/{id}/token` | [`runs`] | admin to write, open reads |
+//! | `POST /api/runs/{id}/episodes`, `GET .../episodes`, `GET .../episodes/{episode_id}` | [`episodes`] | run's agent to write |
+//! | `GET /api/runs/{id}/ws` | [`ws`] | run's agent |
+//! | `GET /api/runs/{id}/policy`, `GET .../policies`, `GET .../policies/{version}` | [`policies`] | open reads |
+//! | `GET /api/runs/{id}/metrics` | [`metrics`] | open reads |
+//! | `GET /api/events` | [`events`] | open reads |
+//! | `GET /api/openapi.json` | [`openapi`] | open |
+//! | everything else | the dashboard's static files | open |
+
+pub mod episodes;
+pub mod events;
+pub mod health;
+pub mod metrics;
+pub mod openapi;
+pub mod policies;
+pub mod runs;
+pub mod ws;
+
+use axum::Router;
+use axum::extract::DefaultBodyLimit;
+use tower_http::services::{ServeDir, ServeFile};
+use tower_http::trace::TraceLayer;
+
+use crate::error::ApiError;
+use crate::state::AppState;
+
+/// The whole application router.
+pub fn router(state: AppState) -> Router {
+    let web = &state.settings.web_dir;
+    let statics = ServeDir::new(web).fallback(ServeFile::new(web.join("index.html")));
+    let api = Router::new()
+        .merge(runs::router())
+        .merge(episodes::router())
+        .merge(policies::router())
+        .merge(metrics::router())
+        .merge(ws::router())
+        .merge(events::router())
+        .merge(openapi::router())
+        .fallback(api_not_found);
+    let body_limit = state.settings.limits.max_body_bytes;
+    Router::new()
+        .merge(health::router())
+        .nest("/api", api)
+        .fallback_service(statics)
+        .layer(DefaultBodyLimit::max(body_limit))
+        .layer(TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+async fn api_not_found() -> ApiError {
+    ApiError::NotFound("no such API route".into())
+}

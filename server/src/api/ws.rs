@@ -1,0 +1,436 @@
+//! `/api/runs/{id}/ws`: agents stream episodes step by step (protocol in `docs/protocol.md`).
+//!
+//! The session loop is generic over a `Sink` and a `Stream` of messages so it is tested with
+//! in-memory channels. Commands are submitted to the writer in arrival order and acknowledged
+//! in that order once committed, while later frames keep arriving (the writer commits them in
+//! groups). The resume point a reconnecting agent gets in `welcome` is read from the database.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::Router;
+use axum::extract::State;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
+use axum::extract::ws::{Message, WebSocketUpgrade};
+use axum::http::{HeaderMap, header};
+use axum::response::Response;
+use axum::routing::get;
+use futures::future::BoxFuture;
+use futures::stream::FuturesOrdered;
+use futures::{FutureExt, Sink, SinkExt, Stream, StreamExt};
+use qbatch_core::TaskSpec;
+use qbatch_core::spec::limits::MAX_EPISODE_STEPS;
+use sqlx::SqlitePool;
+use tokio::sync::broadcast;
+use tokio_util::sync::CancellationToken;
+
+use crate::db;
+use crate::error::{ApiError, ApiPath, ErrorBody};
+use crate::hub::ServerEvent;
+use crate::ingest::check_state;
+use crate::state::AppState;
+use crate::wire::{AgentMessage, PolicyRef, ServerMessage, WS_PROTOCOL};
+use crate::writer::{Command, EndWrite, StepWrite, WriteError, Writer};
+
+/// Commands a connection may have waiting for their commit before it stops reading.
+const MAX_IN_FLIGHT: usize = 1024;
+/// How long a closing session waits for its last commits to be acknowledged.
+const DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// The routes of this module.
+pub fn router() -> Router<AppState> {
+    Router::new().route("/runs/{id}/ws", get(upgrade))
+}
+
+/// Whether the `Origin` header, if any, names this server (`Host`). Agents send none;
+/// a browser page of another site is refused.
+pub fn origin_allowed(headers: &HeaderMap) -> bool {
+    let Some(origin) = headers.get(header::ORIGIN) else {
+        return true;
+    };
+    let (Ok(origin), Some(Ok(host))) = (
+        origin.to_str(),
+        headers.get(header::HOST).map(|h| h.to_str()),
+    ) else {
+        return false;
+    };
+    let authority = origin
+        .strip_prefix("http://")
+        .or_else(|| origin.strip_prefix("https://"));
+    authority.is_some_and(|a| a.eq_ignore_ascii_case(host))
+}
+
+/// Upgrade to the streaming protocol (the run's agent token, in the `Authorization` header).
+#[utoipa::path(get, path = "/api/runs/{id}/ws", tag = "episodes",
+    params(("id" = String, Path, description = "run id")), security(("agent" = [])),
+    responses((status = 101, description = "switching to the WebSocket protocol"), (status = 400, body = ErrorBody),
+        (status = 401, body = ErrorBody), (status = 403, body = ErrorBody), (status = 404, body = ErrorBody)))]
+pub async fn upgrade(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    ApiPath(id): ApiPath<String>,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> Result<Response, ApiError> {
+    if !origin_allowed(&headers) {
+        return Err(ApiError::Forbidden(
+            "WebSocket upgrade from a foreign Origin".into(),
+        ));
+    }
+    let access = state.agent(&headers, &id).await?;
+    let ws = ws.map_err(|r| ApiError::Invalid {
+        code: "invalid_request",
+        field: None,
+        detail: format!("expected a WebSocket upgrade: {}", r.body_text()),
+    })?;
+    let session = Session {
+        writer: state.writer.clone(),
+        readers: state.readers.clone(),
+        events: state.hub.subscribe(),
+        run_id: access.run_id,
+        spec: access.spec,
+        cancel: state.cancel.clone(),
+    };
+    let limit = state.settings.limits.max_ws_message_bytes;
+    let tracker = state.tracker.clone();
+    Ok(ws
+        .max_message_size(limit)
+        .max_frame_size(limit)
+        .on_upgrade(move |socket| {
+            tracker.track_future(async move {
+                let (sink, stream) = socket.split();
+                session.run(sink, stream).await;
+            })
+        }))
+}
+
+/// One agent connection.
+pub struct Session {
+    /// The writer.
+    pub writer: Writer,
+    /// Readers, for the resume point.
+    pub readers: SqlitePool,
+    /// Subscribed before `welcome`, so no policy push is missed.
+    pub events: broadcast::Receiver<ServerEvent>,
+    /// The run.
+    pub run_id: String,
+    /// Its spec.
+    pub spec: Arc<TaskSpec>,
+    /// Ends the session at shutdown.
+    pub cancel: CancellationToken,
+}
+
+type Outcome = (u64, Result<(), WriteError>);
+
+fn text(msg: &ServerMessage) -> Message {
+    Message::Text(serde_json::to_string(msg).unwrap_or_default().into())
+}
+
+fn error_message(
+    seq: Option<u64>,
+    error: &str,
+    detail: impl Into<String>,
+    field: Option<String>,
+) -> ServerMessage {
+    ServerMessage::Error {
+        seq,
+        error: error.into(),
+        detail: detail.into(),
+        field,
+    }
+}
+
+fn write_error(seq: u64, e: WriteError) -> ServerMessage {
+    let api = e.into_api(Duration::from_secs(1));
+    let body = api.body();
+    error_message(Some(seq), &body.error, body.detail, body.field)
+}
+
+impl Session {
+    /// Serves the connection until the agent leaves or the server shuts down.
+    pub async fn run<S, R, E>(mut self, mut sink: S, mut stream: R)
+    where
+        S: Sink<Message> + Unpin,
+        R: Stream<Item = Result<Message, E>> + Unpin,
+    {
+        let mut agent: Option<String> = None;
+        let mut last_seq = 0u64;
+        let mut pending: FuturesOrdered<BoxFuture<'static, Outcome>> = FuturesOrdered::new();
+        let cancel = self.cancel.clone();
+        loop {
+            tokio::select! {
+                _ = cancel.cancelled() => break,
+                Some((seq, result)) = pending.next(), if !pending.is_empty() => {
+                    let reply = match result {
+                        Ok(()) => ServerMessage::Ack { seq },
+                        Err(e) => write_error(seq, e),
+                    };
+                    if sink.send(text(&reply)).await.is_err() {
+                        return;
+                    }
+                }
+                event = self.events.recv() => match event {
+                    Ok(ServerEvent::Policy(p)) if p.run_id == self.run_id && agent.is_some() => {
+                        let push = ServerMessage::Policy { version: p.version, content_hash: p.content_hash };
+                        if sink.send(text(&push)).await.is_err() {
+                            return;
+                        }
+                    }
+                    Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => {}
+                    Err(broadcast::error::RecvError::Closed) => {}
+                },
+                frame = stream.next(), if pending.len() < MAX_IN_FLIGHT => {
+                    let frame = match frame {
+                        Some(Ok(f)) => f,
+                        Some(Err(_)) | None => return,
+                    };
+                    let reply = match frame {
+                        Message::Text(t) => self.handle(t.as_str(), &mut agent, &mut last_seq, &mut pending).await,
+                        Message::Binary(_) => Some(error_message(None, "invalid_message", "binary frames are not part of the protocol", None)),
+                        Message::Close(_) => return,
+                        Message::Ping(_) | Message::Pong(_) => None,
+                    };
+                    if let Some(reply) = reply
+                        && sink.send(text(&reply)).await.is_err()
+                    {
+                        return;
+                    }
+                }
+            }
+        }
+        // Shutting down: acknowledge what commits, then close.
+        let drain = async {
+            while let Some((seq, result)) = pending.next().await {
+                let reply = match result {
+                    Ok(()) => ServerMessage::Ack { seq },
+                    Err(e) => write_error(seq, e),
+                };
+                if sink.send(text(&reply)).await.is_err() {
+                    return;
+                }
+            }
+        };
+        let _ = tokio::time::timeout(DRAIN_TIMEOUT, drain).await;
+        let _ = sink.send(Message::Close(None)).await;
+    }
+
+    /// Handles one text frame; returns an immediate reply, if any (acks come later).
+    async fn handle(
+        &mut self,
+        text: &str,
+        agent: &mut Option<String>,
+        last_seq: &mut u64,
+        pending: &mut FuturesOrdered<BoxFuture<'static, Outcome>>,
+    ) -> Option<ServerMessage> {
+        let msg: AgentMessage = match serde_json::from_str(text) {
+            Ok(m) => m,
+            Err(e) => return Some(error_message(None, "invalid_message", e.to_string(), None)),
+        };
+        let (seq, command) = match msg {
+            AgentMessage::Hello {
+                protocol,
+                agent: name,
+            } => {
+                return Some(self.hello(protocol, name, agent).await);
+            }
+            _ if agent.is_none() => {
+                return Some(error_message(
+                    None,
+                    "invalid_message",
+                    "send hello first",
+                    None,
+                ));
+            }
+            AgentMessage::Begin {
+                seq,
+                episode,
+                policy_version,
+            } => (seq, Msg::Begin(episode.to_string(), policy_version)),
+            AgentMessage::Step {
+                seq,
+                episode,
+                index,
+                state,
+                action,
+                cost,
+            } => {
+                if let Err(m) = self.check_step(index, &state, action, cost) {
+                    return Some(error_message(Some(seq), "invalid_message", m.1, Some(m.0)));
+                }
+                (
+                    seq,
+                    Msg::Step(StepWrite {
+                        run_id: self.run_id.clone(),
+                        episode_id: episode.to_string(),
+                        index,
+                        state,
+                        action,
+                        cost,
+                    }),
+                )
+            }
+            AgentMessage::End {
+                seq,
+                episode,
+                final_state,
+                terminal,
+                success,
+                trace,
+            } => {
+                if let Err(m) = check_state(&self.spec, &final_state) {
+                    return Some(error_message(
+                        Some(seq),
+                        "invalid_message",
+                        format!("final_state{m}"),
+                        Some("final_state".into()),
+                    ));
+                }
+                (
+                    seq,
+                    Msg::End(EndWrite {
+                        run_id: self.run_id.clone(),
+                        spec: self.spec.clone(),
+                        episode_id: episode.to_string(),
+                        final_state,
+                        terminal,
+                        success,
+                        trace,
+                    }),
+                )
+            }
+        };
+        if seq <= *last_seq {
+            return Some(error_message(
+                Some(seq),
+                "invalid_message",
+                format!("seq: must increase; {seq} after {last_seq}"),
+                Some("seq".into()),
+            ));
+        }
+        *last_seq = seq;
+        let name = agent.clone().unwrap_or_default();
+        let submitted = match command {
+            Msg::Begin(episode_id, policy_version) => self
+                .writer
+                .submit(|reply| Command::Begin {
+                    run_id: self.run_id.clone(),
+                    agent: name,
+                    episode_id,
+                    policy_version,
+                    reply,
+                })
+                .await
+                .map(|rx| {
+                    rx.map(|r| r.unwrap_or(Err(WriteError::Closed)).map(drop))
+                        .boxed()
+                }),
+            Msg::Step(step) => self
+                .writer
+                .submit(|reply| Command::Step(step, reply))
+                .await
+                .map(|rx| {
+                    rx.map(|r| r.unwrap_or(Err(WriteError::Closed)).map(drop))
+                        .boxed()
+                }),
+            Msg::End(end) => self
+                .writer
+                .submit(|reply| Command::End(end, reply))
+                .await
+                .map(|rx| {
+                    rx.map(|r| r.unwrap_or(Err(WriteError::Closed)).map(drop))
+                        .boxed()
+                }),
+        };
+        match submitted {
+            Ok(answer) => {
+                pending.push_back(answer.map(move |r| (seq, r)).boxed());
+                None
+            }
+            Err(e) => Some(write_error(seq, e)),
+        }
+    }
+
+    fn check_step(
+        &self,
+        index: u32,
+        state: &[f32],
+        action: u32,
+        cost: f32,
+    ) -> Result<(), (String, String)> {
+        if index as usize >= MAX_EPISODE_STEPS {
+            return Err((
+                "index".into(),
+                format!("index: at most {MAX_EPISODE_STEPS} steps per episode"),
+            ));
+        }
+        check_state(&self.spec, state).map_err(|m| ("state".into(), format!("state{m}")))?;
+        let n = self.spec.actions.len() as u32;
+        if action >= n {
+            return Err((
+                "action".into(),
+                format!(
+                    "action: must be an action index in [0, {}], got {action}",
+                    n - 1
+                ),
+            ));
+        }
+        if !cost.is_finite() {
+            return Err(("cost".into(), "cost: must be a finite number".into()));
+        }
+        Ok(())
+    }
+
+    async fn hello(
+        &self,
+        protocol: u32,
+        name: String,
+        agent: &mut Option<String>,
+    ) -> ServerMessage {
+        if agent.is_some() {
+            return error_message(None, "invalid_message", "hello was already sent", None);
+        }
+        if protocol != WS_PROTOCOL {
+            return error_message(
+                None,
+                "unsupported_protocol",
+                format!("protocol: this server speaks {WS_PROTOCOL}, got {protocol}"),
+                Some("protocol".into()),
+            );
+        }
+        let valid =
+            !name.is_empty() && name.chars().count() <= 64 && !name.chars().any(char::is_control);
+        if !valid {
+            return error_message(
+                None,
+                "invalid_message",
+                "agent: must be 1 to 64 printable characters",
+                Some("agent".into()),
+            );
+        }
+        let open = db::episodes::open_for_agent(&self.readers, &self.run_id, &name).await;
+        let policy = db::policies::get(&self.readers, &self.run_id, None).await;
+        match (open, policy) {
+            (Ok(open_episodes), Ok(policy)) => {
+                *agent = Some(name);
+                ServerMessage::Welcome {
+                    protocol: WS_PROTOCOL,
+                    run_id: self.run_id.clone(),
+                    policy: policy.map(|p| PolicyRef {
+                        version: p.version,
+                        content_hash: p.content_hash,
+                    }),
+                    open_episodes,
+                }
+            }
+            (Err(e), _) | (_, Err(e)) => {
+                tracing::error!(error = ?e, "reading the resume point");
+                error_message(None, "internal", "internal server error", None)
+            }
+        }
+    }
+}
+
+enum Msg {
+    Begin(String, Option<u64>),
+    Step(StepWrite),
+    End(EndWrite),
+}

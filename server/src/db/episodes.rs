@@ -1,0 +1,394 @@
+//! The `episodes` table (stored episodes) and the `open_episodes` / `open_steps` tables
+//! (episodes being streamed over the WebSocket).
+
+use anyhow::{Context, anyhow};
+use qbatch_core::{Episode, TaskSpec};
+use sqlx::sqlite::SqliteRow;
+use sqlx::{Row, SqliteConnection, SqliteExecutor};
+
+use super::NOW;
+use super::codec::{pack_f32, pack_u32, unpack_f32, unpack_u32};
+use crate::ingest::NewEpisode;
+use crate::wire::{EpisodeDetail, EpisodeSummary, OpenEpisode};
+
+/// What is known of a stored episode id.
+#[derive(Debug, Clone)]
+pub struct Known {
+    /// The run it belongs to.
+    pub run_id: String,
+    /// Its index in that run.
+    pub index: u64,
+    /// Its content digest.
+    pub digest: Vec<u8>,
+    /// Its step count.
+    pub steps: u64,
+}
+
+/// The stored episode with this id, if any (in any run).
+pub async fn find(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option<Known>> {
+    let row = sqlx::query("SELECT run_id, idx, digest, steps FROM episodes WHERE id = ?")
+        .bind(id)
+        .fetch_optional(e)
+        .await?;
+    row.map(|r| {
+        Ok(Known {
+            run_id: r.try_get("run_id")?,
+            index: r.try_get::<i64, _>("idx")? as u64,
+            digest: r.try_get("digest")?,
+            steps: r.try_get::<i64, _>("steps")? as u64,
+        })
+    })
+    .transpose()
+}
+
+/// Stores a validated episode at `index` of the run.
+pub async fn insert(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+    index: u64,
+    ep: &NewEpisode,
+) -> anyhow::Result<()> {
+    let trace = ep.trace.as_ref().map(serde_json::to_string).transpose()?;
+    let cost_sum: f64 = ep.episode.costs().iter().map(|&c| f64::from(c)).sum();
+    sqlx::query(&format!(
+        "INSERT INTO episodes (id, run_id, idx, digest, steps, state_dim, states, actions, costs,
+             terminal, policy_version, success, trace, cost_sum, created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, {NOW})"
+    ))
+    .bind(&ep.id)
+    .bind(run_id)
+    .bind(index as i64)
+    .bind(&ep.digest[..])
+    .bind(ep.episode.len() as i64)
+    .bind(ep.episode.state_dim() as i64)
+    .bind(pack_f32(ep.episode.states()))
+    .bind(pack_u32(ep.episode.actions()))
+    .bind(pack_f32(ep.episode.costs()))
+    .bind(ep.episode.terminal())
+    .bind(ep.policy_version.map(|v| v as i64))
+    .bind(ep.success)
+    .bind(trace)
+    .bind(cost_sum)
+    .execute(e)
+    .await?;
+    Ok(())
+}
+
+fn summary(r: &SqliteRow) -> anyhow::Result<EpisodeSummary> {
+    let steps = r.try_get::<i64, _>("steps")? as u64;
+    let cost_sum: f64 = r.try_get("cost_sum")?;
+    Ok(EpisodeSummary {
+        id: r.try_get("id")?,
+        index: r.try_get::<i64, _>("idx")? as u64,
+        steps,
+        terminal: r.try_get("terminal")?,
+        policy_version: r
+            .try_get::<Option<i64>, _>("policy_version")?
+            .map(|v| v as u64),
+        mean_cost: cost_sum / steps.max(1) as f64,
+        success: r.try_get("success")?,
+        created_at: r.try_get("created_at")?,
+    })
+}
+
+/// Up to `limit` episodes of the run with an index below `before`, newest first.
+pub async fn list(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+    limit: u32,
+    before: Option<u64>,
+) -> anyhow::Result<Vec<EpisodeSummary>> {
+    let rows = sqlx::query(
+        "SELECT id, idx, steps, terminal, policy_version, cost_sum, success, created_at
+         FROM episodes WHERE run_id = ? AND idx < ? ORDER BY idx DESC LIMIT ?",
+    )
+    .bind(run_id)
+    .bind(before.map_or(i64::MAX, |b| b.min(i64::MAX as u64) as i64))
+    .bind(i64::from(limit))
+    .fetch_all(e)
+    .await?;
+    rows.iter().map(summary).collect()
+}
+
+fn blob_f32(r: &SqliteRow, col: &str) -> anyhow::Result<Vec<f32>> {
+    unpack_f32(&r.try_get::<Vec<u8>, _>(col)?).ok_or_else(|| anyhow!("corrupt {col} blob"))
+}
+
+/// The full stored episode of the run with this id.
+pub async fn detail(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+    id: &str,
+) -> anyhow::Result<Option<EpisodeDetail>> {
+    let row = sqlx::query(
+        "SELECT id, idx, state_dim, states, actions, costs, terminal, policy_version, success, trace
+         FROM episodes WHERE run_id = ? AND id = ?",
+    )
+    .bind(run_id)
+    .bind(id)
+    .fetch_optional(e)
+    .await?;
+    let Some(r) = row else { return Ok(None) };
+    let dim = r.try_get::<i64, _>("state_dim")? as usize;
+    let states = blob_f32(&r, "states")?;
+    let trace: Option<String> = r.try_get("trace")?;
+    Ok(Some(EpisodeDetail {
+        id: r.try_get("id")?,
+        index: r.try_get::<i64, _>("idx")? as u64,
+        states: states.chunks(dim.max(1)).map(<[f32]>::to_vec).collect(),
+        actions: unpack_u32(&r.try_get::<Vec<u8>, _>("actions")?)
+            .ok_or_else(|| anyhow!("corrupt actions blob"))?,
+        costs: blob_f32(&r, "costs")?,
+        terminal: r.try_get("terminal")?,
+        policy_version: r
+            .try_get::<Option<i64>, _>("policy_version")?
+            .map(|v| v as u64),
+        success: r.try_get("success")?,
+        trace: trace.map(|t| serde_json::from_str(&t)).transpose()?,
+    }))
+}
+
+/// The run's first `count` stored episodes, decoded for the learner, in storage order.
+pub async fn load_for_training(
+    e: impl SqliteExecutor<'_>,
+    spec: &TaskSpec,
+    run_id: &str,
+    count: u64,
+) -> anyhow::Result<Vec<Episode>> {
+    let rows = sqlx::query(
+        "SELECT idx, states, actions, costs, terminal FROM episodes
+         WHERE run_id = ? AND idx < ? ORDER BY idx",
+    )
+    .bind(run_id)
+    .bind(count as i64)
+    .fetch_all(e)
+    .await?;
+    rows.iter()
+        .map(|r| {
+            let idx: i64 = r.try_get("idx")?;
+            let actions = unpack_u32(&r.try_get::<Vec<u8>, _>("actions")?)
+                .ok_or_else(|| anyhow!("corrupt actions blob"))?;
+            Episode::from_flat(
+                spec,
+                blob_f32(r, "states")?,
+                actions,
+                blob_f32(r, "costs")?,
+                r.try_get("terminal")?,
+            )
+            .with_context(|| format!("stored episode {idx} of run {run_id}"))
+        })
+        .collect()
+}
+
+/// What the episodes collected with one policy version (or none) in an index range measured.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Collected {
+    /// Episodes.
+    pub episodes: u64,
+    /// Their transitions.
+    pub steps: u64,
+    /// The sum of their costs.
+    pub cost_sum: f64,
+    /// Episodes that reported success or failure.
+    pub reported: u64,
+    /// Episodes that reported success.
+    pub succeeded: u64,
+}
+
+impl Collected {
+    /// Mean cost per cycle, if any episodes.
+    pub fn mean_cost_per_cycle(&self) -> Option<f64> {
+        (self.steps > 0).then(|| self.cost_sum / self.steps as f64)
+    }
+
+    /// Share of reported episodes that succeeded, if any reported.
+    pub fn success_rate(&self) -> Option<f64> {
+        (self.reported > 0).then(|| self.succeeded as f64 / self.reported as f64)
+    }
+}
+
+/// Measures the run's episodes with index in `[from, to)` produced by `version`.
+pub async fn collected_with(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+    from: u64,
+    to: u64,
+    version: Option<u64>,
+) -> anyhow::Result<Collected> {
+    let r = sqlx::query(
+        "SELECT COUNT(*) AS n, COALESCE(SUM(steps), 0) AS steps, COALESCE(SUM(cost_sum), 0.0) AS cost,
+                COUNT(success) AS reported, COALESCE(SUM(success), 0) AS succeeded
+         FROM episodes WHERE run_id = ? AND idx >= ? AND idx < ? AND policy_version IS ?",
+    )
+    .bind(run_id)
+    .bind(from as i64)
+    .bind(to as i64)
+    .bind(version.map(|v| v as i64))
+    .fetch_one(e)
+    .await?;
+    Ok(Collected {
+        episodes: r.try_get::<i64, _>("n")? as u64,
+        steps: r.try_get::<i64, _>("steps")? as u64,
+        cost_sum: r.try_get("cost")?,
+        reported: r.try_get::<i64, _>("reported")? as u64,
+        succeeded: r.try_get::<i64, _>("succeeded")? as u64,
+    })
+}
+
+// ---- open (streamed) episodes ------------------------------------------------------------
+
+/// An open episode's row.
+#[derive(Debug, Clone)]
+pub struct OpenRow {
+    /// The run.
+    pub run_id: String,
+    /// The policy version given at `begin`.
+    pub policy_version: Option<u64>,
+}
+
+/// The open episode with this id.
+pub async fn open_find(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option<OpenRow>> {
+    let row = sqlx::query("SELECT run_id, policy_version FROM open_episodes WHERE id = ?")
+        .bind(id)
+        .fetch_optional(e)
+        .await?;
+    row.map(|r| {
+        Ok(OpenRow {
+            run_id: r.try_get("run_id")?,
+            policy_version: r
+                .try_get::<Option<i64>, _>("policy_version")?
+                .map(|v| v as u64),
+        })
+    })
+    .transpose()
+}
+
+/// Opens an episode.
+pub async fn open_insert(
+    e: impl SqliteExecutor<'_>,
+    id: &str,
+    run_id: &str,
+    agent: &str,
+    policy_version: Option<u64>,
+) -> anyhow::Result<()> {
+    sqlx::query(&format!(
+        "INSERT INTO open_episodes (id, run_id, agent, policy_version, created_at)
+         VALUES (?, ?, ?, ?, {NOW})"
+    ))
+    .bind(id)
+    .bind(run_id)
+    .bind(agent)
+    .bind(policy_version.map(|v| v as i64))
+    .execute(e)
+    .await?;
+    Ok(())
+}
+
+/// Committed steps of an open episode.
+pub async fn open_step_count(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<u32> {
+    let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM open_steps WHERE episode_id = ?")
+        .bind(id)
+        .fetch_one(e)
+        .await?;
+    Ok(n as u32)
+}
+
+/// One committed step: state, action, cost.
+pub type StepRow = (Vec<f32>, u32, f32);
+
+/// The committed step `index` of an open episode.
+pub async fn open_step(
+    e: impl SqliteExecutor<'_>,
+    id: &str,
+    index: u32,
+) -> anyhow::Result<Option<StepRow>> {
+    let row =
+        sqlx::query("SELECT state, action, cost FROM open_steps WHERE episode_id = ? AND step = ?")
+            .bind(id)
+            .bind(i64::from(index))
+            .fetch_optional(e)
+            .await?;
+    row.map(|r| step_row(&r)).transpose()
+}
+
+fn step_row(r: &SqliteRow) -> anyhow::Result<StepRow> {
+    Ok((
+        blob_f32(r, "state")?,
+        r.try_get::<i64, _>("action")? as u32,
+        r.try_get::<f64, _>("cost")? as f32,
+    ))
+}
+
+/// Appends a step.
+pub async fn open_step_insert(
+    e: impl SqliteExecutor<'_>,
+    id: &str,
+    index: u32,
+    state: &[f32],
+    action: u32,
+    cost: f32,
+) -> anyhow::Result<()> {
+    sqlx::query(
+        "INSERT INTO open_steps (episode_id, step, state, action, cost) VALUES (?, ?, ?, ?, ?)",
+    )
+    .bind(id)
+    .bind(i64::from(index))
+    .bind(pack_f32(state))
+    .bind(i64::from(action))
+    .bind(f64::from(cost))
+    .execute(e)
+    .await?;
+    Ok(())
+}
+
+/// Every committed step of an open episode, in order.
+pub async fn open_steps(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Vec<StepRow>> {
+    let rows = sqlx::query(
+        "SELECT state, action, cost FROM open_steps WHERE episode_id = ? ORDER BY step",
+    )
+    .bind(id)
+    .fetch_all(e)
+    .await?;
+    rows.iter().map(step_row).collect()
+}
+
+/// Deletes an open episode and its steps.
+pub async fn open_delete(conn: &mut SqliteConnection, id: &str) -> anyhow::Result<()> {
+    sqlx::query("DELETE FROM open_steps WHERE episode_id = ?")
+        .bind(id)
+        .execute(&mut *conn)
+        .await?;
+    sqlx::query("DELETE FROM open_episodes WHERE id = ?")
+        .bind(id)
+        .execute(&mut *conn)
+        .await?;
+    Ok(())
+}
+
+/// The agent's open episodes in the run, with their committed step counts.
+pub async fn open_for_agent(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+    agent: &str,
+) -> anyhow::Result<Vec<OpenEpisode>> {
+    let rows = sqlx::query(
+        "SELECT o.id, o.policy_version,
+                (SELECT COUNT(*) FROM open_steps s WHERE s.episode_id = o.id) AS steps
+         FROM open_episodes o WHERE o.run_id = ? AND o.agent = ? ORDER BY o.created_at, o.rowid",
+    )
+    .bind(run_id)
+    .bind(agent)
+    .fetch_all(e)
+    .await?;
+    rows.iter()
+        .map(|r| {
+            Ok(OpenEpisode {
+                episode: r.try_get("id")?,
+                committed_steps: r.try_get::<i64, _>("steps")? as u32,
+                policy_version: r
+                    .try_get::<Option<i64>, _>("policy_version")?
+                    .map(|v| v as u64),
+            })
+        })
+        .collect()
+}

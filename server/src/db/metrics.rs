@@ -1,0 +1,73 @@
+//! The `metrics` table: the learning curve, one row per training iteration.
+
+use sqlx::sqlite::SqliteRow;
+use sqlx::{Row, SqliteExecutor};
+
+use crate::wire::MetricEntry;
+
+/// Inserts an iteration's entry; `time` is set by the database.
+pub async fn insert(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+    m: &MetricEntry,
+) -> anyhow::Result<String> {
+    let time: String = sqlx::query_scalar(&format!(
+        "INSERT INTO metrics (run_id, iteration, policy_version, episodes, transitions,
+             mean_cost_per_cycle, success_rate, fit_loss, fit_seconds, diverged, time)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, {})
+         RETURNING time",
+        super::NOW
+    ))
+    .bind(run_id)
+    .bind(m.iteration as i64)
+    .bind(m.policy_version.map(|v| v as i64))
+    .bind(m.episodes as i64)
+    .bind(m.transitions as i64)
+    .bind(m.mean_cost_per_cycle)
+    .bind(m.success_rate)
+    .bind(m.fit_loss)
+    .bind(m.fit_seconds)
+    .bind(m.diverged)
+    .fetch_one(e)
+    .await?;
+    Ok(time)
+}
+
+/// The number of iterations recorded for the run.
+pub async fn count(e: impl SqliteExecutor<'_>, run_id: &str) -> anyhow::Result<u64> {
+    let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM metrics WHERE run_id = ?")
+        .bind(run_id)
+        .fetch_one(e)
+        .await?;
+    Ok(n as u64)
+}
+
+fn entry(r: &SqliteRow) -> anyhow::Result<MetricEntry> {
+    Ok(MetricEntry {
+        iteration: r.try_get::<i64, _>("iteration")? as u64,
+        policy_version: r
+            .try_get::<Option<i64>, _>("policy_version")?
+            .map(|v| v as u64),
+        episodes: r.try_get::<i64, _>("episodes")? as u64,
+        transitions: r.try_get::<i64, _>("transitions")? as u64,
+        mean_cost_per_cycle: r.try_get("mean_cost_per_cycle")?,
+        success_rate: r.try_get("success_rate")?,
+        fit_loss: r.try_get("fit_loss")?,
+        fit_seconds: r.try_get("fit_seconds")?,
+        diverged: r.try_get("diverged")?,
+        time: r.try_get("time")?,
+    })
+}
+
+/// The run's learning curve, in iteration order.
+pub async fn list(e: impl SqliteExecutor<'_>, run_id: &str) -> anyhow::Result<Vec<MetricEntry>> {
+    let rows = sqlx::query(
+        "SELECT iteration, policy_version, episodes, transitions, mean_cost_per_cycle,
+                success_rate, fit_loss, fit_seconds, diverged, time
+         FROM metrics WHERE run_id = ? ORDER BY iteration",
+    )
+    .bind(run_id)
+    .fetch_all(e)
+    .await?;
+    rows.iter().map(entry).collect()
+}

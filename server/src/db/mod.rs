@@ -1,0 +1,132 @@
+//! The SQLite store: one write connection (owned by [`crate::writer`]) and a pool of readers.
+//!
+//! The journal is WAL with `synchronous=FULL`, both set explicitly (sqlx sets neither to these
+//! values for us): a committed transaction survives a power cut, and readers never block the
+//! writer. Schema changes are the plain SQL files in `migrations/`, applied at start.
+//!
+//! Layout: [`runs`], [`episodes`] (stored and open ones), [`policies`], [`metrics`]; [`codec`]
+//! packs f32/u32 arrays into little-endian BLOBs.
+
+pub mod codec;
+pub mod episodes;
+pub mod metrics;
+pub mod policies;
+pub mod runs;
+
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+
+use anyhow::Context;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+};
+use sqlx::{ConnectOptions, Connection, SqliteConnection};
+
+/// The embedded migrations.
+pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
+
+/// SQL for "now" as RFC 3339 with milliseconds, UTC.
+pub const NOW: &str = "strftime('%Y-%m-%dT%H:%M:%fZ', 'now')";
+
+/// The opened store.
+pub struct Store {
+    /// The single write connection; the writer task takes it.
+    pub writer: SqliteConnection,
+    /// Read-only connections for handlers and the trainer.
+    pub readers: SqlitePool,
+    /// The bundled SQLite library's version.
+    pub sqlite_version: String,
+}
+
+fn options(path: &Path) -> anyhow::Result<SqliteConnectOptions> {
+    let url = format!("sqlite://{}", path.display());
+    Ok(SqliteConnectOptions::from_str(&url)
+        .with_context(|| format!("database path {}", path.display()))?
+        .journal_mode(SqliteJournalMode::Wal)
+        .synchronous(SqliteSynchronous::Full)
+        .foreign_keys(true)
+        .busy_timeout(Duration::from_secs(10))
+        .disable_statement_logging())
+}
+
+/// Opens (creating if needed) and migrates the database, then opens the readers.
+///
+/// `max_pages` caps the file size (SQLite `max_page_count`), to test a full disk.
+pub async fn open(path: &Path, max_pages: Option<u64>) -> anyhow::Result<Store> {
+    let mut writer = options(path)?
+        .create_if_missing(true)
+        .connect()
+        .await
+        .with_context(|| format!("opening {}", path.display()))?;
+    MIGRATOR
+        .run(&mut writer)
+        .await
+        .context("applying migrations")?;
+    // A crash mid-fit leaves "training" behind; nothing trains before the trainer starts.
+    sqlx::query("UPDATE runs SET trainer_state = 'idle', trainer_detail = NULL WHERE trainer_state = 'training'")
+        .execute(&mut writer)
+        .await
+        .context("resetting trainer states")?;
+    if let Some(pages) = max_pages {
+        sqlx::query(&format!("PRAGMA max_page_count = {pages}"))
+            .execute(&mut writer)
+            .await
+            .context("setting max_page_count")?;
+    }
+    let sqlite_version: String = sqlx::query_scalar("SELECT sqlite_version()")
+        .fetch_one(&mut writer)
+        .await?;
+    let readers = SqlitePoolOptions::new()
+        .max_connections(4)
+        .min_connections(1)
+        .connect_with(options(path)?.read_only(true))
+        .await
+        .context("opening the read pool")?;
+    Ok(Store {
+        writer,
+        readers,
+        sqlite_version,
+    })
+}
+
+/// The pragmas that matter for durability, as the connection reports them.
+pub async fn durability(conn: &mut SqliteConnection) -> anyhow::Result<(String, i64)> {
+    let mode: String = sqlx::query_scalar("PRAGMA journal_mode")
+        .fetch_one(&mut *conn)
+        .await?;
+    let sync: i64 = sqlx::query_scalar("PRAGMA synchronous")
+        .fetch_one(&mut *conn)
+        .await?;
+    Ok((mode, sync))
+}
+
+/// Runs `PRAGMA integrity_check` and returns its first line (`ok` when sound).
+pub async fn integrity_check(conn: &mut SqliteConnection) -> anyhow::Result<String> {
+    Ok(sqlx::query_scalar("PRAGMA integrity_check")
+        .fetch_one(conn)
+        .await?)
+}
+
+/// Closes the write connection cleanly (checkpointing the WAL).
+pub async fn close(writer: SqliteConnection) {
+    if let Err(e) = writer.close().await {
+        tracing::warn!(error = %e, "closing the write connection");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn the_store_runs_in_wal_with_full_sync() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut store = open(&dir.path().join("t.sqlite"), None).await.unwrap();
+        let (mode, sync) = durability(&mut store.writer).await.unwrap();
+        assert_eq!(mode, "wal");
+        assert_eq!(sync, 2, "synchronous=FULL is 2");
+        assert!(store.sqlite_version.starts_with('3'));
+        assert_eq!(integrity_check(&mut store.writer).await.unwrap(), "ok");
+    }
+}

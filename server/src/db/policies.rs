@@ -1,0 +1,126 @@
+//! The `policies` table: immutable, numbered policy versions (a trigger refuses UPDATE and DELETE).
+
+use sqlx::{Row, SqliteExecutor};
+
+use super::NOW;
+use crate::wire::PolicySummary;
+
+/// A stored policy document.
+#[derive(Debug, Clone)]
+pub struct StoredPolicy {
+    /// The version.
+    pub version: u64,
+    /// `sha256:<hex>`.
+    pub content_hash: String,
+    /// The document, JSON.
+    pub document: String,
+}
+
+/// Inserts a new version.
+pub async fn insert(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+    version: u64,
+    content_hash: &str,
+    document: &str,
+    iteration: u64,
+) -> anyhow::Result<()> {
+    sqlx::query(&format!(
+        "INSERT INTO policies (run_id, version, content_hash, document, iteration, created_at)
+         VALUES (?, ?, ?, ?, ?, {NOW})"
+    ))
+    .bind(run_id)
+    .bind(version as i64)
+    .bind(content_hash)
+    .bind(document)
+    .bind(iteration as i64)
+    .execute(e)
+    .await?;
+    Ok(())
+}
+
+/// The newest version of the run.
+pub async fn latest_version(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+) -> anyhow::Result<Option<u64>> {
+    let v: Option<i64> = sqlx::query_scalar("SELECT MAX(version) FROM policies WHERE run_id = ?")
+        .bind(run_id)
+        .fetch_one(e)
+        .await?;
+    Ok(v.map(|v| v as u64))
+}
+
+/// The version whose collected episodes have the lowest mean cost per cycle (ties: the newest).
+pub async fn best_version(e: impl SqliteExecutor<'_>, run_id: &str) -> anyhow::Result<Option<u64>> {
+    let v: Option<i64> = sqlx::query_scalar(
+        "SELECT e.policy_version FROM episodes e
+         JOIN policies p ON p.run_id = e.run_id AND p.version = e.policy_version
+         WHERE e.run_id = ?
+         GROUP BY e.policy_version
+         ORDER BY SUM(e.cost_sum) / SUM(e.steps) ASC, e.policy_version DESC
+         LIMIT 1",
+    )
+    .bind(run_id)
+    .fetch_optional(e)
+    .await?;
+    Ok(v.map(|v| v as u64))
+}
+
+/// The document of a version, or of the newest when `version` is `None`.
+pub async fn get(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+    version: Option<u64>,
+) -> anyhow::Result<Option<StoredPolicy>> {
+    let row = match version {
+        Some(v) => sqlx::query(
+            "SELECT version, content_hash, document FROM policies WHERE run_id = ? AND version = ?",
+        )
+        .bind(run_id)
+        .bind(v as i64),
+        None => sqlx::query(
+            "SELECT version, content_hash, document FROM policies WHERE run_id = ?
+             ORDER BY version DESC LIMIT 1",
+        )
+        .bind(run_id),
+    }
+    .fetch_optional(e)
+    .await?;
+    row.map(|r| {
+        Ok(StoredPolicy {
+            version: r.try_get::<i64, _>("version")? as u64,
+            content_hash: r.try_get("content_hash")?,
+            document: r.try_get("document")?,
+        })
+    })
+    .transpose()
+}
+
+/// Every version of the run, oldest first, with the cost measured from its episodes.
+pub async fn list(e: impl SqliteExecutor<'_>, run_id: &str) -> anyhow::Result<Vec<PolicySummary>> {
+    let rows = sqlx::query(
+        "SELECT p.version, p.content_hash, p.created_at, p.iteration,
+                SUM(e.cost_sum) / SUM(e.steps) AS mean_cost, COUNT(e.id) AS episodes
+         FROM policies p
+         LEFT JOIN episodes e ON e.run_id = p.run_id AND e.policy_version = p.version
+         WHERE p.run_id = ?
+         GROUP BY p.version
+         ORDER BY p.version",
+    )
+    .bind(run_id)
+    .fetch_all(e)
+    .await?;
+    rows.iter()
+        .map(|r| {
+            Ok(PolicySummary {
+                version: r.try_get::<i64, _>("version")? as u64,
+                content_hash: r.try_get("content_hash")?,
+                created_at: r.try_get("created_at")?,
+                iteration: r.try_get::<i64, _>("iteration")? as u64,
+                mean_cost_per_cycle: r.try_get("mean_cost")?,
+                episodes: r.try_get::<i64, _>("episodes")? as u64,
+            })
+        })
+        .collect()
+}

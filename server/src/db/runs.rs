@@ -1,0 +1,219 @@
+//! The `runs` table: specs, seeds, token digests, counts and the trainer's state.
+
+use anyhow::Context;
+use qbatch_core::TaskSpec;
+use sqlx::sqlite::SqliteRow;
+use sqlx::{Row, SqliteConnection, SqliteExecutor};
+
+use super::NOW;
+use crate::wire::{RunSummary, TrainerStatus};
+
+/// A run to insert.
+#[derive(Debug, Clone)]
+pub struct NewRun {
+    /// UUID.
+    pub id: String,
+    /// Display name.
+    pub name: String,
+    /// The validated spec.
+    pub spec: TaskSpec,
+    /// The trainer's RNG seed.
+    pub seed: u64,
+    /// SHA-256 of the agent token.
+    pub token_digest: [u8; 32],
+}
+
+/// A stored run.
+#[derive(Debug, Clone)]
+pub struct RunRecord {
+    /// UUID.
+    pub id: String,
+    /// Display name.
+    pub name: String,
+    /// The spec.
+    pub spec: TaskSpec,
+    /// The trainer's RNG seed.
+    pub seed: u64,
+    /// RFC 3339.
+    pub created_at: String,
+    /// Stored episodes.
+    pub episode_count: u64,
+    /// Stored transitions.
+    pub transition_count: u64,
+    /// Episodes stored when the last phase began.
+    pub trained_episodes: u64,
+    /// `idle`, `training` or `error`.
+    pub trainer_state: String,
+    /// Why, for `error`.
+    pub trainer_detail: Option<String>,
+}
+
+/// Inserts a run.
+pub async fn insert(e: impl SqliteExecutor<'_>, run: &NewRun) -> anyhow::Result<()> {
+    let spec = serde_json::to_string(&run.spec)?;
+    sqlx::query(&format!(
+        "INSERT INTO runs (id, name, task, rule, spec, seed, agent_token_sha256, created_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, {NOW})"
+    ))
+    .bind(&run.id)
+    .bind(&run.name)
+    .bind(&run.spec.name)
+    .bind(run.spec.rule.name())
+    .bind(spec)
+    .bind(run.seed as i64)
+    .bind(&run.token_digest[..])
+    .execute(e)
+    .await?;
+    Ok(())
+}
+
+const COLUMNS: &str = "id, name, spec, seed, created_at, episode_count, transition_count,
+    trained_episodes, trainer_state, trainer_detail";
+
+fn record(row: &SqliteRow) -> anyhow::Result<RunRecord> {
+    let spec: String = row.try_get("spec")?;
+    let id: String = row.try_get("id")?;
+    Ok(RunRecord {
+        spec: serde_json::from_str(&spec).with_context(|| format!("stored spec of run {id}"))?,
+        id,
+        name: row.try_get("name")?,
+        seed: row.try_get::<i64, _>("seed")? as u64,
+        created_at: row.try_get("created_at")?,
+        episode_count: row.try_get::<i64, _>("episode_count")? as u64,
+        transition_count: row.try_get::<i64, _>("transition_count")? as u64,
+        trained_episodes: row.try_get::<i64, _>("trained_episodes")? as u64,
+        trainer_state: row.try_get("trainer_state")?,
+        trainer_detail: row.try_get("trainer_detail")?,
+    })
+}
+
+/// The run with this id.
+pub async fn get(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option<RunRecord>> {
+    let row = sqlx::query(&format!("SELECT {COLUMNS} FROM runs WHERE id = ?"))
+        .bind(id)
+        .fetch_optional(e)
+        .await?;
+    row.as_ref().map(record).transpose()
+}
+
+/// Every run's id, oldest first.
+pub async fn ids(e: impl SqliteExecutor<'_>) -> anyhow::Result<Vec<String>> {
+    Ok(
+        sqlx::query_scalar("SELECT id FROM runs ORDER BY created_at, rowid")
+            .fetch_all(e)
+            .await?,
+    )
+}
+
+/// The run's agent-token digest.
+pub async fn token_digest(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option<Vec<u8>>> {
+    Ok(
+        sqlx::query_scalar("SELECT agent_token_sha256 FROM runs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(e)
+            .await?,
+    )
+}
+
+/// Whether some run has this agent-token digest.
+pub async fn token_known(e: impl SqliteExecutor<'_>, digest: &[u8]) -> anyhow::Result<bool> {
+    let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE agent_token_sha256 = ?")
+        .bind(digest)
+        .fetch_one(e)
+        .await?;
+    Ok(n > 0)
+}
+
+/// Replaces the run's agent token (the old one stops working at once).
+pub async fn set_token_digest(
+    e: impl SqliteExecutor<'_>,
+    id: &str,
+    digest: &[u8; 32],
+) -> anyhow::Result<bool> {
+    let done = sqlx::query("UPDATE runs SET agent_token_sha256 = ? WHERE id = ?")
+        .bind(&digest[..])
+        .bind(id)
+        .execute(e)
+        .await?;
+    Ok(done.rows_affected() == 1)
+}
+
+/// Sets the trainer's state and detail.
+pub async fn set_trainer_state(
+    e: impl SqliteExecutor<'_>,
+    id: &str,
+    state: &str,
+    detail: Option<&str>,
+) -> anyhow::Result<()> {
+    sqlx::query("UPDATE runs SET trainer_state = ?, trainer_detail = ? WHERE id = ?")
+        .bind(state)
+        .bind(detail)
+        .bind(id)
+        .execute(e)
+        .await?;
+    Ok(())
+}
+
+/// Adds stored episodes and transitions to the run's counts.
+pub async fn add_counts(
+    e: impl SqliteExecutor<'_>,
+    id: &str,
+    episodes: u64,
+    transitions: u64,
+) -> anyhow::Result<()> {
+    sqlx::query(
+        "UPDATE runs SET episode_count = episode_count + ?, transition_count = transition_count + ?
+         WHERE id = ?",
+    )
+    .bind(episodes as i64)
+    .bind(transitions as i64)
+    .bind(id)
+    .execute(e)
+    .await?;
+    Ok(())
+}
+
+/// Records that a phase used the first `episodes` stored episodes.
+pub async fn set_trained_episodes(
+    e: impl SqliteExecutor<'_>,
+    id: &str,
+    episodes: u64,
+) -> anyhow::Result<()> {
+    sqlx::query("UPDATE runs SET trained_episodes = ? WHERE id = ?")
+        .bind(episodes as i64)
+        .bind(id)
+        .execute(e)
+        .await?;
+    Ok(())
+}
+
+/// The run as the API shows it, with its iteration count and policy versions.
+pub async fn summary(conn: &mut SqliteConnection, id: &str) -> anyhow::Result<Option<RunSummary>> {
+    let Some(run) = get(&mut *conn, id).await? else {
+        return Ok(None);
+    };
+    let iterations: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM metrics WHERE run_id = ?")
+        .bind(id)
+        .fetch_one(&mut *conn)
+        .await?;
+    let policy_version = super::policies::latest_version(&mut *conn, id).await?;
+    let best_version = super::policies::best_version(&mut *conn, id).await?;
+    Ok(Some(RunSummary {
+        id: run.id,
+        name: run.name,
+        task: run.spec.name.clone(),
+        rule: run.spec.rule.name().to_string(),
+        spec: run.spec,
+        seed: run.seed,
+        created_at: run.created_at,
+        episodes: run.episode_count,
+        transitions: run.transition_count,
+        iterations: iterations as u64,
+        policy_version,
+        best_version,
+        trainer: TrainerStatus {
+            state: run.trainer_state,
+            detail: run.trainer_detail,
+        },
+    }))
+}

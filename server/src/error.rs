@@ -1,0 +1,318 @@
+//! The one error type of the API and its JSON envelope.
+//!
+//! Every error a client sees is `{"error": "<code>", "detail": "<what is wrong>"}`, plus
+//! `"field"` when one input field is to blame (dotted path, e.g. `episodes[0].states[3][1]`).
+//! Policy (written out in `docs/protocol.md`, section "Errors"):
+//! - 4xx errors say what the client can fix; they are not logged above `debug`.
+//! - 5xx errors never carry internals: the cause is logged once, here, and the client gets a
+//!   generic detail.
+//! - Load and space refusals (`503`, `507`) and rate limits (`429`) carry `Retry-After`.
+
+use std::time::Duration;
+
+use axum::extract::rejection::JsonRejection;
+use axum::extract::{FromRequest, Request};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use utoipa::ToSchema;
+
+/// An API error; each variant has one status code.
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// `400`: the input is malformed or invalid. `code` is the envelope's `error`.
+    #[error("{detail}")]
+    Invalid {
+        /// Machine-readable kind: `invalid_json`, `invalid_episode`, `invalid_spec`, `invalid_request`.
+        code: &'static str,
+        /// The offending field, when one is to blame.
+        field: Option<String>,
+        /// What is wrong.
+        detail: String,
+    },
+    /// `401`: no token, a malformed one, or one that is not known.
+    #[error("{0}")]
+    Unauthorized(String),
+    /// `403`: a known token without the right to this resource.
+    #[error("{0}")]
+    Forbidden(String),
+    /// `404`: no such run, episode or policy version.
+    #[error("{0}")]
+    NotFound(String),
+    /// `409`: the id exists with different content.
+    #[error("{detail}")]
+    Conflict {
+        /// The offending field.
+        field: Option<String>,
+        /// What conflicts.
+        detail: String,
+    },
+    /// `413`: the body is over the size limit, or too many items.
+    #[error("{0}")]
+    TooLarge(String),
+    /// `415`: not `application/json`.
+    #[error("{0}")]
+    UnsupportedMediaType(String),
+    /// `429`: the token sent too many requests.
+    #[error("too many requests for this token")]
+    RateLimited(Duration),
+    /// `503`: the write queue is full or the server is shutting down.
+    #[error("{0}")]
+    Overloaded(String, Duration),
+    /// `507`: the database cannot grow.
+    #[error("the store is full")]
+    StorageFull(Duration),
+    /// `500`: a bug or an unexpected failure; logged, never shown.
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
+}
+
+/// The JSON error envelope.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ErrorBody {
+    /// Machine-readable kind, e.g. `invalid_episode`, `not_found`, `conflict`.
+    pub error: String,
+    /// Human-readable explanation.
+    pub detail: String,
+    /// The offending input field, dotted, when one is to blame.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub field: Option<String>,
+}
+
+impl ApiError {
+    /// A `400` with a field.
+    pub fn invalid(
+        code: &'static str,
+        field: impl Into<String>,
+        detail: impl Into<String>,
+    ) -> Self {
+        Self::Invalid {
+            code,
+            field: Some(field.into()),
+            detail: detail.into(),
+        }
+    }
+
+    /// The status code of this error.
+    pub fn status(&self) -> StatusCode {
+        match self {
+            Self::Invalid { .. } => StatusCode::BAD_REQUEST,
+            Self::Unauthorized(_) => StatusCode::UNAUTHORIZED,
+            Self::Forbidden(_) => StatusCode::FORBIDDEN,
+            Self::NotFound(_) => StatusCode::NOT_FOUND,
+            Self::Conflict { .. } => StatusCode::CONFLICT,
+            Self::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            Self::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            Self::RateLimited(_) => StatusCode::TOO_MANY_REQUESTS,
+            Self::Overloaded(..) => StatusCode::SERVICE_UNAVAILABLE,
+            Self::StorageFull(_) => StatusCode::INSUFFICIENT_STORAGE,
+            Self::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    /// The envelope's `error` code.
+    pub fn code(&self) -> &'static str {
+        match self {
+            Self::Invalid { code, .. } => code,
+            Self::Unauthorized(_) => "unauthorized",
+            Self::Forbidden(_) => "forbidden",
+            Self::NotFound(_) => "not_found",
+            Self::Conflict { .. } => "conflict",
+            Self::TooLarge(_) => "payload_too_large",
+            Self::UnsupportedMediaType(_) => "unsupported_media_type",
+            Self::RateLimited(_) => "rate_limited",
+            Self::Overloaded(..) => "overloaded",
+            Self::StorageFull(_) => "storage_full",
+            Self::Internal(_) => "internal",
+        }
+    }
+
+    /// The envelope, as the client sees it (internals replaced by a generic detail).
+    pub fn body(&self) -> ErrorBody {
+        let (detail, field) = match self {
+            Self::Internal(_) => ("internal server error".to_string(), None),
+            Self::Invalid { field, .. } | Self::Conflict { field, .. } => {
+                (self.to_string(), field.clone())
+            }
+            _ => (self.to_string(), None),
+        };
+        ErrorBody {
+            error: self.code().to_string(),
+            detail,
+            field,
+        }
+    }
+
+    fn retry_after(&self) -> Option<Duration> {
+        match self {
+            Self::RateLimited(d) | Self::Overloaded(_, d) | Self::StorageFull(d) => Some(*d),
+            _ => None,
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        if let Self::Internal(e) = &self {
+            tracing::error!(error = ?e, "request failed");
+        } else {
+            tracing::debug!(status = %self.status(), error = %self, "request refused");
+        }
+        let mut response = (self.status(), axum::Json(self.body())).into_response();
+        if let Some(d) = self.retry_after() {
+            let secs = d.as_secs().max(1).to_string();
+            if let Ok(v) = HeaderValue::from_str(&secs) {
+                response.headers_mut().insert(header::RETRY_AFTER, v);
+            }
+        }
+        response
+    }
+}
+
+/// A JSON body extractor whose rejection is the [`ApiError`] envelope, so malformed JSON,
+/// a wrong content type or an oversized body get the same error shape as everything else.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ApiJson<T>(pub T);
+
+impl<S, T> FromRequest<S> for ApiJson<T>
+where
+    axum::Json<T>: FromRequest<S, Rejection = JsonRejection>,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
+        match axum::Json::<T>::from_request(req, state).await {
+            Ok(axum::Json(value)) => Ok(Self(value)),
+            Err(rejection) => Err(from_json_rejection(rejection)),
+        }
+    }
+}
+
+impl<T: Serialize> IntoResponse for ApiJson<T> {
+    fn into_response(self) -> Response {
+        axum::Json(self.0).into_response()
+    }
+}
+
+fn from_json_rejection(rejection: JsonRejection) -> ApiError {
+    let text = rejection.body_text();
+    if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        return ApiError::TooLarge("the request body is over the size limit".into());
+    }
+    match rejection {
+        JsonRejection::MissingJsonContentType(_) => {
+            ApiError::UnsupportedMediaType("expected Content-Type: application/json".into())
+        }
+        JsonRejection::JsonDataError(_) => {
+            let detail = strip_prefix(&text);
+            ApiError::Invalid {
+                code: "invalid_json",
+                field: serde_path(&detail),
+                detail,
+            }
+        }
+        _ => ApiError::Invalid {
+            code: "invalid_json",
+            field: None,
+            detail: strip_prefix(&text),
+        },
+    }
+}
+
+/// Drops axum's "Failed to ...: " preamble.
+fn strip_prefix(text: &str) -> String {
+    for prefix in [
+        "Failed to deserialize the JSON body into the target type: ",
+        "Failed to parse the request body as JSON: ",
+    ] {
+        if let Some(rest) = text.strip_prefix(prefix) {
+            return rest.to_string();
+        }
+    }
+    text.to_string()
+}
+
+/// The serde path at the start of a data error (`episodes[0].actions[2]: invalid value ...`).
+fn serde_path(detail: &str) -> Option<String> {
+    let (path, _) = detail.split_once(": ")?;
+    let plausible = !path.is_empty()
+        && path
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '[' | ']' | '?'));
+    (plausible && path != ".").then(|| path.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_serde_path_is_read_as_the_field() {
+        assert_eq!(
+            serde_path("episodes[0].actions[2]: invalid value: integer `-1`"),
+            Some("episodes[0].actions[2]".into())
+        );
+        assert_eq!(serde_path("missing field `episodes` at line 1"), None);
+    }
+
+    #[test]
+    fn internal_errors_never_show_their_cause() {
+        let e = ApiError::Internal(anyhow::anyhow!("secret path /var/db"));
+        let body = e.body();
+        assert_eq!(body.error, "internal");
+        assert!(!body.detail.contains("secret"));
+    }
+}
+
+/// A path extractor whose rejection is the envelope (`400 invalid_request`).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ApiPath<T>(pub T);
+
+impl<S, T> axum::extract::FromRequestParts<S> for ApiPath<T>
+where
+    T: serde::de::DeserializeOwned + Send,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        state: &S,
+    ) -> Result<Self, Self::Rejection> {
+        axum::extract::Path::<T>::from_request_parts(parts, state)
+            .await
+            .map(|axum::extract::Path(v)| Self(v))
+            .map_err(|r| ApiError::Invalid {
+                code: "invalid_request",
+                field: None,
+                detail: r.body_text(),
+            })
+    }
+}
+
+/// A query-string extractor whose rejection is the envelope (`400 invalid_request`).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ApiQuery<T>(pub T);
+
+impl<S, T> axum::extract::FromRequestParts<S> for ApiQuery<T>
+where
+    T: serde::de::DeserializeOwned,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        state: &S,
+    ) -> Result<Self, Self::Rejection> {
+        axum::extract::Query::<T>::from_request_parts(parts, state)
+            .await
+            .map(|axum::extract::Query(v)| Self(v))
+            .map_err(|r| ApiError::Invalid {
+                code: "invalid_request",
+                field: None,
+                detail: r.body_text(),
+            })
+    }
+}

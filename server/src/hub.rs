@@ -1,0 +1,139 @@
+//! What happened, for whoever listens: Server-Sent Events for the dashboard, policy pushes for
+//! WebSocket agents, and the wake-up signals of the trainer jobs.
+//!
+//! Run summaries are throttled: a change only marks the run dirty, and a ticker sends each
+//! dirty run's summary at most a few times per second.
+
+use std::collections::{HashMap, HashSet};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use sqlx::SqlitePool;
+use tokio::sync::{Notify, broadcast};
+use tokio_util::sync::CancellationToken;
+
+use crate::wire::{MetricEvent, PolicyEvent, RunSummary};
+
+/// How often dirty runs' summaries are sent (so at most ~4 per second per run).
+pub const RUN_EVENT_PERIOD: Duration = Duration::from_millis(250);
+
+/// One event of `GET /api/events`.
+#[derive(Debug, Clone)]
+pub enum ServerEvent {
+    /// A run's counts or trainer state changed.
+    Run(Box<RunSummary>),
+    /// A training iteration was recorded.
+    Metric(Box<MetricEvent>),
+    /// A policy version was published.
+    Policy(PolicyEvent),
+}
+
+impl ServerEvent {
+    /// The SSE event name.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Run(_) => "run",
+            Self::Metric(_) => "metric",
+            Self::Policy(_) => "policy",
+        }
+    }
+
+    /// The SSE data, JSON.
+    pub fn data(&self) -> String {
+        let json = match self {
+            Self::Run(r) => serde_json::to_string(r),
+            Self::Metric(m) => serde_json::to_string(m),
+            Self::Policy(p) => serde_json::to_string(p),
+        };
+        json.unwrap_or_else(|_| "{}".into())
+    }
+}
+
+/// A cheap handle to the event hub.
+#[derive(Clone)]
+pub struct Hub {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    events: broadcast::Sender<ServerEvent>,
+    // std Mutex: held only to insert or drain, never across an await.
+    dirty: Mutex<HashSet<String>>,
+    wakes: Mutex<HashMap<String, Arc<Notify>>>,
+}
+
+impl Default for Hub {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Hub {
+    /// A hub with room for 1024 undelivered events per subscriber.
+    pub fn new() -> Self {
+        Self {
+            inner: Arc::new(Inner {
+                events: broadcast::channel(1024).0,
+                dirty: Mutex::new(HashSet::new()),
+                wakes: Mutex::new(HashMap::new()),
+            }),
+        }
+    }
+
+    /// Every event from now on.
+    pub fn subscribe(&self) -> broadcast::Receiver<ServerEvent> {
+        self.inner.events.subscribe()
+    }
+
+    /// Sends an event to the current subscribers (none is fine).
+    pub fn send(&self, event: ServerEvent) {
+        let _ = self.inner.events.send(event);
+    }
+
+    /// Marks a run's summary as changed.
+    pub fn run_changed(&self, run_id: &str) {
+        if let Ok(mut d) = self.inner.dirty.lock() {
+            d.insert(run_id.to_string());
+        }
+    }
+
+    /// The signal that wakes the run's trainer job.
+    pub fn trainer_signal(&self, run_id: &str) -> Arc<Notify> {
+        let mut wakes = self.inner.wakes.lock().unwrap_or_else(|p| p.into_inner());
+        wakes.entry(run_id.to_string()).or_default().clone()
+    }
+
+    /// Wakes the run's trainer job (a stored permit if it is busy).
+    pub fn wake_trainer(&self, run_id: &str) {
+        self.trainer_signal(run_id).notify_one();
+    }
+
+    /// Sends the summaries of dirty runs every [`RUN_EVENT_PERIOD`] until cancelled.
+    pub async fn send_run_summaries(self, readers: SqlitePool, cancel: CancellationToken) {
+        let mut tick = tokio::time::interval(RUN_EVENT_PERIOD);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                _ = cancel.cancelled() => return,
+                _ = tick.tick() => {}
+            }
+            let dirty: Vec<String> = match self.inner.dirty.lock() {
+                Ok(mut d) => d.drain().collect(),
+                Err(_) => continue,
+            };
+            if dirty.is_empty() || self.inner.events.receiver_count() == 0 {
+                continue;
+            }
+            let Ok(mut conn) = readers.acquire().await else {
+                continue;
+            };
+            for id in dirty {
+                match crate::db::runs::summary(&mut conn, &id).await {
+                    Ok(Some(s)) => self.send(ServerEvent::Run(Box::new(s))),
+                    Ok(None) => {}
+                    Err(e) => tracing::warn!(error = %e, run = %id, "run summary for events"),
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,253 @@
+//! Validation and content digests of incoming episodes, before anything is stored.
+//!
+//! Every number must be finite as an f32 (`1e39` parses to infinity and is refused here), the
+//! shape must fit the run's spec ([`qbatch_core::Episode::new`]), and the optional display
+//! trace must have one finite row per state. The digest decides whether a retry with a known
+//! episode id is the same episode (answered as stored) or a different one (`409`).
+
+use qbatch_core::{Episode, TaskSpec};
+use sha2::{Digest, Sha256};
+
+use crate::error::ApiError;
+use crate::wire::EpisodeUpload;
+
+/// Most numbers in one trace row.
+pub const MAX_TRACE_WIDTH: usize = 16;
+
+/// An episode that passed validation, ready for the writer.
+#[derive(Debug, Clone)]
+pub struct NewEpisode {
+    /// The agent-chosen id, lower-case hyphenated UUID.
+    pub id: String,
+    /// The validated trajectory.
+    pub episode: Episode,
+    /// The version that produced it.
+    pub policy_version: Option<u64>,
+    /// Whether it succeeded, if reported.
+    pub success: Option<bool>,
+    /// Display rows, one per state.
+    pub trace: Option<Vec<Vec<f32>>>,
+    /// SHA-256 of the canonical content.
+    pub digest: [u8; 32],
+}
+
+fn invalid(prefix: &str, field: &str, message: impl std::fmt::Display) -> ApiError {
+    let field = if prefix.is_empty() {
+        field.to_string()
+    } else {
+        format!("{prefix}.{field}")
+    };
+    ApiError::invalid(
+        "invalid_episode",
+        field.clone(),
+        format!("{field}: {message}"),
+    )
+}
+
+/// Validates one uploaded episode against the run's spec; `prefix` names it in errors
+/// (`episodes[3]`).
+pub fn validate_upload(
+    spec: &TaskSpec,
+    upload: EpisodeUpload,
+    prefix: &str,
+) -> Result<NewEpisode, ApiError> {
+    let episode = Episode::new(
+        spec,
+        upload.states,
+        upload.actions,
+        upload.costs,
+        upload.terminal,
+    )
+    .map_err(|e| invalid(prefix, &e.field, &e.message))?;
+    assemble(
+        upload.id.to_string(),
+        episode,
+        upload.policy_version,
+        upload.success,
+        upload.trace,
+        prefix,
+    )
+}
+
+/// Checks the trace and computes the digest of an already validated episode.
+pub fn assemble(
+    id: String,
+    episode: Episode,
+    policy_version: Option<u64>,
+    success: Option<bool>,
+    trace: Option<Vec<Vec<f32>>>,
+    prefix: &str,
+) -> Result<NewEpisode, ApiError> {
+    if let Some(rows) = &trace {
+        check_trace(rows, episode.len() + 1).map_err(|(f, m)| invalid(prefix, &f, m))?;
+    }
+    let digest = digest(&episode, policy_version, success, trace.as_deref());
+    Ok(NewEpisode {
+        id,
+        episode,
+        policy_version,
+        success,
+        trace,
+        digest,
+    })
+}
+
+/// Checks a single state: its size and that every value is finite.
+pub fn check_state(spec: &TaskSpec, state: &[f32]) -> Result<(), String> {
+    if state.len() != spec.state_dim() {
+        return Err(format!(
+            "must have the state size {}, got {}",
+            spec.state_dim(),
+            state.len()
+        ));
+    }
+    match state.iter().position(|x| !x.is_finite()) {
+        Some(j) => Err(format!("[{j}] must be a finite number")),
+        None => Ok(()),
+    }
+}
+
+fn check_trace(rows: &[Vec<f32>], states: usize) -> Result<(), (String, String)> {
+    if rows.len() != states {
+        return Err((
+            "trace".into(),
+            format!("must have one row per state ({states}), got {}", rows.len()),
+        ));
+    }
+    let width = rows.first().map_or(0, Vec::len);
+    if width == 0 || width > MAX_TRACE_WIDTH {
+        return Err((
+            "trace[0]".into(),
+            format!("rows must have 1 to {MAX_TRACE_WIDTH} values, got {width}"),
+        ));
+    }
+    for (i, row) in rows.iter().enumerate() {
+        if row.len() != width {
+            return Err((
+                format!("trace[{i}]"),
+                format!("must have {width} values like trace[0], got {}", row.len()),
+            ));
+        }
+        if let Some(j) = row.iter().position(|x| !x.is_finite()) {
+            return Err((format!("trace[{i}][{j}]"), "must be a finite number".into()));
+        }
+    }
+    Ok(())
+}
+
+/// The canonical content digest: SHA-256 over `qbatch-episode/1\n`, then (little-endian) the
+/// state size u32, the step count u32, every state f32, every action u32, every cost f32,
+/// terminal u8, the policy version (u8 0, or u8 1 and u64), success (u8 0 unknown, 1 false,
+/// 2 true), and the trace (u8 0, or u8 1, rows u32, width u32 and every value f32).
+pub fn digest(
+    episode: &Episode,
+    policy_version: Option<u64>,
+    success: Option<bool>,
+    trace: Option<&[Vec<f32>]>,
+) -> [u8; 32] {
+    let mut h = Sha256::new();
+    h.update(b"qbatch-episode/1\n");
+    h.update((episode.state_dim() as u32).to_le_bytes());
+    h.update((episode.len() as u32).to_le_bytes());
+    for v in episode.states() {
+        h.update(v.to_le_bytes());
+    }
+    for a in episode.actions() {
+        h.update(a.to_le_bytes());
+    }
+    for c in episode.costs() {
+        h.update(c.to_le_bytes());
+    }
+    h.update([u8::from(episode.terminal())]);
+    match policy_version {
+        None => h.update([0u8]),
+        Some(v) => {
+            h.update([1u8]);
+            h.update(v.to_le_bytes());
+        }
+    }
+    h.update([match success {
+        None => 0u8,
+        Some(false) => 1,
+        Some(true) => 2,
+    }]);
+    match trace {
+        None => h.update([0u8]),
+        Some(rows) => {
+            h.update([1u8]);
+            h.update((rows.len() as u32).to_le_bytes());
+            h.update((rows.first().map_or(0, Vec::len) as u32).to_le_bytes());
+            for v in rows.iter().flatten() {
+                h.update(v.to_le_bytes());
+            }
+        }
+    }
+    h.finalize().into()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use qbatch_core::presets;
+    use uuid::Uuid;
+
+    fn upload() -> EpisodeUpload {
+        EpisodeUpload {
+            id: Uuid::new_v4(),
+            states: vec![vec![1.0, 0.0], vec![0.9, 0.5], vec![0.8, 0.5]],
+            actions: vec![1, 2],
+            costs: vec![0.01, 0.01],
+            terminal: false,
+            policy_version: None,
+            success: Some(false),
+            trace: None,
+        }
+    }
+
+    #[test]
+    fn an_infinite_f32_is_named_with_its_episode() {
+        let mut u = upload();
+        u.costs[1] = f32::INFINITY;
+        let e = validate_upload(&presets::rotate(), u, "episodes[4]").unwrap_err();
+        assert_eq!(e.body().field.as_deref(), Some("episodes[4].costs[1]"));
+    }
+
+    #[test]
+    fn a_trace_needs_one_finite_row_per_state() {
+        let spec = presets::rotate();
+        let mut u = upload();
+        u.trace = Some(vec![vec![0.0; 6]; 2]);
+        let e = validate_upload(&spec, u, "").unwrap_err();
+        assert_eq!(e.body().field.as_deref(), Some("trace"));
+        let mut u = upload();
+        u.trace = Some(vec![
+            vec![0.0; 6],
+            vec![0.0; 6],
+            vec![0.0, f32::NAN, 0., 0., 0., 0.],
+        ]);
+        let e = validate_upload(&spec, u, "").unwrap_err();
+        assert_eq!(e.body().field.as_deref(), Some("trace[2][1]"));
+        let mut u = upload();
+        u.trace = Some(vec![vec![0.0; 6]; 3]);
+        assert!(validate_upload(&spec, u, "").is_ok());
+    }
+
+    #[test]
+    fn the_digest_changes_with_any_field() {
+        let spec = presets::rotate();
+        let base = validate_upload(&spec, upload(), "").unwrap();
+        let mut u = upload();
+        u.terminal = true;
+        assert_ne!(validate_upload(&spec, u, "").unwrap().digest, base.digest);
+        let mut u = upload();
+        u.success = Some(true);
+        assert_ne!(validate_upload(&spec, u, "").unwrap().digest, base.digest);
+        let mut u = upload();
+        u.costs[0] = 0.02;
+        assert_ne!(validate_upload(&spec, u, "").unwrap().digest, base.digest);
+        assert_eq!(
+            validate_upload(&spec, upload(), "").unwrap().digest,
+            base.digest
+        );
+    }
+}

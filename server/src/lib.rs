@@ -1,0 +1,163 @@
+//! The qbatch training server: durable episode ingestion, the background fitted-Q trainer,
+//! versioned policies and the dashboard's API.
+//!
+//! [`Application::build`] opens the store, binds the listener (port 0 picks a free port) and
+//! starts the writer and the trainer; [`Application::run_until`] serves until a shutdown
+//! future completes, then finishes in-flight commits. `main.rs` is a thin command line over it,
+//! and the tests start the same application in-process.
+//!
+//! Layout:
+//! - [`settings`]: the configuration; [`error`]: the one API error type and its JSON envelope.
+//! - [`api`]: the routes, one module per resource; [`wire`]: their JSON types.
+//! - [`auth`]: bearer tokens (SHA-256 digests, constant-time) and per-token rate limits.
+//! - [`state`]: the handlers' shared state and access checks.
+//! - [`db`]: the SQLite store (WAL, `synchronous=FULL`), one module per table group.
+//! - [`writer`]: the single writer task with group commit.
+//! - [`ingest`]: validation and content digests of incoming episodes.
+//! - [`trainer`]: one background training job per run.
+//! - [`hub`]: events for the dashboard (SSE) and policy pushes for agents.
+
+pub mod api;
+pub mod auth;
+pub mod db;
+pub mod error;
+pub mod hub;
+pub mod ingest;
+pub mod settings;
+pub mod state;
+pub mod trainer;
+pub mod wire;
+pub mod writer;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use anyhow::Context;
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+
+pub use settings::{Limits, Settings};
+use state::AppState;
+
+/// A built server, listening but not yet serving.
+pub struct Application {
+    listener: TcpListener,
+    state: AppState,
+    writer_task: tokio::task::JoinHandle<()>,
+}
+
+impl Application {
+    /// Opens and migrates the database, binds the listener, starts the writer and the trainer.
+    pub async fn build(settings: Settings) -> anyhow::Result<Self> {
+        if settings.admin_token.trim().is_empty() {
+            anyhow::bail!("an admin token is required");
+        }
+        let store = db::open(&settings.database, settings.max_db_pages).await?;
+        tracing::info!(
+            sqlite = %store.sqlite_version,
+            database = %settings.database.display(),
+            "store open (WAL, synchronous=FULL)"
+        );
+        let listener = TcpListener::bind(settings.bind)
+            .await
+            .with_context(|| format!("binding {}", settings.bind))?;
+        let hub = hub::Hub::new();
+        let (writer, writer_task) =
+            writer::Writer::start(store.writer, settings.limits.write_queue, hub.clone());
+        let cancel = CancellationToken::new();
+        let tracker = TaskTracker::new();
+        let trainer = trainer::Trainer::new(
+            store.readers.clone(),
+            writer.clone(),
+            hub.clone(),
+            settings.fit_threads,
+            settings.max_concurrent_fits,
+            cancel.clone(),
+            tracker.clone(),
+            settings.trainer_enabled,
+        );
+        let admin_digest = auth::digest(&settings.admin_token);
+        let mut settings = settings;
+        settings.admin_token.clear();
+        let state = AppState::new(
+            store.readers,
+            writer,
+            hub,
+            Arc::new(settings),
+            admin_digest,
+            trainer,
+            cancel,
+            tracker,
+            store.sqlite_version.into(),
+        );
+        for id in db::runs::ids(&state.readers).await? {
+            state.trainer.start_job(&id);
+        }
+        tokio::spawn(
+            state
+                .hub
+                .clone()
+                .send_run_summaries(state.readers.clone(), state.cancel.clone()),
+        );
+        Ok(Self {
+            listener,
+            state,
+            writer_task,
+        })
+    }
+
+    /// The address the server listens on.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.listener
+            .local_addr()
+            .expect("a bound listener has an address")
+    }
+
+    /// The trainer, for tests that drive it step by step.
+    pub fn trainer(&self) -> trainer::Trainer {
+        self.state.trainer.clone()
+    }
+
+    /// The bundled SQLite version.
+    pub fn sqlite_version(&self) -> &str {
+        &self.state.sqlite_version
+    }
+
+    /// Serves until `shutdown` completes; then stops the trainer jobs and WebSocket sessions,
+    /// lets in-flight requests finish, and waits for the writer to commit what was queued.
+    pub async fn run_until(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> anyhow::Result<()> {
+        let Self {
+            listener,
+            state,
+            writer_task,
+        } = self;
+        let cancel = state.cancel.clone();
+        let tracker = state.tracker.clone();
+        let readers = state.readers.clone();
+        let app = api::router(state);
+        let stop = cancel.clone();
+        tokio::spawn(async move {
+            shutdown.await;
+            stop.cancel();
+        });
+        tracing::info!(address = %listener.local_addr()?, "serving");
+        let served = axum::serve(listener, app)
+            .with_graceful_shutdown(cancel.clone().cancelled_owned())
+            .await;
+        cancel.cancel();
+        tracker.close();
+        tracker.wait().await;
+        // Every writer handle is gone now; the writer drains its queue and stops.
+        if let Err(e) = writer_task.await {
+            tracing::error!(error = %e, "the writer task failed");
+        }
+        readers.close().await;
+        tracing::info!("stopped");
+        served.context("serving")
+    }
+}

@@ -1,0 +1,151 @@
+//! The state every handler shares, and the access checks on it.
+
+use std::collections::HashMap;
+use std::sync::{Arc, RwLock};
+
+use axum::http::HeaderMap;
+use qbatch_core::TaskSpec;
+use sqlx::SqlitePool;
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+
+use crate::auth::{self, RateLimiter};
+use crate::db;
+use crate::error::ApiError;
+use crate::hub::Hub;
+use crate::settings::Settings;
+use crate::trainer::Trainer;
+use crate::writer::Writer;
+
+/// Cheap handles, cloned into every handler.
+#[derive(Clone)]
+pub struct AppState {
+    /// Read-only connections.
+    pub readers: SqlitePool,
+    /// The group-commit writer.
+    pub writer: Writer,
+    /// Events for the dashboard and agents.
+    pub hub: Hub,
+    /// The configuration (the admin token itself is not kept).
+    pub settings: Arc<Settings>,
+    /// SHA-256 of the admin token.
+    pub admin_digest: [u8; 32],
+    /// Per-token request limits.
+    pub limiter: Arc<RateLimiter>,
+    /// The background trainer.
+    pub trainer: Trainer,
+    /// Cancelled when the server shuts down.
+    pub cancel: CancellationToken,
+    /// Long-lived tasks (WebSocket sessions, trainer jobs) to wait for at shutdown.
+    pub tracker: TaskTracker,
+    /// The bundled SQLite version.
+    pub sqlite_version: Arc<str>,
+    /// Run specs by id (specs never change, so this cache never goes stale).
+    specs: Arc<RwLock<HashMap<String, Arc<TaskSpec>>>>,
+}
+
+/// What an agent token gives access to.
+#[derive(Debug, Clone)]
+pub struct AgentAccess {
+    /// The run.
+    pub run_id: String,
+    /// Its spec.
+    pub spec: Arc<TaskSpec>,
+}
+
+impl AppState {
+    /// Assembles the state.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        readers: SqlitePool,
+        writer: Writer,
+        hub: Hub,
+        settings: Arc<Settings>,
+        admin_digest: [u8; 32],
+        trainer: Trainer,
+        cancel: CancellationToken,
+        tracker: TaskTracker,
+        sqlite_version: Arc<str>,
+    ) -> Self {
+        let limits = settings.limits;
+        Self {
+            readers,
+            writer,
+            hub,
+            settings,
+            admin_digest,
+            limiter: Arc::new(RateLimiter::new(
+                limits.requests_per_second,
+                limits.request_burst,
+            )),
+            trainer,
+            cancel,
+            tracker,
+            sqlite_version,
+            specs: Arc::default(),
+        }
+    }
+
+    /// Requires the admin token.
+    pub fn admin(&self, headers: &HeaderMap) -> Result<(), ApiError> {
+        let d = auth::digest(auth::bearer(headers)?);
+        if !auth::same_digest(&d, &self.admin_digest) {
+            return Err(ApiError::Unauthorized(
+                "this endpoint needs the admin token".into(),
+            ));
+        }
+        self.limiter.check(&d)
+    }
+
+    /// Requires read access: open by default, else the admin token.
+    pub fn reader(&self, headers: &HeaderMap) -> Result<(), ApiError> {
+        if self.settings.open_reads {
+            Ok(())
+        } else {
+            self.admin(headers)
+        }
+    }
+
+    /// The run's spec; `404` for an unknown run.
+    pub async fn spec(&self, run_id: &str) -> Result<Arc<TaskSpec>, ApiError> {
+        if let Some(s) = self.specs.read().ok().and_then(|m| m.get(run_id).cloned()) {
+            return Ok(s);
+        }
+        let not_found = || ApiError::NotFound(format!("no run {run_id}"));
+        if uuid::Uuid::parse_str(run_id).is_err() {
+            return Err(not_found());
+        }
+        let run = db::runs::get(&self.readers, run_id)
+            .await?
+            .ok_or_else(not_found)?;
+        let spec = Arc::new(run.spec);
+        if let Ok(mut m) = self.specs.write() {
+            m.insert(run_id.to_string(), spec.clone());
+        }
+        Ok(spec)
+    }
+
+    /// Requires this run's agent token: `401` without a valid token, `404` for an unknown run,
+    /// `403` for a token of another run (or the admin token).
+    pub async fn agent(&self, headers: &HeaderMap, run_id: &str) -> Result<AgentAccess, ApiError> {
+        let d = auth::digest(auth::bearer(headers)?);
+        let spec = self.spec(run_id).await?;
+        let stored = db::runs::token_digest(&self.readers, run_id)
+            .await?
+            .ok_or_else(|| ApiError::NotFound(format!("no run {run_id}")))?;
+        if !auth::same_digest(&d, &stored) {
+            let known = auth::same_digest(&d, &self.admin_digest)
+                || db::runs::token_known(&self.readers, &d).await?;
+            return Err(if known {
+                ApiError::Forbidden("this token is not an agent token of this run".into())
+            } else {
+                ApiError::Unauthorized("unknown token".into())
+            });
+        }
+        self.limiter.check(&d)?;
+        Ok(AgentAccess {
+            run_id: run_id.to_string(),
+            spec,
+        })
+    }
+}
