@@ -42,12 +42,12 @@ impl Default for Dribbler {
             kd: 0.15,
             max_omega: 3.0,
             cruise_speed: 2.5,
-            turn_speed: 1.0,
-            lateral_budget: 4.4,
-            pull_budget: 2.4,
+            turn_speed: 0.6,
+            lateral_budget: 4.9,
+            pull_budget: 3.15,
             reach: 0.36,
             brake_budget: 1.5,
-            omega_step: 0.5,
+            omega_step: 0.4,
             cycle_s: 0.033,
         }
     }

@@ -47,9 +47,9 @@ impl Default for BallParams {
             rolling_decel: 0.4,
             grab_speed_max: 1.5,
             grabber_half_width: 0.07,
-            pull_accel_max: 3.0,
-            lateral_accel_max: 5.5,
-            grip_variation: 0.3,
+            pull_accel_max: 4.5,
+            lateral_accel_max: 7.0,
+            grip_variation: 0.4,
             restitution: 0.5,
         }
     }
@@ -489,8 +489,8 @@ mod tests {
     fn pushing_the_ball_forward_always_holds_but_pulling_is_limited() {
         let ball = Ball::new(BallParams::default(), Vec2::default()).unwrap();
         assert!(ball.grip_holds(Vec2::new(0.0, 50.0)));
-        assert!(ball.grip_holds(Vec2::new(0.0, -2.5)));
-        assert!(!ball.grip_holds(Vec2::new(0.0, -3.5)));
+        assert!(ball.grip_holds(Vec2::new(0.0, -4.0)));
+        assert!(!ball.grip_holds(Vec2::new(0.0, -5.0)));
     }
 
     #[test]

@@ -11,6 +11,7 @@ use super::pass::Pass;
 use super::rotate::Rotate;
 use super::runner::{EpisodeRun, Summary, hand_coded, summarise};
 use crate::controllers::{Dribbler, Receiver, RotationPd};
+use crate::sim::BallParams;
 
 fn runs(task: &mut dyn Task, seeds: std::ops::Range<u64>) -> (Vec<EpisodeRun>, Summary) {
     let runs: Vec<_> = seeds.map(|s| hand_coded(task, s, false)).collect();
@@ -47,13 +48,14 @@ fn calibration_sweep_rotation_pd() {
 #[test]
 #[ignore]
 fn calibration_sweep_dribbler() {
-    for margin in [0.7f32, 0.75, 0.8, 0.85] {
-        for turn_speed in [0.6f32, 0.8, 1.0] {
-            for omega_step in [0.3f32, 0.5, 0.7] {
+    for margin in [0.6f32, 0.65, 0.7, 0.75, 0.8] {
+        for turn_speed in [0.6f32, 1.0] {
+            for omega_step in [0.2f32, 0.3, 0.4] {
                 let mut task = Dribble::fixed_turn(PI);
+                let nominal = BallParams::default();
                 task.set_controller(Dribbler {
-                    lateral_budget: 5.5 * margin,
-                    pull_budget: 3.0 * margin,
+                    lateral_budget: nominal.lateral_accel_max * margin,
+                    pull_budget: nominal.pull_accel_max * margin,
                     turn_speed,
                     omega_step,
                     ..Dribbler::default()
@@ -109,4 +111,45 @@ fn calibration_report() {
     println!("pass, seeds 0..1000: {s:?}");
     let (_, s) = runs(&mut Dribble::fixed_turn(PI), 0..1000);
     println!("dribble 180°, seeds 0..1000: {s:?}");
+}
+
+/// How fast a 180° turn can be with the dribble task's own action set: a scripted policy over
+/// the six actions (not a baseline; a check that the goal "0.85 × the hand-coded cycles" is
+/// within the action set's reach on this simulator).
+#[test]
+#[ignore]
+fn calibration_action_set_reach() {
+    for (slow, orbit_until) in [
+        (1.6f32, 0.6f32),
+        (1.8, 0.6),
+        (2.0, 0.6),
+        (1.8, 0.3),
+        (1.8, 1.0),
+    ] {
+        let mut task = Dribble::fixed_turn(PI);
+        let runs: Vec<_> = (1000..1300)
+            .map(|seed| {
+                super::runner::run(&mut task, seed, false, |t| {
+                    let obs = t.observation();
+                    let (e, vy) = (obs[0], obs[2]);
+                    // Straight once on heading; ⟨0, 2, 2⟩ near the end of the turn or while fast;
+                    // then swing around the ball with ⟨1, 1, 3⟩.
+                    let action = if e < 0.15 {
+                        0
+                    } else if e < orbit_until || vy > slow {
+                        1
+                    } else {
+                        4
+                    };
+                    t.action_control(action)
+                })
+            })
+            .collect();
+        let s = summarise(&runs);
+        println!(
+            "scripted slow {slow} orbit_until {orbit_until}: lost {:.3} turn_cycles {:.1}",
+            s.value("ball_lost").unwrap_or(f64::NAN),
+            s.value("turn_cycles").unwrap_or(f64::NAN)
+        );
+    }
 }
