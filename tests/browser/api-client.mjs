@@ -112,10 +112,14 @@ export class Api {
     return created;
   }
 
-  /** Stores synthetic rotation episode number `n` with the run's agent token. */
-  uploadEpisode(created, n) {
+  /**
+   * Stores synthetic rotation episode number `n` with the run's agent token, as collected with
+   * `policyVersion` (the server measures each version's cost from the episodes it produced).
+   */
+  uploadEpisode(created, n, policyVersion = null) {
+    const episode = { ...rotationEpisode(n), policy_version: policyVersion };
     return this.request('POST', `/api/runs/${created.id}/episodes`, {
-      token: created.agent_token, body: { episodes: [rotationEpisode(n)] },
+      token: created.agent_token, body: { episodes: [episode] },
     });
   }
 

@@ -80,7 +80,8 @@ async function plotted(page, chart) {
 /** Stores one episode and waits for the trainer to turn it into the next iteration. */
 async function addIteration(run) {
   const before = (await api.metrics(run.id)).length;
-  await api.uploadEpisode(run, before);
+  const { policy_version: version } = await api.run(run.id);
+  await api.uploadEpisode(run, before, version);
   return waitFor(`iteration ${before + 1} of run ${run.id}`, 60_000, async () => {
     const metrics = await api.metrics(run.id);
     return metrics.length > before ? metrics : null;
@@ -137,6 +138,8 @@ test('the overview lists every run with its counts and a sparkline', async () =>
 test('the run page draws one point per stored iteration with the stored values', async () => {
   const metrics = await api.metrics(runA.id);
   assert.equal(metrics.length, ITERATIONS_A, 'one metric per phase');
+  assert.ok(metrics.every((m) => typeof m.mean_cost_per_cycle === 'number'),
+    `every iteration has a measured cost per cycle: ${JSON.stringify(metrics.map((m) => m.mean_cost_per_cycle))}`);
   const page = await newPage();
   await open(page, `#/runs/${runA.id}`);
   const curve = page.locator('figure[data-chart="learning-curve"]');

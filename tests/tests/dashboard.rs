@@ -9,7 +9,7 @@
 //! installs both. Without them this test fails, unless `QBATCH_SKIP_BROWSER_TESTS=1` is set.
 
 use std::io::{Read, Write as _};
-use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::net::{SocketAddr, TcpStream};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::thread::sleep;
@@ -147,10 +147,11 @@ fn build_server(root: &Path) -> PathBuf {
     binary
 }
 
-/// A loopback port nobody listens on right now.
-fn free_port() -> u16 {
-    let listener = TcpListener::bind("127.0.0.1:0").expect("a free loopback port");
-    listener.local_addr().expect("a bound address").port()
+/// The address in the server's `listening on http://ADDR` line, once it has printed it.
+fn listening_address(log: &str) -> Option<SocketAddr> {
+    log.lines()
+        .find_map(|line| line.trim().strip_prefix("listening on http://"))
+        .and_then(|addr| addr.trim().parse().ok())
 }
 
 /// The HTTP status of `GET path`, or None when nothing answers.
@@ -176,7 +177,7 @@ fn dashboard_pages_show_the_stored_runs_in_a_real_browser() {
         );
         return;
     }
-    // Arrange: prerequisites, the server binary, a fresh database, a free port.
+    // Arrange: prerequisites, the server binary, a fresh database, a port the server picks.
     let root = repo_root();
     let chromium = match browser_prerequisites(&root) {
         Ok(path) => path,
@@ -185,7 +186,6 @@ fn dashboard_pages_show_the_stored_runs_in_a_real_browser() {
     let server_bin = build_server(&root);
     let data = tempfile::tempdir().expect("a temporary directory");
     let db = data.path().join("dashboard.sqlite");
-    let addr: SocketAddr = ([127, 0, 0, 1], free_port()).into();
     let admin_token = format!("dashboard-test-{}", std::process::id());
     let artifacts = profile_dir()
         .parent()
@@ -193,39 +193,53 @@ fn dashboard_pages_show_the_stored_runs_in_a_real_browser() {
         .join("browser-artifacts");
 
     let quiet = std::env::var_os("TEST_LOG").is_none();
-    let output = || {
-        if quiet {
-            Stdio::null()
-        } else {
-            Stdio::inherit()
-        }
-    };
+    std::fs::create_dir_all(&artifacts).expect("the artifacts folder can be created");
+    // The server logs to stdout; its log is kept beside the screenshots.
+    let server_log_path = artifacts.join("server.log");
+    let server_log =
+        std::fs::File::create(&server_log_path).expect("the server log can be created");
     let mut server = ChildGuard {
         name: "qbatch-server",
         child: Command::new(&server_bin)
             .arg("--db")
             .arg(&db)
             .arg("--bind")
-            .arg(addr.to_string())
+            .arg("127.0.0.1:0")
             .arg("--web-dir")
             .arg(root.join("web"))
             .arg("--admin-token")
             .arg(&admin_token)
-            .stdout(output())
-            .stderr(output())
+            .stdout(Stdio::from(
+                server_log.try_clone().expect("a second handle on the log"),
+            ))
+            .stderr(Stdio::from(server_log))
             .spawn()
             .unwrap_or_else(|err| panic!("starting {}: {err}", server_bin.display())),
     };
+    let server_log = || std::fs::read_to_string(&server_log_path).unwrap_or_default();
     let deadline = Instant::now() + SERVER_START;
-    while http_status(addr, "/api/runs") != Some(200) {
+    let addr = loop {
+        if let Some(addr) = listening_address(&server_log()) {
+            break addr;
+        }
         if let Some(status) = server.wait_timeout(Duration::ZERO) {
             panic!(
-                "qbatch-server exited before answering ({status}); run with TEST_LOG=1 to see its log"
+                "qbatch-server exited before listening ({status}); its log:\n{}",
+                server_log()
             );
         }
         assert!(
             Instant::now() < deadline,
-            "qbatch-server did not answer GET /api/runs on {addr} within {SERVER_START:?}"
+            "qbatch-server did not say where it listens within {SERVER_START:?}; its log:\n{}",
+            server_log()
+        );
+        sleep(Duration::from_millis(50));
+    };
+    while http_status(addr, "/api/runs") != Some(200) {
+        assert!(
+            Instant::now() < deadline,
+            "qbatch-server did not answer GET /api/runs on {addr} within {SERVER_START:?}; its log:\n{}",
+            server_log()
         );
         sleep(Duration::from_millis(100));
     }
@@ -236,7 +250,6 @@ fn dashboard_pages_show_the_stored_runs_in_a_real_browser() {
     );
 
     // Act: the browser test drives the pages; its report goes to a log shown on failure.
-    std::fs::create_dir_all(&artifacts).expect("the artifacts folder can be created");
     let log_path = artifacts.join("dashboard-test.log");
     let log = std::fs::File::create(&log_path).expect("the browser test's log can be created");
     let mut browser = ChildGuard {
@@ -261,7 +274,7 @@ fn dashboard_pages_show_the_stored_runs_in_a_real_browser() {
     // Assert.
     let report = std::fs::read_to_string(&log_path).unwrap_or_default();
     if !quiet {
-        eprintln!("{report}");
+        eprintln!("{report}\n--- server log ---\n{}", server_log());
     }
     match status {
         Some(status) => assert!(
