@@ -11,6 +11,7 @@ use serde_json::json;
 use crate::compare::{self, CompareConfig};
 use crate::evaluation::{evaluate_hand_coded, evaluate_policy, start_seeds};
 use crate::experiment::{self, ExperimentConfig};
+use crate::figures::{self, FigurePolicies};
 use crate::tasks;
 
 /// The qbatch robot agent: simulated robots, in-process learning experiments, evaluation.
@@ -112,6 +113,27 @@ enum Command {
         #[arg(long, default_value = "compare-rules")]
         out: PathBuf,
     },
+    /// Draws the learned-versus-hand-coded figures (paper Figs. 5, 9, 12) as SVG plus CSV.
+    Figures {
+        /// Output directory.
+        #[arg(long, default_value = "figures")]
+        out: PathBuf,
+        /// A rotation policy document (without one, only the baseline is drawn).
+        #[arg(long)]
+        rotate_policy: Option<PathBuf>,
+        /// A dribbling policy document.
+        #[arg(long)]
+        dribble_policy: Option<PathBuf>,
+        /// A pass-receiving policy document.
+        #[arg(long)]
+        pass_policy: Option<PathBuf>,
+        /// Seed of the starts.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Joins a run on a server: runs the newest policy every control cycle, records episodes
+    /// durably and sends them (see `docs/real-robot.md`).
+    Run(crate::agent::args::RunArgs),
 }
 
 /// Runs the command line.
@@ -226,5 +248,23 @@ pub fn main() -> anyhow::Result<()> {
             );
             Ok(())
         }
+        Command::Figures {
+            out,
+            rotate_policy,
+            dribble_policy,
+            pass_policy,
+            seed,
+        } => {
+            let policies = FigurePolicies {
+                rotate: rotate_policy,
+                dribble: dribble_policy,
+                pass: pass_policy,
+            };
+            for path in figures::write_all(&out, &policies, seed)? {
+                println!("{}", path.display());
+            }
+            Ok(())
+        }
+        Command::Run(args) => crate::agent::run_blocking(args),
     }
 }

@@ -10,14 +10,19 @@
 //!   per task, behind the [`tasks::Task`] trait; `controllers`: the hand-coded baselines.
 //! - [`rollout`]: one episode with a controller; [`evaluation`]: a controller on fixed starts.
 //! - [`experiment`]: in-process learning (collect, fit, evaluate); [`compare`]: the paper's
-//!   Fig. 7 protocol for both update rules.
+//!   Fig. 7 protocol for both update rules; [`figures`]: the learned-versus-hand-coded figures.
+//! - [`robot`]: the `Robot` trait (observe, act, reset) and the simulated robot; [`agent`]: the
+//!   networked agent (`robot-agent run`): control loop, outbox, uplink, policy verification.
 //! - [`cli`]: the command line.
 
+pub mod agent;
 pub mod cli;
 pub mod compare;
 pub mod controllers;
 pub mod evaluation;
 pub mod experiment;
+pub mod figures;
+pub mod robot;
 pub mod rollout;
 pub mod sim;
 pub mod tasks;
