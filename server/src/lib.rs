@@ -46,6 +46,7 @@ pub struct Application {
     listener: TcpListener,
     state: AppState,
     writer_task: tokio::task::JoinHandle<()>,
+    writer_stop: CancellationToken,
 }
 
 impl Application {
@@ -64,8 +65,13 @@ impl Application {
             .await
             .with_context(|| format!("binding {}", settings.bind))?;
         let hub = hub::Hub::new();
-        let (writer, writer_task) =
-            writer::Writer::start(store.writer, settings.limits.write_queue, hub.clone());
+        let writer_stop = CancellationToken::new();
+        let (writer, writer_task) = writer::Writer::start(
+            store.writer,
+            settings.limits.write_queue,
+            hub.clone(),
+            writer_stop.clone(),
+        );
         let cancel = CancellationToken::new();
         let tracker = TaskTracker::new();
         let trainer = trainer::Trainer::new(
@@ -105,6 +111,7 @@ impl Application {
             listener,
             state,
             writer_task,
+            writer_stop,
         })
     }
 
@@ -135,6 +142,7 @@ impl Application {
             listener,
             state,
             writer_task,
+            writer_stop,
         } = self;
         let cancel = state.cancel.clone();
         let tracker = state.tracker.clone();
@@ -152,7 +160,8 @@ impl Application {
         cancel.cancel();
         tracker.close();
         tracker.wait().await;
-        // Every writer handle is gone now; the writer drains its queue and stops.
+        // Nothing submits any more: the writer commits and answers its queue, then stops.
+        writer_stop.cancel();
         if let Err(e) = writer_task.await {
             tracing::error!(error = %e, "the writer task failed");
         }

@@ -17,6 +17,7 @@ use std::time::Duration;
 use qbatch_core::TaskSpec;
 use sqlx::SqliteConnection;
 use tokio::sync::{mpsc, oneshot};
+use tokio_util::sync::CancellationToken;
 
 use crate::db::{self, episodes, metrics, policies, runs};
 use crate::error::ApiError;
@@ -227,15 +228,17 @@ pub struct Writer {
 }
 
 impl Writer {
-    /// Starts the writer task over `conn`; it ends when every handle is dropped, after
-    /// committing and answering what was queued.
+    /// Starts the writer task over `conn`. It ends when `stop` is cancelled (or every handle
+    /// is dropped), after committing and answering what was already queued; later commands
+    /// are refused with [`WriteError::Closed`].
     pub fn start(
         conn: SqliteConnection,
         queue: usize,
         hub: Hub,
+        stop: CancellationToken,
     ) -> (Self, tokio::task::JoinHandle<()>) {
         let (tx, rx) = mpsc::channel(queue.max(1));
-        let task = tokio::spawn(run(conn, rx, hub));
+        let task = tokio::spawn(run(conn, rx, hub, stop));
         (Self { tx }, task)
     }
 
@@ -374,12 +377,28 @@ async fn exec(conn: &mut SqliteConnection, sql: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-async fn run(mut conn: SqliteConnection, mut rx: mpsc::Receiver<Command>, hub: Hub) {
+async fn run(
+    mut conn: SqliteConnection,
+    mut rx: mpsc::Receiver<Command>,
+    hub: Hub,
+    stop: CancellationToken,
+) {
     let early_ack = ack_before_commit();
     if early_ack {
         tracing::warn!("failpoint ack-before-commit is active: acknowledgements are NOT durable");
     }
-    while let Some(first) = rx.recv().await {
+    let mut closing = false;
+    loop {
+        let next = tokio::select! {
+            c = rx.recv() => c,
+            _ = stop.cancelled(), if !closing => {
+                // Refuse new commands; what is queued is still received, committed and answered.
+                rx.close();
+                closing = true;
+                continue;
+            }
+        };
+        let Some(first) = next else { break };
         let mut group = vec![first];
         while group.len() < MAX_GROUP {
             match rx.try_recv() {

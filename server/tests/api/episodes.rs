@@ -1,0 +1,130 @@
+use serde_json::json;
+
+use crate::helpers::{TestApp, assert_error, episode, f32_rows, f32s, json_of, tiny_run};
+
+#[tokio::test]
+async fn uploaded_episodes_are_stored_counted_and_readable() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100}))
+        .await;
+    let mut first = episode(5, 1);
+    first["trace"] = json!(vec![vec![0.5f32; 6]; 6]);
+    let second = episode(3, 2);
+    let v = json_of(
+        app.upload(&run.id, &run.token, &[first.clone(), second.clone()])
+            .await,
+        200,
+    )
+    .await;
+    assert_eq!(v["stored"], 2);
+    assert_eq!(v["duplicates"], 0);
+    assert_eq!(v["episodes"][0]["status"], "stored");
+    assert_eq!(v["episodes"][1]["index"], 1);
+
+    let summary = app.run(&run.id).await;
+    assert_eq!(summary["episodes"], 2);
+    assert_eq!(summary["transitions"], 8);
+
+    let list = json_of(app.episodes(&run.id, "").await, 200).await;
+    let listed = list["episodes"].as_array().unwrap();
+    assert_eq!(listed.len(), 2);
+    assert_eq!(listed[0]["id"], second["id"], "newest first");
+    assert_eq!(listed[1]["steps"], 5);
+    let page = json_of(app.episodes(&run.id, "?limit=1&before=1").await, 200).await;
+    assert_eq!(page["episodes"].as_array().unwrap().len(), 1);
+    assert_eq!(page["episodes"][0]["index"], 0);
+
+    let full = json_of(
+        app.episode(&run.id, first["id"].as_str().unwrap()).await,
+        200,
+    )
+    .await;
+    assert_eq!(f32_rows(&full["states"]), f32_rows(&first["states"]));
+    assert_eq!(full["actions"], first["actions"]);
+    assert_eq!(f32s(&full["costs"]), f32s(&first["costs"]));
+    assert_eq!(f32_rows(&full["trace"]), f32_rows(&first["trace"]));
+    assert_eq!(full["success"], first["success"]);
+    let none = json_of(
+        app.episode(&run.id, second["id"].as_str().unwrap()).await,
+        200,
+    )
+    .await;
+    assert_eq!(none["trace"], serde_json::Value::Null);
+}
+
+#[tokio::test]
+async fn a_retried_upload_is_stored_once() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100}))
+        .await;
+    let e = episode(4, 3);
+    json_of(
+        app.upload(&run.id, &run.token, std::slice::from_ref(&e))
+            .await,
+        200,
+    )
+    .await;
+    let again = json_of(
+        app.upload(&run.id, &run.token, &[e.clone(), episode(2, 4)])
+            .await,
+        200,
+    )
+    .await;
+    assert_eq!(again["episodes"][0]["status"], "duplicate");
+    assert_eq!(again["episodes"][0]["index"], 0);
+    assert_eq!(again["stored"], 1);
+    assert_eq!(app.run(&run.id).await["episodes"], 2);
+}
+
+#[tokio::test]
+async fn the_same_id_with_other_content_is_a_conflict_and_stores_nothing() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100}))
+        .await;
+    let e = episode(4, 3);
+    json_of(
+        app.upload(&run.id, &run.token, std::slice::from_ref(&e))
+            .await,
+        200,
+    )
+    .await;
+    let mut changed = e.clone();
+    changed["costs"][0] = json!(0.5);
+    let fresh = episode(2, 9);
+    let v = assert_error(
+        app.upload(&run.id, &run.token, &[fresh.clone(), changed])
+            .await,
+        409,
+        "conflict",
+    )
+    .await;
+    assert_eq!(v["field"], "episodes[1].id");
+    assert_eq!(
+        app.run(&run.id).await["episodes"],
+        1,
+        "the whole request is refused"
+    );
+    assert_error(
+        app.episode(&run.id, fresh["id"].as_str().unwrap()).await,
+        404,
+        "not_found",
+    )
+    .await;
+}
+
+#[tokio::test]
+async fn an_episode_id_of_another_run_is_a_conflict() {
+    let app = TestApp::spawn().await;
+    let a = app.new_run(&tiny_run()).await;
+    let b = app.new_run(&tiny_run()).await;
+    let e = episode(3, 1);
+    json_of(
+        app.upload(&a.id, &a.token, std::slice::from_ref(&e)).await,
+        200,
+    )
+    .await;
+    assert_error(app.upload(&b.id, &b.token, &[e]).await, 409, "conflict").await;
+}

@@ -1,0 +1,14 @@
+//! The server's API tests: the real application on 127.0.0.1 port 0 with a temporary database,
+//! driven over HTTP and WebSocket through [`helpers::TestApp`]. Quiet unless `TEST_LOG=1`.
+
+mod episodes;
+mod events;
+mod health;
+mod helpers;
+mod malformed;
+mod policies;
+mod restart;
+mod runs;
+mod tokens;
+mod trainer;
+mod ws;

@@ -1,0 +1,103 @@
+use std::time::Duration;
+
+use qbatch_core::{PolicyDocument, presets};
+use serde_json::json;
+
+use crate::helpers::{TestApp, episode, json_of, tiny_run};
+
+const LIMIT: Duration = Duration::from_secs(30);
+
+#[tokio::test]
+async fn the_trainer_publishes_after_a_phase_and_the_metrics_grow() {
+    let app = TestApp::spawn().await;
+    let run = app.new_run(&tiny_run()).await;
+    json_of(
+        app.upload(&run.id, &run.token, &[episode(20, 1)]).await,
+        200,
+    )
+    .await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert_eq!(
+        app.run(&run.id).await["policy_version"],
+        serde_json::Value::Null,
+        "one episode is not a phase"
+    );
+
+    json_of(
+        app.upload(&run.id, &run.token, &[episode(20, 2)]).await,
+        200,
+    )
+    .await;
+    let summary = app.wait_for_version(&run.id, 1, LIMIT).await;
+    assert_eq!(summary["iterations"], 1);
+    let m = app.metrics(&run.id).await;
+    let first = &m["metrics"][0];
+    assert_eq!(first["iteration"], 1);
+    assert_eq!(first["policy_version"], 1);
+    assert_eq!(first["episodes"], 2);
+    assert_eq!(first["transitions"], 40);
+    assert_eq!(first["diverged"], false);
+    assert!(first["fit_loss"].as_f64().unwrap().is_finite());
+    assert!(first["mean_cost_per_cycle"].as_f64().is_some(), "{first}");
+    assert_eq!(first["success_rate"], 0.5);
+
+    // The document verifies against the task, and episodes collected with it are measured.
+    let doc = app.policy(&run.id, "", None).await.bytes().await.unwrap();
+    let doc = PolicyDocument::decode(&doc).expect("a valid policy document");
+    let mut spec = presets::rotate();
+    spec.episodes_per_phase = 2;
+    doc.verify(&spec, None).unwrap();
+    assert_eq!(doc.version, 1);
+
+    let mut a = episode(10, 3);
+    let mut b = episode(10, 4);
+    a["policy_version"] = json!(1);
+    b["policy_version"] = json!(1);
+    json_of(app.upload(&run.id, &run.token, &[a, b]).await, 200).await;
+    app.wait_for_version(&run.id, 2, LIMIT).await;
+    let m = app.metrics(&run.id).await;
+    assert_eq!(m["metrics"].as_array().unwrap().len(), 2);
+    assert_eq!(m["metrics"][1]["episodes"], 4);
+    assert_eq!(m["metrics"][1]["transitions"], 60);
+    let p = app.policies(&run.id).await;
+    assert_eq!(p["policies"][0]["episodes"], 2);
+    assert!(p["policies"][0]["mean_cost_per_cycle"].as_f64().is_some());
+    assert_eq!(app.run(&run.id).await["best_version"], 1);
+}
+
+#[tokio::test]
+async fn run_once_waits_for_a_full_phase() {
+    let app = TestApp::spawn_with(|s| s.trainer_enabled = false).await;
+    let run = app.new_run(&tiny_run()).await;
+    let trainer = app.trainer.clone();
+    let step = trainer.run_once(&run.id).await.unwrap();
+    assert_eq!(
+        step,
+        server::trainer::Step::Waiting {
+            pending: 0,
+            needed: 2
+        }
+    );
+    json_of(
+        app.upload(&run.id, &run.token, &[episode(8, 1), episode(8, 2)])
+            .await,
+        200,
+    )
+    .await;
+    let step = trainer.run_once(&run.id).await.unwrap();
+    assert_eq!(
+        step,
+        server::trainer::Step::Published {
+            iteration: 1,
+            version: 1
+        }
+    );
+    let step = trainer.run_once(&run.id).await.unwrap();
+    assert_eq!(
+        step,
+        server::trainer::Step::Waiting {
+            pending: 0,
+            needed: 2
+        }
+    );
+}

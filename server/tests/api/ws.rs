@@ -1,0 +1,258 @@
+use std::time::Duration;
+
+use futures::{SinkExt, StreamExt};
+use serde_json::{Value, json};
+use tokio::net::TcpStream;
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::{MaybeTlsStream, WebSocketStream, connect_async};
+
+use crate::helpers::{TestApp, episode, f32_rows, f32s, json_of, tiny_run};
+
+type Socket = WebSocketStream<MaybeTlsStream<TcpStream>>;
+
+async fn connect(
+    app: &TestApp,
+    run: &str,
+    token: Option<&str>,
+    origin: Option<&str>,
+) -> Result<Socket, u16> {
+    let mut req = app.ws_url(run).into_client_request().unwrap();
+    if let Some(t) = token {
+        req.headers_mut()
+            .insert("authorization", format!("Bearer {t}").parse().unwrap());
+    }
+    if let Some(o) = origin {
+        req.headers_mut().insert("origin", o.parse().unwrap());
+    }
+    match connect_async(req).await {
+        Ok((socket, _)) => Ok(socket),
+        Err(tokio_tungstenite::tungstenite::Error::Http(r)) => Err(r.status().as_u16()),
+        Err(e) => panic!("unexpected handshake failure: {e}"),
+    }
+}
+
+async fn send(s: &mut Socket, v: Value) {
+    s.send(Message::text(v.to_string()))
+        .await
+        .expect("the frame is sent");
+}
+
+/// The next JSON message from the server (failing after 30 s).
+async fn recv(s: &mut Socket) -> Value {
+    loop {
+        let frame = tokio::time::timeout(Duration::from_secs(30), s.next())
+            .await
+            .expect("a message within 30 s")
+            .expect("the connection is open")
+            .expect("a valid frame");
+        if let Message::Text(t) = frame {
+            return serde_json::from_str(t.as_str()).unwrap();
+        }
+    }
+}
+
+/// Reads until an ack of at least `seq`, failing on an error message.
+async fn wait_ack(s: &mut Socket, seq: u64) {
+    loop {
+        let m = recv(s).await;
+        match m["type"].as_str() {
+            Some("ack") if m["seq"].as_u64() >= Some(seq) => return,
+            Some("ack") | Some("policy") => {}
+            _ => panic!("expected an ack of {seq}, got {m}"),
+        }
+    }
+}
+
+async fn hello(s: &mut Socket, agent: &str) -> Value {
+    send(s, json!({"type": "hello", "protocol": 1, "agent": agent})).await;
+    let w = recv(s).await;
+    assert_eq!(w["type"], "welcome", "{w}");
+    w
+}
+
+fn step(seq: u64, episode: &str, index: usize, e: &Value) -> Value {
+    json!({"type": "step", "seq": seq, "episode": episode, "index": index,
+           "state": e["states"][index], "action": e["actions"][index], "cost": e["costs"][index]})
+}
+
+#[tokio::test]
+async fn a_stream_survives_a_dropped_connection_with_no_loss_or_duplicate() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100}))
+        .await;
+    let e = episode(10, 5);
+    let id = e["id"].as_str().unwrap().to_string();
+
+    let mut s = connect(&app, &run.id, Some(&run.token), None)
+        .await
+        .unwrap();
+    let w = hello(&mut s, "robot-1").await;
+    assert_eq!(w["open_episodes"], json!([]));
+    send(&mut s, json!({"type": "begin", "seq": 1, "episode": id})).await;
+    for j in 0..5 {
+        send(&mut s, step(2 + j as u64, &id, j, &e)).await;
+    }
+    wait_ack(&mut s, 6).await;
+    // Two more steps, then the connection drops before their acks are read.
+    send(&mut s, step(7, &id, 5, &e)).await;
+    send(&mut s, step(8, &id, 6, &e)).await;
+    drop(s);
+
+    let mut s = connect(&app, &run.id, Some(&run.token), None)
+        .await
+        .unwrap();
+    let w = hello(&mut s, "robot-1").await;
+    let open = &w["open_episodes"][0];
+    assert_eq!(open["episode"], id);
+    let committed = open["committed_steps"].as_u64().unwrap() as usize;
+    assert!((5..=7).contains(&committed), "resume point {committed}");
+    // Resend one committed step (a harmless duplicate), then the rest from the resume point.
+    let mut seq = 1;
+    send(&mut s, step(seq, &id, committed - 1, &e)).await;
+    for j in committed..10 {
+        seq += 1;
+        send(&mut s, step(seq, &id, j, &e)).await;
+    }
+    seq += 1;
+    send(
+        &mut s,
+        json!({"type": "end", "seq": seq, "episode": id, "final_state": e["states"][10],
+                        "terminal": false, "success": e["success"]}),
+    )
+    .await;
+    wait_ack(&mut s, seq).await;
+    // A repeated end is answered as already stored.
+    send(
+        &mut s,
+        json!({"type": "end", "seq": seq + 1, "episode": id, "final_state": e["states"][10],
+                        "terminal": false, "success": e["success"]}),
+    )
+    .await;
+    wait_ack(&mut s, seq + 1).await;
+
+    let stored = json_of(app.episode(&run.id, &id).await, 200).await;
+    assert_eq!(f32_rows(&stored["states"]), f32_rows(&e["states"]));
+    assert_eq!(stored["actions"], e["actions"]);
+    assert_eq!(f32s(&stored["costs"]), f32s(&e["costs"]));
+    assert_eq!(app.run(&run.id).await["episodes"], 1, "stored exactly once");
+    let w = {
+        let mut s = connect(&app, &run.id, Some(&run.token), None)
+            .await
+            .unwrap();
+        hello(&mut s, "robot-1").await
+    };
+    assert_eq!(w["open_episodes"], json!([]), "nothing left open");
+    // The same episode uploaded over HTTP is a duplicate: the digests agree.
+    let v = json_of(app.upload(&run.id, &run.token, &[e]).await, 200).await;
+    assert_eq!(v["episodes"][0]["status"], "duplicate");
+}
+
+#[tokio::test]
+async fn bad_messages_get_an_error_naming_the_field_and_the_session_goes_on() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100}))
+        .await;
+    let mut s = connect(&app, &run.id, Some(&run.token), None)
+        .await
+        .unwrap();
+    let id = uuid::Uuid::new_v4().to_string();
+    send(&mut s, json!({"type": "begin", "seq": 1, "episode": id})).await;
+    assert_eq!(
+        recv(&mut s).await["error"],
+        "invalid_message",
+        "hello comes first"
+    );
+    hello(&mut s, "robot-2").await;
+    send(&mut s, json!({"type": "begin", "seq": 1, "episode": id})).await;
+    wait_ack(&mut s, 1).await;
+    for (msg, field) in [
+        (
+            json!({"type": "step", "seq": 2, "episode": id, "index": 0, "state": [1.0], "action": 0, "cost": 0.0}),
+            "state",
+        ),
+        (
+            json!({"type": "step", "seq": 3, "episode": id, "index": 0, "state": [1.0, 0.0], "action": 3, "cost": 0.0}),
+            "action",
+        ),
+        (
+            json!({"type": "step", "seq": 4, "episode": id, "index": 0, "state": [1.0, 0.0], "action": 0, "cost": 1e39}),
+            "cost",
+        ),
+        (
+            json!({"type": "step", "seq": 5, "episode": id, "index": 2, "state": [1.0, 0.0], "action": 0, "cost": 0.0}),
+            "index",
+        ),
+        (
+            json!({"type": "step", "seq": 5, "episode": id, "index": 0, "state": [1.0, 0.0], "action": 0, "cost": 0.0}),
+            "seq",
+        ),
+    ] {
+        send(&mut s, msg.clone()).await;
+        let m = recv(&mut s).await;
+        assert_eq!(m["type"], "error", "{msg} -> {m}");
+        assert_eq!(m["field"], field, "{msg} -> {m}");
+    }
+    send(&mut s, json!({"type": "teleport", "seq": 9})).await;
+    assert_eq!(recv(&mut s).await["error"], "invalid_message");
+    s.send(Message::text("{not json")).await.unwrap();
+    assert_eq!(recv(&mut s).await["error"], "invalid_message");
+    send(&mut s, json!({"type": "step", "seq": 10, "episode": id, "index": 0, "state": [1.0, 0.0], "action": 0, "cost": 0.0})).await;
+    wait_ack(&mut s, 10).await;
+    json_of(app.health().await, 200).await;
+}
+
+#[tokio::test]
+async fn the_upgrade_needs_the_token_and_refuses_a_foreign_origin() {
+    let app = TestApp::spawn().await;
+    let a = app.new_run(&tiny_run()).await;
+    let b = app.new_run(&tiny_run()).await;
+    assert_eq!(connect(&app, &a.id, None, None).await.err(), Some(401));
+    assert_eq!(
+        connect(&app, &a.id, Some("qbatch_agent_nope"), None)
+            .await
+            .err(),
+        Some(401)
+    );
+    assert_eq!(
+        connect(&app, &a.id, Some(&b.token), None).await.err(),
+        Some(403)
+    );
+    assert_eq!(
+        connect(&app, &a.id, Some(&a.token), Some("http://evil.example"))
+            .await
+            .err(),
+        Some(403)
+    );
+    let host = app.base.clone();
+    assert!(
+        connect(&app, &a.id, Some(&a.token), Some(&host))
+            .await
+            .is_ok(),
+        "same origin is fine"
+    );
+}
+
+#[tokio::test]
+async fn a_new_policy_is_pushed_to_connected_agents() {
+    let app = TestApp::spawn().await;
+    let run = app.new_run(&tiny_run()).await;
+    let mut s = connect(&app, &run.id, Some(&run.token), None)
+        .await
+        .unwrap();
+    let w = hello(&mut s, "robot-3").await;
+    assert_eq!(w["policy"], Value::Null);
+    json_of(
+        app.upload(&run.id, &run.token, &[episode(6, 1), episode(6, 2)])
+            .await,
+        200,
+    )
+    .await;
+    let m = recv(&mut s).await;
+    assert_eq!(m["type"], "policy", "{m}");
+    assert_eq!(m["version"], 1);
+    let doc: Value = app.policy(&run.id, "", None).await.json().await.unwrap();
+    assert_eq!(m["content_hash"], doc["content_hash"]);
+}
