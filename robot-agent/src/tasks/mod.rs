@@ -69,7 +69,8 @@ pub struct TracePoint {
     pub ball_y: f32,
     /// Whether the ball is engaged by the grabber.
     pub engaged: bool,
-    /// The task's error measure at this point (rotate: |θe| in rad).
+    /// The task's error measure at this point (rotate and dribble: |θe| in rad; pass: the
+    /// robot's distance |py| from the ball's path in m).
     pub error: f32,
 }
 
