@@ -15,7 +15,7 @@ use serde_json::{Value, json};
 
 use crate::cli::IsaChoice;
 use crate::data;
-use crate::stats::Summary;
+use crate::stats::{Summary, process_cpu_seconds};
 
 /// Options of `qbatch-bench fit`.
 #[derive(Debug, Args)]
@@ -92,6 +92,7 @@ pub fn run(args: &FitArgs) -> anyhow::Result<Vec<Value>> {
     );
     let config = RpropConfig::default();
     let mut times = Vec::new();
+    let mut cpu = Vec::new();
     let mut final_mse = f64::NAN;
     let (isa_name, threads) = match args.precision {
         Precision::F32 => {
@@ -102,9 +103,13 @@ pub fn run(args: &FitArgs) -> anyhow::Result<Vec<Value>> {
                 .ok_or_else(|| anyhow::anyhow!("instruction set {} unavailable", isa.name()))?;
             for repeat in 0..=args.repeats {
                 let mut mlp = start.clone();
+                let cpu_began = process_cpu_seconds();
                 let began = Instant::now();
                 let report = fit(&mut mlp, &mut kernel, &packed, args.epochs, config);
                 let seconds = began.elapsed().as_secs_f64();
+                if let (Some(a), Some(b), true) = (cpu_began, process_cpu_seconds(), repeat > 0) {
+                    cpu.push(b - a);
+                }
                 anyhow::ensure!(!report.diverged, "the fit diverged");
                 final_mse = report.mse as f64;
                 if repeat > 0 {
@@ -115,10 +120,14 @@ pub fn run(args: &FitArgs) -> anyhow::Result<Vec<Value>> {
         }
         Precision::F64 => {
             for repeat in 0..=args.repeats {
+                let cpu_began = process_cpu_seconds();
                 let began = Instant::now();
                 let report =
                     linalg::fit_reference(&start, &set.inputs, &set.targets, args.epochs, config);
                 let seconds = began.elapsed().as_secs_f64();
+                if let (Some(a), Some(b), true) = (cpu_began, process_cpu_seconds(), repeat > 0) {
+                    cpu.push(b - a);
+                }
                 final_mse = report.mse;
                 if repeat > 0 {
                     times.push(seconds);
@@ -139,6 +148,7 @@ pub fn run(args: &FitArgs) -> anyhow::Result<Vec<Value>> {
         "patterns": n,
         "epochs": args.epochs,
         "fit_s": fit_s.to_json(),
+        "cpu_s": Summary::of(&cpu).map(|c| c.to_json()),
         "epoch_ms_median": fit_s.median / args.epochs as f64 * 1e3,
         "gflops": flops / fit_s.median / 1e9,
         "final_mse": final_mse,

@@ -14,7 +14,7 @@ use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
 
 use crate::data;
-use crate::stats::Summary;
+use crate::stats::{Summary, process_cpu_seconds};
 
 /// Options of `qbatch-bench phase`.
 #[derive(Debug, Args)]
@@ -73,11 +73,16 @@ pub fn run(args: &PhaseArgs) -> anyhow::Result<Vec<Value>> {
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed + 1);
     let start = learner.fresh_network(&mut rng);
     let mut samples = Vec::new();
+    let mut cpu = Vec::new();
     let mut last = None;
     for _ in 0..args.repeats {
+        let cpu_began = process_cpu_seconds();
         let began = Instant::now();
         let outcome = learner.run_phase(&episodes, &start, &mut rng, &|| false);
         samples.push(began.elapsed().as_secs_f64());
+        if let (Some(a), Some(b)) = (cpu_began, process_cpu_seconds()) {
+            cpu.push(b - a);
+        }
         anyhow::ensure!(!outcome.diverged, "a fit diverged");
         last = Some(outcome);
     }
@@ -94,6 +99,7 @@ pub fn run(args: &PhaseArgs) -> anyhow::Result<Vec<Value>> {
         "transitions": outcome.transitions,
         "patterns": outcome.patterns,
         "phase_s": phase_s.to_json(),
+        "cpu_s": Summary::of(&cpu).map(|c| c.to_json()),
         "loop_s_last_phase": Summary::of(&loop_s).map(|s| s.to_json()),
         "final_fit_mse": outcome.loops.last().map(|l| l.fit_mse),
     })])

@@ -52,6 +52,22 @@ impl Summary {
     }
 }
 
+/// CPU time (user + system) the whole process has used so far, in seconds, including threads
+/// that have ended; from `/proc/self/stat` at clock-tick resolution (10 ms). `None` where that
+/// file does not exist. On a machine shared with other work this is the figure that load
+/// inflates least, so the benchmarks report it beside wall time.
+pub fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name (which is in parentheses and may contain spaces).
+    let rest = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    // utime and stime are fields 14 and 15 of the whole line, 12 and 13 after the name.
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    const TICKS_PER_SECOND: f64 = 100.0;
+    Some((utime + stime) / TICKS_PER_SECOND)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -71,6 +87,19 @@ mod tests {
     fn p99_of_a_hundred_samples_is_the_ninety_ninth() {
         let samples: Vec<f64> = (1..=100).map(f64::from).collect();
         assert_eq!(Summary::of(&samples).unwrap().p99, 99.0);
+    }
+
+    #[test]
+    fn process_cpu_time_grows_with_work() {
+        let Some(before) = process_cpu_seconds() else {
+            return;
+        };
+        let mut x = 0u64;
+        let began = std::time::Instant::now();
+        while began.elapsed().as_millis() < 60 {
+            x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+        }
+        assert!(process_cpu_seconds().unwrap() > before, "{x}");
     }
 
     #[test]

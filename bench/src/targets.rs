@@ -15,7 +15,7 @@ use serde_json::{Value, json};
 
 use crate::cli::IsaChoice;
 use crate::data;
-use crate::stats::Summary;
+use crate::stats::{Summary, process_cpu_seconds};
 
 /// Options of `qbatch-bench targets`.
 #[derive(Debug, Args)]
@@ -70,7 +70,11 @@ pub fn run(args: &TargetsArgs) -> anyhow::Result<Vec<Value>> {
     let mut figures = Vec::new();
     for rule in [UpdateRule::QLearning, UpdateRule::QBatch] {
         let mut samples = Vec::with_capacity(args.repeats as usize);
+        let mut cpu_began = None;
         for repeat in 0..args.repeats + 10 {
+            if repeat == 10 {
+                cpu_began = process_cpu_seconds();
+            }
             let began = Instant::now();
             values.targets(&mut kernel, &network, rule, spec.gamma, &episodes, &mut out);
             let ms = began.elapsed().as_secs_f64() * 1e3;
@@ -78,6 +82,10 @@ pub fn run(args: &TargetsArgs) -> anyhow::Result<Vec<Value>> {
                 samples.push(ms);
             }
         }
+        let cpu_ms = match (cpu_began, process_cpu_seconds()) {
+            (Some(a), Some(b)) => Some((b - a) * 1e3 / args.repeats as f64),
+            _ => None,
+        };
         let ms = Summary::of(&samples).ok_or_else(|| anyhow::anyhow!("no timing samples"))?;
         let passes = values.states() * spec.actions.len();
         figures.push(json!({
@@ -92,6 +100,7 @@ pub fn run(args: &TargetsArgs) -> anyhow::Result<Vec<Value>> {
             "successor_states": values.states(),
             "forward_passes": passes,
             "ms": ms.to_json_with_p99(),
+            "cpu_ms_mean": cpu_ms,
             "ns_per_forward_pass": ms.median * 1e6 / passes as f64,
             "packing_once_ms": packing_ms,
             "mean_target": out.iter().map(|&t| t as f64).sum::<f64>() / out.len() as f64,

@@ -78,17 +78,23 @@ fn forward_tile<S: Simd, const C: usize, const JG: usize>(
     let n = shape.inputs;
     let w = &params[shape.weights + j0 * n..shape.weights + (j0 + JG) * n];
     let bias = &params[shape.biases + j0..shape.biases + j0 + JG];
+    // The extents of every unchecked access below, checked once.
+    assert!(col + C * S::LANES <= BLOCK && input.len() >= n * BLOCK);
+    assert!(output.len() >= (j0 + JG) * BLOCK);
     let mut acc = [[s.splat(0.0); C]; JG];
     for (g, row) in acc.iter_mut().enumerate() {
         *row = [s.splat(bias[g]); C];
     }
+    let (x_ptr, w_ptr) = (input.as_ptr(), w.as_ptr());
     for i in 0..n {
         let mut x = [s.splat(0.0); C];
         for (c, v) in x.iter_mut().enumerate() {
-            *v = s.load(&input[i * BLOCK + col + c * S::LANES..]);
+            // SAFETY: i·BLOCK + col + (c+1)·LANES ≤ n·BLOCK ≤ input.len().
+            *v = unsafe { s.load_ptr(x_ptr.add(i * BLOCK + col + c * S::LANES)) };
         }
         for (g, row) in acc.iter_mut().enumerate() {
-            let wv = s.splat(w[g * n + i]);
+            // SAFETY: g·n + i < JG·n = w.len().
+            let wv = s.splat(unsafe { *w_ptr.add(g * n + i) });
             for c in 0..C {
                 row[c] = s.fma(wv, x[c], row[c]);
             }
@@ -190,21 +196,27 @@ fn gradient_tile<S: Simd, const JG: usize, const IG: usize>(
 ) {
     let n = shape.inputs;
     let at = |g: usize, h: usize| (shape.weights + (j0 + g) * n + i0 + h) * S::LANES;
+    // The extents of every unchecked access below, checked once.
+    assert!(delta.len() >= (j0 + JG) * BLOCK && input.len() >= (i0 + IG) * BLOCK);
+    assert!(i0 + IG <= n && lanes.len() >= at(JG - 1, IG - 1) + S::LANES);
     let mut acc = [[s.splat(0.0); IG]; JG];
     for (g, row) in acc.iter_mut().enumerate() {
         for (h, v) in row.iter_mut().enumerate() {
             *v = s.load(&lanes[at(g, h)..]);
         }
     }
+    let (d_ptr, x_ptr) = (delta.as_ptr(), input.as_ptr());
     let mut col = 0;
     while col < BLOCK {
         let mut d = [s.splat(0.0); JG];
         for (g, v) in d.iter_mut().enumerate() {
-            *v = s.load(&delta[(j0 + g) * BLOCK + col..]);
+            // SAFETY: (j0+g)·BLOCK + col + LANES ≤ (j0+JG)·BLOCK ≤ delta.len().
+            *v = unsafe { s.load_ptr(d_ptr.add((j0 + g) * BLOCK + col)) };
         }
         let mut x = [s.splat(0.0); IG];
         for (h, v) in x.iter_mut().enumerate() {
-            *v = s.load(&input[(i0 + h) * BLOCK + col..]);
+            // SAFETY: (i0+h)·BLOCK + col + LANES ≤ (i0+IG)·BLOCK ≤ input.len().
+            *v = unsafe { s.load_ptr(x_ptr.add((i0 + h) * BLOCK + col)) };
         }
         for g in 0..JG {
             for h in 0..IG {
@@ -265,14 +277,20 @@ fn back_tile<S: Simd, const C: usize, const IG: usize>(
 ) {
     let n = shape.inputs;
     let w = &params[shape.weights..shape.biases];
+    // The extents of every unchecked access below, checked once.
+    assert!(col + C * S::LANES <= BLOCK && delta.len() >= shape.outputs * BLOCK);
+    assert!(i0 + IG <= n && w.len() >= shape.outputs * n);
     let mut acc = [[s.splat(0.0); C]; IG];
+    let (d_ptr, w_ptr) = (delta.as_ptr(), w.as_ptr());
     for j in 0..shape.outputs {
         let mut d = [s.splat(0.0); C];
         for (c, v) in d.iter_mut().enumerate() {
-            *v = s.load(&delta[j * BLOCK + col + c * S::LANES..]);
+            // SAFETY: j·BLOCK + col + (c+1)·LANES ≤ outputs·BLOCK ≤ delta.len().
+            *v = unsafe { s.load_ptr(d_ptr.add(j * BLOCK + col + c * S::LANES)) };
         }
         for (h, row) in acc.iter_mut().enumerate() {
-            let wv = s.splat(w[j * n + i0 + h]);
+            // SAFETY: j·n + i0 + h < outputs·n ≤ w.len().
+            let wv = s.splat(unsafe { *w_ptr.add(j * n + i0 + h) });
             for c in 0..C {
                 row[c] = s.fma(wv, d[c], row[c]);
             }

@@ -75,6 +75,17 @@ pub trait Simd: Copy + Send + Sync {
     fn load(self, s: &[f32]) -> Self::V;
     /// Writes the vector to the first `LANES` values of `s` (panics when shorter).
     fn store(self, s: &mut [f32], v: Self::V);
+    /// `LANES` values from `p`, unchecked: for the innermost loops, whose extents are checked
+    /// once up front.
+    ///
+    /// # Safety
+    /// `p .. p + LANES` must be valid for reads.
+    unsafe fn load_ptr(self, p: *const f32) -> Self::V;
+    /// Writes the vector to `p .. p + LANES`, unchecked.
+    ///
+    /// # Safety
+    /// `p .. p + LANES` must be valid for writes.
+    unsafe fn store_ptr(self, p: *mut f32, v: Self::V);
     /// `a + b`.
     fn add(self, a: Self::V, b: Self::V) -> Self::V;
     /// `a − b`.
@@ -113,6 +124,16 @@ impl Simd for Portable {
     #[inline(always)]
     fn store(self, s: &mut [f32], v: Self::V) {
         s[..8].copy_from_slice(&v);
+    }
+    #[inline(always)]
+    unsafe fn load_ptr(self, p: *const f32) -> Self::V {
+        // SAFETY: the caller guarantees 8 readable values at `p`.
+        unsafe { std::ptr::read_unaligned(p as *const [f32; 8]) }
+    }
+    #[inline(always)]
+    unsafe fn store_ptr(self, p: *mut f32, v: Self::V) {
+        // SAFETY: the caller guarantees 8 writable values at `p`.
+        unsafe { std::ptr::write_unaligned(p as *mut [f32; 8], v) }
     }
     #[inline(always)]
     fn add(self, mut a: Self::V, b: Self::V) -> Self::V {
@@ -215,6 +236,16 @@ mod x86 {
             unsafe { _mm256_storeu_ps(s.as_mut_ptr(), v) }
         }
         #[inline(always)]
+        unsafe fn load_ptr(self, p: *const f32) -> __m256 {
+            // SAFETY: the caller guarantees 8 readable values at `p`.
+            unsafe { _mm256_loadu_ps(p) }
+        }
+        #[inline(always)]
+        unsafe fn store_ptr(self, p: *mut f32, v: __m256) {
+            // SAFETY: the caller guarantees 8 writable values at `p`.
+            unsafe { _mm256_storeu_ps(p, v) }
+        }
+        #[inline(always)]
         fn add(self, a: __m256, b: __m256) -> __m256 {
             unsafe { _mm256_add_ps(a, b) }
         }
@@ -296,6 +327,16 @@ mod x86 {
         fn store(self, s: &mut [f32], v: __m512) {
             let s = &mut s[..16];
             unsafe { _mm512_storeu_ps(s.as_mut_ptr(), v) }
+        }
+        #[inline(always)]
+        unsafe fn load_ptr(self, p: *const f32) -> __m512 {
+            // SAFETY: the caller guarantees 16 readable values at `p`.
+            unsafe { _mm512_loadu_ps(p) }
+        }
+        #[inline(always)]
+        unsafe fn store_ptr(self, p: *mut f32, v: __m512) {
+            // SAFETY: the caller guarantees 16 writable values at `p`.
+            unsafe { _mm512_storeu_ps(p, v) }
         }
         #[inline(always)]
         fn add(self, a: __m512, b: __m512) -> __m512 {
