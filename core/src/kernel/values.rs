@@ -30,6 +30,10 @@ pub fn min_over_actions<S: Simd, const C: usize>(
     let w = &params[first.weights..first.biases];
     // The state product W_s·s, kept in the delta buffer (unused in a forward pass).
     let product = &mut ws.delta;
+    // The extents of the unchecked loads below, checked once.
+    assert!(states.len() >= state_dim * BLOCK && state_dim <= stride);
+    assert!(C * S::LANES <= BLOCK && BLOCK.is_multiple_of(C * S::LANES));
+    let x_ptr = states.as_ptr();
     let mut col = 0;
     while col < BLOCK {
         for j in 0..units {
@@ -37,7 +41,9 @@ pub fn min_over_actions<S: Simd, const C: usize>(
             for i in 0..state_dim {
                 let wv = s.splat(w[j * stride + i]);
                 for (c, a) in acc.iter_mut().enumerate() {
-                    *a = s.fma(wv, s.load(&states[i * BLOCK + col + c * S::LANES..]), *a);
+                    // SAFETY: i·BLOCK + col + (c+1)·LANES ≤ state_dim·BLOCK ≤ states.len().
+                    let x = unsafe { s.load_ptr(x_ptr.add(i * BLOCK + col + c * S::LANES)) };
+                    *a = s.fma(wv, x, *a);
                 }
             }
             for (c, &a) in acc.iter().enumerate() {
@@ -54,13 +60,18 @@ pub fn min_over_actions<S: Simd, const C: usize>(
     }
     for terms in action_terms.chunks_exact(units) {
         let hidden = &mut ws.outputs[0];
+        assert!(product.len() >= units * BLOCK && hidden.len() >= units * BLOCK);
+        let (p_ptr, h_ptr) = (product.as_ptr(), hidden.as_mut_ptr());
         for (j, &term) in terms.iter().enumerate() {
             let t = s.splat(term);
             let mut col = 0;
             while col < BLOCK {
                 let k = j * BLOCK + col;
-                let z = s.add(s.load(&product[k..]), t);
-                s.store(&mut hidden[k..], activate(s, net.activations[0], z));
+                // SAFETY: k + LANES ≤ units·BLOCK ≤ the lengths of both buffers (checked above).
+                unsafe {
+                    let z = s.add(s.load_ptr(p_ptr.add(k)), t);
+                    s.store_ptr(h_ptr.add(k), activate(s, net.activations[0], z));
+                }
                 col += S::LANES;
             }
         }
