@@ -172,7 +172,9 @@ fn http_status(addr: SocketAddr, path: &str) -> Option<u16> {
 #[test]
 fn dashboard_pages_show_the_stored_runs_in_a_real_browser() {
     if std::env::var("QBATCH_SKIP_BROWSER_TESTS").as_deref() == Ok("1") {
-        eprintln!(
+        // Straight to stderr, past the test harness's capture, so the skip is seen.
+        let _ = writeln!(
+            std::io::stderr(),
             "\n!!!!!!!! QBATCH_SKIP_BROWSER_TESTS=1: the dashboard's browser test was SKIPPED !!!!!!!!\n"
         );
         return;
