@@ -71,6 +71,7 @@ impl Application {
             settings.limits.write_queue,
             hub.clone(),
             writer_stop.clone(),
+            settings.failpoints.active().ack_before_commit,
         );
         let cancel = CancellationToken::new();
         let tracker = TaskTracker::new();
@@ -83,6 +84,7 @@ impl Application {
             cancel.clone(),
             tracker.clone(),
             settings.trainer_enabled,
+            settings.failpoints.active().trainer_nan_weight,
         );
         let admin_digest = auth::digest(&settings.admin_token);
         let mut settings = settings;

@@ -70,6 +70,11 @@ async fn main() -> anyhow::Result<()> {
     settings.limits.max_body_bytes = args.max_body_bytes;
     settings.limits.requests_per_second = args.rate_limit;
     settings.max_db_pages = args.max_db_pages;
+    if cfg!(feature = "failpoints") {
+        let list = std::env::var("QBATCH_FAILPOINT").unwrap_or_default();
+        settings.failpoints =
+            server::settings::Failpoints::parse(&list).map_err(anyhow::Error::msg)?;
+    }
     let app = Application::build(settings).await?;
     println!("listening on http://{}", app.local_addr());
     app.run_until(shutdown_signal()).await

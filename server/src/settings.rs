@@ -29,6 +29,44 @@ pub struct Settings {
     /// Most pages the database may grow to (SQLite `max_page_count`); `None` for no limit.
     /// Used to test a full disk without filling one.
     pub max_db_pages: Option<u64>,
+    /// Fault injection for the reliability tests; honoured only in builds with the
+    /// `failpoints` feature, ignored otherwise.
+    pub failpoints: Failpoints,
+}
+
+/// Faults a test build can inject (feature `failpoints`; `main` reads `QBATCH_FAILPOINT`, a
+/// comma-separated list of the names below).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Failpoints {
+    /// `ack-before-commit`: the writer answers before it commits, and delays the commit, so a
+    /// crash loses acknowledged data.
+    pub ack_before_commit: bool,
+    /// `trainer-nan-weight`: every fitted network gets a NaN weight before it is published.
+    pub trainer_nan_weight: bool,
+}
+
+impl Failpoints {
+    /// Parses `ack-before-commit,trainer-nan-weight`; unknown names are an error.
+    pub fn parse(list: &str) -> Result<Self, String> {
+        let mut f = Self::default();
+        for name in list.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+            match name {
+                "ack-before-commit" => f.ack_before_commit = true,
+                "trainer-nan-weight" => f.trainer_nan_weight = true,
+                other => return Err(format!("unknown failpoint {other:?}")),
+            }
+        }
+        Ok(f)
+    }
+
+    /// The faults to inject: none unless built with the `failpoints` feature.
+    pub fn active(self) -> Self {
+        if cfg!(feature = "failpoints") {
+            self
+        } else {
+            Self::default()
+        }
+    }
 }
 
 /// Size, count and rate limits; every one is tested at the limit and one past it.
@@ -78,6 +116,7 @@ impl Settings {
             open_reads: true,
             limits: Limits::default(),
             max_db_pages: None,
+            failpoints: Failpoints::default(),
         }
     }
 }

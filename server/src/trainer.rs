@@ -69,6 +69,7 @@ struct Inner {
     cancel: CancellationToken,
     tracker: TaskTracker,
     enabled: bool,
+    nan_weight_failpoint: bool,
     // std Mutex: only inserted into, never held across an await.
     jobs: Mutex<HashSet<String>>,
 }
@@ -80,7 +81,8 @@ pub fn iteration_seed(run_seed: u64, iteration: u64) -> u64 {
 }
 
 impl Trainer {
-    /// A trainer; `enabled = false` starts no jobs (tests then call [`Trainer::run_once`]).
+    /// A trainer; `enabled = false` starts no jobs (tests then call [`Trainer::run_once`]);
+    /// `nan_weight_failpoint` poisons every fitted network (fault injection, test builds only).
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         readers: SqlitePool,
@@ -91,6 +93,7 @@ impl Trainer {
         cancel: CancellationToken,
         tracker: TaskTracker,
         enabled: bool,
+        nan_weight_failpoint: bool,
     ) -> Self {
         Self {
             inner: Arc::new(Inner {
@@ -102,6 +105,7 @@ impl Trainer {
                 cancel,
                 tracker,
                 enabled,
+                nan_weight_failpoint,
                 jobs: Mutex::new(HashSet::new()),
             }),
         }
@@ -222,13 +226,11 @@ impl Trainer {
             let _ = inner.writer.trainer_state(run_id, "idle", None).await;
             return Ok(Step::Cancelled);
         }
-        #[allow(unused_mut)]
         let mut network = outcome.network;
-        #[cfg(feature = "failpoints")]
-        if failpoint("trainer-nan-weight") {
-            if let Some(w) = network.params_mut().first_mut() {
-                *w = f32::NAN;
-            }
+        if inner.nan_weight_failpoint
+            && let Some(w) = network.params_mut().first_mut()
+        {
+            *w = f32::NAN;
         }
 
         // ---- publish, unless anything is non-finite ------------------------------------------
@@ -290,9 +292,4 @@ impl Trainer {
             Ok(Step::Published { iteration, version })
         }
     }
-}
-
-#[cfg(feature = "failpoints")]
-fn failpoint(name: &str) -> bool {
-    std::env::var("QBATCH_FAILPOINT").is_ok_and(|v| v.split(',').any(|f| f.trim() == name))
 }

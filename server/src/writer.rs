@@ -7,8 +7,9 @@
 //! committed. A full queue is refused at once ([`WriteError::Busy`], `503` with `Retry-After`)
 //! instead of growing without bound.
 //!
-//! Test builds with the `failpoints` feature honour `QBATCH_FAILPOINT=ack-before-commit`: the
-//! answers go out before the commit, which is then delayed, so a crash loses acknowledged data.
+//! Test builds with the `failpoints` feature can set [`crate::settings::Failpoints`]'s
+//! `ack_before_commit`: the answers go out before the commit, which is then delayed, so a crash
+//! loses acknowledged data.
 //! The reliability tests use it to show that their harness notices such a loss.
 
 use std::sync::Arc;
@@ -236,9 +237,10 @@ impl Writer {
         queue: usize,
         hub: Hub,
         stop: CancellationToken,
+        ack_before_commit: bool,
     ) -> (Self, tokio::task::JoinHandle<()>) {
         let (tx, rx) = mpsc::channel(queue.max(1));
-        let task = tokio::spawn(run(conn, rx, hub, stop));
+        let task = tokio::spawn(run(conn, rx, hub, stop, ack_before_commit));
         (Self { tx }, task)
     }
 
@@ -360,18 +362,6 @@ fn finisher<T: Send + 'static>(reply: Reply<T>, result: Result<T, WriteError>) -
     })
 }
 
-fn ack_before_commit() -> bool {
-    #[cfg(feature = "failpoints")]
-    {
-        std::env::var("QBATCH_FAILPOINT")
-            .is_ok_and(|v| v.split(',').any(|f| f.trim() == "ack-before-commit"))
-    }
-    #[cfg(not(feature = "failpoints"))]
-    {
-        false
-    }
-}
-
 async fn exec(conn: &mut SqliteConnection, sql: &str) -> anyhow::Result<()> {
     sqlx::query(sql).execute(conn).await?;
     Ok(())
@@ -382,8 +372,8 @@ async fn run(
     mut rx: mpsc::Receiver<Command>,
     hub: Hub,
     stop: CancellationToken,
+    early_ack: bool,
 ) {
-    let early_ack = ack_before_commit();
     if early_ack {
         tracing::warn!("failpoint ack-before-commit is active: acknowledgements are NOT durable");
     }
@@ -416,11 +406,20 @@ async fn run(
             }
             continue;
         }
+        // SQLite rolls the whole transaction back on SQLITE_FULL: the rest of the group is
+        // refused the same way, and the failed commit below is reported as a full store.
+        let mut full = false;
         for cmd in group {
-            let (fin, ok, fx) = apply_in_savepoint(&mut conn, cmd).await;
+            if full {
+                fail(cmd, WriteError::StorageFull);
+                continue;
+            }
+            let (fin, err, fx) = apply_in_savepoint(&mut conn, cmd).await;
             finishers.push(fin);
-            if ok {
-                effects.extend(fx);
+            match err {
+                None => effects.extend(fx),
+                Some(WriteError::StorageFull) => full = true,
+                Some(_) => {}
             }
         }
         if early_ack {
@@ -443,7 +442,11 @@ async fn run(
                 }
             }
             Err(e) => {
-                let err = WriteError::from_db(&e);
+                let err = if full {
+                    WriteError::StorageFull
+                } else {
+                    WriteError::from_db(&e)
+                };
                 tracing::error!(error = %e, "commit failed; nothing in this group is acknowledged");
                 let _ = exec(&mut conn, "ROLLBACK").await;
                 for f in finishers {
@@ -469,24 +472,26 @@ fn fail(cmd: Command, e: WriteError) {
     }
 }
 
-/// Runs one command in a savepoint, rolled back if the command fails.
+/// Runs one command in a savepoint, rolled back if the command fails; returns its answer to
+/// come, its error if it failed, and what to do after the commit.
 async fn apply_in_savepoint(
     conn: &mut SqliteConnection,
     cmd: Command,
-) -> (Finisher, bool, Vec<Effect>) {
+) -> (Finisher, Option<WriteError>, Vec<Effect>) {
     if let Err(e) = exec(conn, "SAVEPOINT command").await {
         let err = WriteError::from_db(&e);
-        let fin: Finisher = Box::new(move |_| fail(cmd, err));
-        return (fin, false, Vec::new());
+        let answer = err.clone();
+        let fin: Finisher = Box::new(move |_| fail(cmd, answer));
+        return (fin, Some(err), Vec::new());
     }
     let mut fx = Vec::new();
-    let (ok, fin) = match cmd {
+    let (err, fin) = match cmd {
         Command::CreateRun(run, r) => {
             let res = runs::insert(&mut *conn, &run)
                 .await
                 .map_err(|e| WriteError::from_db(&e));
             fx.push(Effect::RunChanged(run.id.clone()));
-            (res.is_ok(), finisher(r, res))
+            (res.as_ref().err().cloned(), finisher(r, res))
         }
         Command::StoreEpisodes(run_id, eps, r) => {
             let res = store_episodes(conn, &run_id, eps).await;
@@ -497,7 +502,7 @@ async fn apply_in_savepoint(
                 fx.push(Effect::RunChanged(run_id.clone()));
                 fx.push(Effect::WakeTrainer(run_id));
             }
-            (res.is_ok(), finisher(r, res))
+            (res.as_ref().err().cloned(), finisher(r, res))
         }
         Command::Begin {
             run_id,
@@ -507,11 +512,11 @@ async fn apply_in_savepoint(
             reply,
         } => {
             let res = begin(conn, &run_id, &agent, &episode_id, policy_version).await;
-            (res.is_ok(), finisher(reply, res))
+            (res.as_ref().err().cloned(), finisher(reply, res))
         }
         Command::Step(step, r) => {
             let res = append_step(conn, &step).await;
-            (res.is_ok(), finisher(r, res))
+            (res.as_ref().err().cloned(), finisher(r, res))
         }
         Command::End(end, r) => {
             let res = end_episode(conn, &end).await;
@@ -519,7 +524,7 @@ async fn apply_in_savepoint(
                 fx.push(Effect::RunChanged(end.run_id.clone()));
                 fx.push(Effect::WakeTrainer(end.run_id.clone()));
             }
-            (res.is_ok(), finisher(r, res))
+            (res.as_ref().err().cloned(), finisher(r, res))
         }
         Command::Publish(p, r) => {
             let res = publish(conn, &p).await;
@@ -537,23 +542,23 @@ async fn apply_in_savepoint(
                     })));
                 }
             }
-            (res.is_ok(), finisher(r, res))
+            (res.as_ref().err().cloned(), finisher(r, res))
         }
         Command::TrainerState(run_id, state, detail, r) => {
             let res = runs::set_trainer_state(&mut *conn, &run_id, state, detail.as_deref())
                 .await
                 .map_err(|e| WriteError::from_db(&e));
             fx.push(Effect::RunChanged(run_id));
-            (res.is_ok(), finisher(r, res))
+            (res.as_ref().err().cloned(), finisher(r, res))
         }
         Command::SetToken(run_id, digest, r) => {
             let res = runs::set_token_digest(&mut *conn, &run_id, &digest)
                 .await
                 .map_err(|e| WriteError::from_db(&e));
-            (res.is_ok(), finisher(r, res))
+            (res.as_ref().err().cloned(), finisher(r, res))
         }
     };
-    let end = if ok {
+    let end = if err.is_none() {
         exec(conn, "RELEASE command").await
     } else {
         match exec(conn, "ROLLBACK TO command").await {
@@ -565,7 +570,7 @@ async fn apply_in_savepoint(
         // The transaction is broken; the commit will fail and answer everyone with an error.
         tracing::error!(error = %e, "savepoint failed");
     }
-    (fin, ok, fx)
+    (fin, err, fx)
 }
 
 fn db_err(e: anyhow::Error) -> WriteError {

@@ -3,12 +3,16 @@
 
 mod episodes;
 mod events;
+#[cfg(feature = "failpoints")]
+mod faults;
 mod health;
 mod helpers;
+mod latency;
 mod malformed;
 mod policies;
 mod restart;
 mod runs;
+mod storage;
 mod tokens;
 mod trainer;
 mod ws;
