@@ -392,3 +392,64 @@ pub async fn open_for_agent(
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::db::runs::{NewRun, insert as insert_run};
+    use crate::ingest::assemble;
+    use qbatch_core::presets;
+
+    #[tokio::test]
+    async fn twenty_thousand_transitions_load_in_well_under_100_ms() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut store = crate::db::open(&dir.path().join("t.sqlite"), None)
+            .await
+            .unwrap();
+        let spec = presets::rotate();
+        let run = NewRun {
+            id: "run".into(),
+            name: "r".into(),
+            spec: spec.clone(),
+            seed: 1,
+            token_digest: [0; 32],
+        };
+        insert_run(&mut store.writer, &run).await.unwrap();
+        // 286 rotation episodes of 70 steps: 20,020 transitions.
+        sqlx::query("BEGIN")
+            .execute(&mut store.writer)
+            .await
+            .unwrap();
+        for i in 0..286u32 {
+            let states: Vec<f32> = (0..71 * 2)
+                .map(|k| (k as f32 * 0.01 + i as f32).sin())
+                .collect();
+            let actions: Vec<u32> = (0..70).map(|k| (k + i) % 3).collect();
+            let ep = Episode::from_flat(&spec, states, actions, vec![0.01; 70], false).unwrap();
+            let ep = assemble(format!("e{i}"), ep, None, None, None, "").unwrap();
+            insert(&mut store.writer, "run", u64::from(i), &ep)
+                .await
+                .unwrap();
+        }
+        sqlx::query("COMMIT")
+            .execute(&mut store.writer)
+            .await
+            .unwrap();
+
+        load_for_training(&store.readers, &spec, "run", 286)
+            .await
+            .unwrap();
+        let began = std::time::Instant::now();
+        let loaded = load_for_training(&store.readers, &spec, "run", 286)
+            .await
+            .unwrap();
+        let took = began.elapsed();
+        println!("loaded 20,020 transitions in {took:?}");
+        assert_eq!(loaded.iter().map(Episode::len).sum::<usize>(), 20_020);
+        assert_eq!(loaded[5].actions()[0], 5 % 3);
+        assert!(
+            took < std::time::Duration::from_millis(100),
+            "took {took:?}"
+        );
+    }
+}
