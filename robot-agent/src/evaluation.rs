@@ -7,8 +7,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::rollout::{Controller, Rollout, run_episode};
+use crate::rollout::{Controller, run_episode};
 use crate::tasks::Task;
+use crate::tasks::runner::{self, EpisodeRun};
 
 /// The start seeds of an evaluation set: `count` starts derived from `seed`, the same for
 /// every controller evaluated with that seed.
@@ -32,22 +33,14 @@ pub struct Evaluation {
 }
 
 impl Evaluation {
-    /// The summary of a set of rollouts.
-    pub fn of(rollouts: &[Rollout]) -> Self {
-        let n = rollouts.len().max(1) as f64;
-        let cycles: usize = rollouts.iter().map(Rollout::cycles).sum();
-        let cost: f64 = rollouts.iter().map(Rollout::total_cost).sum();
-        let mut sums: BTreeMap<&'static str, f64> = BTreeMap::new();
-        for r in rollouts {
-            for &(name, value) in &r.measures.values {
-                *sums.entry(name).or_default() += value;
-            }
-        }
+    /// The summary of a set of finished episodes.
+    pub fn of(runs: &[EpisodeRun]) -> Self {
+        let summary = runner::summarise(runs);
         Self {
-            episodes: rollouts.len(),
-            success_rate: rollouts.iter().filter(|r| r.measures.success).count() as f64 / n,
-            mean_cost_per_cycle: cost / cycles.max(1) as f64,
-            measures: sums.into_iter().map(|(k, v)| (k, v / n)).collect(),
+            episodes: summary.episodes,
+            success_rate: summary.success_rate,
+            mean_cost_per_cycle: summary.mean_cost_per_cycle,
+            measures: summary.values.into_iter().collect(),
         }
     }
 }
@@ -59,7 +52,7 @@ pub fn evaluate_policy(
     seeds: &[u64],
 ) -> Evaluation {
     let mut unused = ChaCha8Rng::seed_from_u64(0);
-    let rollouts: Vec<Rollout> = seeds
+    let runs: Vec<EpisodeRun> = seeds
         .iter()
         .map(|&s| {
             let mut controller = Controller::Policy {
@@ -67,17 +60,17 @@ pub fn evaluate_policy(
                 epsilon: 0.0,
                 rng: &mut unused,
             };
-            run_episode(task, s, &mut controller, false)
+            run_episode(task, s, &mut controller, false).run
         })
         .collect();
-    Evaluation::of(&rollouts)
+    Evaluation::of(&runs)
 }
 
 /// Runs the task's hand-coded baseline from every start seed.
 pub fn evaluate_hand_coded(task: &mut dyn Task, seeds: &[u64]) -> Evaluation {
-    let rollouts: Vec<Rollout> = seeds
+    let runs: Vec<EpisodeRun> = seeds
         .iter()
-        .map(|&s| run_episode::<ChaCha8Rng>(task, s, &mut Controller::HandCoded, false))
+        .map(|&s| runner::hand_coded(task, s, false))
         .collect();
-    Evaluation::of(&rollouts)
+    Evaluation::of(&runs)
 }

@@ -115,8 +115,8 @@ pub fn run(
                 rng: &mut rng,
             };
             let rollout = run_episode(task.as_mut(), seed, &mut controller, false);
-            cost += rollout.total_cost();
-            cycles += rollout.cycles();
+            cost += rollout.run.total_cost();
+            cycles += rollout.run.steps();
             episodes.push(rollout.to_episode(&spec)?);
         }
 

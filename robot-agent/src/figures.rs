@@ -11,7 +11,8 @@ use qbatch_core::{GreedyPolicy, PolicyDocument};
 use rand_chacha::ChaCha8Rng;
 
 use crate::evaluation::start_seeds;
-use crate::rollout::{Controller, Rollout, run_episode};
+use crate::rollout::{Controller, run_episode};
+use crate::tasks::runner::{self, EpisodeRun};
 use crate::tasks::{self, Task, TracePoint, dribble::Dribble};
 
 /// Control cycles per second (33 ms cycles).
@@ -52,8 +53,8 @@ fn both(
     task: &mut dyn Task,
     policy: &mut Option<GreedyPolicy>,
     seed: u64,
-) -> (Option<Rollout>, Rollout) {
-    let hand = run_episode::<ChaCha8Rng>(task, seed, &mut Controller::HandCoded, true);
+) -> (Option<EpisodeRun>, EpisodeRun) {
+    let hand = runner::hand_coded(task, seed, true);
     let learned = policy.as_mut().map(|p| {
         let mut unused = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
         let mut c = Controller::Policy {
@@ -61,7 +62,7 @@ fn both(
             epsilon: 0.0,
             rng: &mut unused,
         };
-        run_episode(task, seed, &mut c, true)
+        run_episode(task, seed, &mut c, true).run
     });
     (learned, hand)
 }
@@ -190,8 +191,8 @@ fn pass(dir: &Path, policy: Option<&Path>, seed: u64) -> anyhow::Result<Vec<Path
 }
 
 fn labelled(
-    learned: Option<Rollout>,
-    hand: Rollout,
+    learned: Option<EpisodeRun>,
+    hand: EpisodeRun,
 ) -> Vec<(&'static str, RGBColor, Vec<TracePoint>)> {
     let mut runs = vec![("hand-coded", HAND, hand.trace)];
     if let Some(l) = learned {

@@ -1,9 +1,11 @@
-//! Running one episode of a task with a controller: the learned policy or the hand-coded baseline.
+//! Running one episode of a task with a controller, the learned policy or the hand-coded
+//! baseline, recording what the learner needs (observations and action indices).
 
 use qbatch_core::{Episode, EpisodeError, GreedyPolicy, TaskSpec};
 use rand::Rng;
 
-use crate::tasks::{EpisodeMeasures, Task, TracePoint};
+use crate::tasks::Task;
+use crate::tasks::runner::{self, EpisodeRun};
 
 /// Who chooses the set-point each cycle.
 pub enum Controller<'a, R: Rng> {
@@ -21,41 +23,25 @@ pub enum Controller<'a, R: Rng> {
 }
 
 /// What one episode recorded.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct Rollout {
     /// Observations `s_0 .. s_T`, flat.
     pub states: Vec<f32>,
     /// Action indices `a_0 .. a_{T-1}` (empty for the hand-coded controller).
     pub actions: Vec<u32>,
-    /// Costs `c_1 .. c_T`.
-    pub costs: Vec<f32>,
-    /// Whether the episode ended in a terminal state.
-    pub terminal: bool,
-    /// The task's measures of the episode.
-    pub measures: EpisodeMeasures,
-    /// World-frame trajectory, one point per state (only when asked for).
-    pub trace: Vec<TracePoint>,
+    /// Costs, terminal flag, the task's measures and the trajectory (when asked for).
+    pub run: EpisodeRun,
 }
 
 impl Rollout {
-    /// The number of control cycles.
-    pub fn cycles(&self) -> usize {
-        self.costs.len()
-    }
-
-    /// The sum of the costs.
-    pub fn total_cost(&self) -> f64 {
-        self.costs.iter().map(|&c| c as f64).sum()
-    }
-
     /// The rollout as a stored episode for the learner.
     pub fn to_episode(&self, spec: &TaskSpec) -> Result<Episode, EpisodeError> {
         Episode::from_flat(
             spec,
             self.states.clone(),
             self.actions.clone(),
-            self.costs.clone(),
-            self.terminal,
+            self.run.costs.clone(),
+            self.run.terminal,
         )
     }
 }
@@ -67,16 +53,12 @@ pub fn run_episode<R: Rng>(
     controller: &mut Controller<'_, R>,
     record_trace: bool,
 ) -> Rollout {
-    task.reset(seed);
-    let max_steps = task.spec().max_steps as usize;
-    let mut rollout = Rollout::default();
-    let mut observation = task.observation();
-    if record_trace {
-        rollout.trace.push(task.trace_point());
-    }
-    for _ in 0..max_steps {
-        rollout.states.extend_from_slice(&observation);
-        let control = match controller {
+    let mut states = Vec::new();
+    let mut actions = Vec::new();
+    let run = runner::run(task, seed, record_trace, |task| {
+        let observation = task.observation();
+        states.extend_from_slice(&observation);
+        match controller {
             Controller::HandCoded => task.hand_coded_control(),
             Controller::Policy {
                 policy,
@@ -84,22 +66,15 @@ pub fn run_episode<R: Rng>(
                 rng,
             } => {
                 let action = policy.decide_exploring(&observation, *epsilon, *rng);
-                rollout.actions.push(action as u32);
+                actions.push(action as u32);
                 task.action_control(action)
             }
-        };
-        let step = task.step(control);
-        rollout.costs.push(step.cost);
-        observation = task.observation();
-        if record_trace {
-            rollout.trace.push(task.trace_point());
         }
-        if step.terminal {
-            rollout.terminal = true;
-            break;
-        }
+    });
+    states.extend_from_slice(&task.observation());
+    Rollout {
+        states,
+        actions,
+        run,
     }
-    rollout.states.extend_from_slice(&observation);
-    rollout.measures = task.measures();
-    rollout
 }
