@@ -434,3 +434,86 @@ enum Msg {
     Step(StepWrite),
     End(EndWrite),
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::db::runs::{NewRun, insert};
+    use crate::hub::Hub;
+    use futures::channel::mpsc;
+
+    fn frame(v: serde_json::Value) -> Result<Message, std::convert::Infallible> {
+        Ok(Message::Text(v.to_string().into()))
+    }
+
+    async fn next_json(rx: &mut mpsc::UnboundedReceiver<Message>) -> serde_json::Value {
+        let m = tokio::time::timeout(Duration::from_secs(10), rx.next())
+            .await
+            .expect("a reply within 10 s")
+            .expect("the session is open");
+        match m {
+            Message::Text(t) => serde_json::from_str(t.as_str()).unwrap(),
+            other => panic!("expected text, got {other:?}"),
+        }
+    }
+
+    #[tokio::test]
+    async fn a_session_over_channels_acknowledges_in_order_and_stores_the_episode() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut store = db::open(&dir.path().join("t.sqlite"), None).await.unwrap();
+        let spec = qbatch_core::presets::rotate();
+        let run = NewRun {
+            id: "r1".into(),
+            name: "r".into(),
+            spec: spec.clone(),
+            seed: 1,
+            token_digest: [1; 32],
+        };
+        insert(&mut store.writer, &run).await.unwrap();
+        let hub = Hub::new();
+        let stop = CancellationToken::new();
+        let (writer, task) = Writer::start(store.writer, 16, hub.clone(), stop.clone(), false);
+        let session = Session {
+            writer,
+            readers: store.readers.clone(),
+            events: hub.subscribe(),
+            run_id: "r1".into(),
+            spec: Arc::new(spec),
+            cancel: CancellationToken::new(),
+        };
+        let (to_agent, mut from_server) = mpsc::unbounded::<Message>();
+        let (to_server, incoming) = mpsc::unbounded();
+        let served = tokio::spawn(session.run(to_agent, incoming));
+
+        let id = uuid::Uuid::new_v4();
+        to_server
+            .unbounded_send(frame(
+                serde_json::json!({"type": "hello", "protocol": 1, "agent": "a"}),
+            ))
+            .unwrap();
+        assert_eq!(next_json(&mut from_server).await["type"], "welcome");
+        let msgs = [
+            serde_json::json!({"type": "begin", "seq": 1, "episode": id}),
+            serde_json::json!({"type": "step", "seq": 2, "episode": id, "index": 0, "state": [1.0, 0.0], "action": 1, "cost": 0.01}),
+            serde_json::json!({"type": "step", "seq": 3, "episode": id, "index": 1, "state": [0.9, 0.5], "action": 2, "cost": 0.01}),
+            serde_json::json!({"type": "end", "seq": 4, "episode": id, "final_state": [0.8, 0.5], "terminal": true}),
+        ];
+        for m in msgs {
+            to_server.unbounded_send(frame(m)).unwrap();
+        }
+        for seq in 1..=4 {
+            let ack = next_json(&mut from_server).await;
+            assert_eq!(ack, serde_json::json!({"type": "ack", "seq": seq}));
+        }
+        drop(to_server);
+        served.await.unwrap();
+        let stored = db::episodes::detail(&store.readers, "r1", &id.to_string())
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(stored.actions, vec![1, 2]);
+        assert!(stored.terminal);
+        stop.cancel();
+        task.await.unwrap();
+    }
+}
