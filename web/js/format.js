@@ -35,7 +35,7 @@ export function num(value, digits = 4) {
   if (value == null || !Number.isFinite(value)) return '–';
   if (value === 0) return '0';
   const abs = Math.abs(value);
-  if (abs >= 1e5 || abs < 1e-4) return value.toExponential(digits - 1);
+  if (abs >= 1e5 || abs < 1e-4) return value.toExponential(digits - 1).replace(/\.?0+e/, 'e');
   return Number(value.toPrecision(digits)).toString();
 }
 
