@@ -1,0 +1,232 @@
+//! The control loop: one episode on the robot, one decision per 33 ms control cycle.
+//!
+//! Each cycle observes the robot, runs the policy locally (the greedy action of least Q̂, or
+//! an ε-greedy exploratory one), and executes the action. With `--realtime` the cycles follow a
+//! `tokio::time::interval` of 33 ms whose missed-tick behaviour is `Skip`: a cycle that
+//! overran does not cause a burst of catch-up cycles (the default `Burst` would replay every
+//! missed tick back to back, which on a robot means stale commands), it waits for the next
+//! tick on the grid and the skipped ticks are counted. Without it, a simulated robot runs as
+//! fast as it can. Decision time and tick lateness go to [`AgentStats`].
+
+use std::time::{Duration, Instant};
+
+use qbatch_core::GreedyPolicy;
+use rand::Rng;
+use tokio::time::{Interval, MissedTickBehavior};
+use uuid::Uuid;
+
+use super::stats::AgentStats;
+use super::wire::EpisodeRecord;
+use crate::robot::Robot;
+
+/// The paper's control cycle.
+pub const CONTROL_PERIOD: Duration = Duration::from_millis(33);
+
+/// How control cycles are paced.
+pub struct Pacer {
+    interval: Option<Interval>,
+    period: Duration,
+}
+
+impl Pacer {
+    /// One cycle per tick of `period` (real time), with skipped ticks after an overrun.
+    pub fn realtime(period: Duration) -> Self {
+        let mut interval = tokio::time::interval(period);
+        interval.set_missed_tick_behavior(MissedTickBehavior::Skip);
+        Self {
+            interval: Some(interval),
+            period,
+        }
+    }
+
+    /// As fast as the robot allows (a simulator).
+    pub fn unpaced() -> Self {
+        Self {
+            interval: None,
+            period: Duration::ZERO,
+        }
+    }
+
+    /// Whether cycles follow the clock.
+    pub fn is_realtime(&self) -> bool {
+        self.interval.is_some()
+    }
+
+    /// Waits for the next cycle; returns how late it started and how many ticks were skipped.
+    pub async fn next_cycle(&mut self) -> Option<(Duration, u64)> {
+        let interval = self.interval.as_mut()?;
+        let scheduled = interval.tick().await;
+        let now = tokio::time::Instant::now();
+        let lateness = now.saturating_duration_since(scheduled);
+        // With `Skip`, the tick after an overrun is the next one on the grid: the ticks in
+        // between are skipped. `lateness` is how late this one is served.
+        let missed = if self.period.is_zero() {
+            0
+        } else {
+            (lateness.as_nanos() / self.period.as_nanos()) as u64
+        };
+        Some((lateness, missed))
+    }
+
+    /// Re-aligns the clock after a pause between episodes, so the pause is not counted as lateness.
+    pub fn restart(&mut self) {
+        if let Some(interval) = self.interval.as_mut() {
+            interval.reset_immediately();
+        }
+    }
+}
+
+/// Who chooses the actions of an episode.
+pub struct Decider<'a, R: Rng> {
+    /// The policy in use, if one has arrived (else actions are uniformly random).
+    pub policy: Option<&'a mut GreedyPolicy>,
+    /// Probability of a random action per cycle (the run's exploration setting).
+    pub epsilon: f32,
+    /// The exploration randomness.
+    pub rng: &'a mut R,
+}
+
+impl<R: Rng> Decider<'_, R> {
+    fn decide(&mut self, state: &[f32], actions: usize) -> usize {
+        match self.policy.as_deref_mut() {
+            Some(p) => p.decide_exploring(state, self.epsilon, self.rng),
+            None => self.rng.random_range(0..actions),
+        }
+    }
+
+    fn version(&self) -> Option<u64> {
+        self.policy.as_ref().map(|p| p.version())
+    }
+}
+
+/// Runs one episode from the start `seed` until a terminal state or the spec's step limit,
+/// and returns it as a record with a fresh episode id.
+pub async fn run_episode<R: Rng>(
+    robot: &mut dyn Robot,
+    decider: &mut Decider<'_, R>,
+    seed: u64,
+    pacer: &mut Pacer,
+    stats: &AgentStats,
+) -> EpisodeRecord {
+    let max_steps = robot.spec().max_steps as usize;
+    let actions = robot.spec().actions.len();
+    robot.reset(seed);
+    pacer.restart();
+    let mut record = EpisodeRecord {
+        id: Uuid::new_v4(),
+        states: Vec::with_capacity(max_steps + 1),
+        actions: Vec::with_capacity(max_steps),
+        costs: Vec::with_capacity(max_steps),
+        terminal: false,
+        policy_version: decider.version(),
+        success: None,
+        trace: None,
+    };
+    let mut trace = Vec::with_capacity(max_steps + 1);
+    for _ in 0..max_steps {
+        if let Some((lateness, missed)) = pacer.next_cycle().await {
+            stats.tick(lateness, missed);
+        } else if record.actions.len() % 64 == 63 {
+            // Unpaced: let the other tasks on this thread run now and then.
+            tokio::task::yield_now().await;
+        }
+        let state = robot.observe();
+        let started = Instant::now();
+        let action = decider.decide(&state, actions);
+        stats.decision(started.elapsed());
+        if let Some(row) = robot.trace_row() {
+            trace.push(row);
+        }
+        let transition = robot.act(action);
+        record.states.push(state);
+        record.actions.push(action as u32);
+        record.costs.push(transition.cost);
+        if transition.terminal {
+            record.terminal = true;
+            break;
+        }
+    }
+    record.states.push(robot.observe());
+    if let Some(row) = robot.trace_row() {
+        trace.push(row);
+    }
+    if trace.len() == record.states.len() {
+        record.trace = Some(trace);
+    }
+    record.success = robot.success();
+    record
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::robot::SimulatedRobot;
+    use rand::SeedableRng;
+
+    #[tokio::test]
+    async fn an_unpaced_episode_records_consistent_lengths() {
+        let mut robot = SimulatedRobot::by_name("rotate").unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let stats = AgentStats::default();
+        let mut decider = Decider {
+            policy: None,
+            epsilon: 0.0,
+            rng: &mut rng,
+        };
+        let e = run_episode(&mut robot, &mut decider, 5, &mut Pacer::unpaced(), &stats).await;
+        let spec = robot.spec().clone();
+        assert_eq!(e.states.len(), e.actions.len() + 1);
+        assert_eq!(e.costs.len(), e.actions.len());
+        assert_eq!(
+            e.actions.len(),
+            spec.max_steps as usize,
+            "rotate has no terminal states"
+        );
+        assert!(e.states.iter().all(|s| s.len() == spec.state_dim()));
+        assert_eq!(e.trace.as_ref().map(Vec::len), Some(e.states.len()));
+        assert_eq!(e.policy_version, None);
+        assert_eq!(
+            stats.report("a", "r", false, 0).decision_time.count,
+            e.actions.len() as u64
+        );
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_realtime_episode_takes_one_period_per_cycle() {
+        let mut robot = SimulatedRobot::by_name("rotate").unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let stats = AgentStats::default();
+        let mut decider = Decider {
+            policy: None,
+            epsilon: 0.0,
+            rng: &mut rng,
+        };
+        let mut pacer = Pacer::realtime(CONTROL_PERIOD);
+        let start = tokio::time::Instant::now();
+        let e = run_episode(&mut robot, &mut decider, 5, &mut pacer, &stats).await;
+        let elapsed = start.elapsed();
+        // The first tick is immediate; every later one waits a full period.
+        let expected = CONTROL_PERIOD * (e.actions.len() as u32 - 1);
+        assert_eq!(elapsed, expected);
+        let report = stats.report("a", "r", true, 0);
+        assert_eq!(report.tick_lateness.count, e.actions.len() as u64);
+        assert_eq!(report.missed_ticks, 0);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn an_overrun_skips_ticks_instead_of_bursting() {
+        let mut pacer = Pacer::realtime(CONTROL_PERIOD);
+        let stats = AgentStats::default();
+        let (l, m) = pacer.next_cycle().await.unwrap();
+        stats.tick(l, m);
+        // A cycle that takes 3.5 periods.
+        tokio::time::advance(CONTROL_PERIOD * 7 / 2).await;
+        let t0 = tokio::time::Instant::now();
+        let (lateness, missed) = pacer.next_cycle().await.unwrap();
+        // Served at 3.5 periods is the tick due at 1; those due at 2 and 3 are skipped.
+        assert_eq!(missed, 2, "late {lateness:?}");
+        // The next tick comes on the grid, not immediately (no burst of catch-up ticks).
+        let _ = pacer.next_cycle().await.unwrap();
+        assert!(tokio::time::Instant::now() - t0 >= CONTROL_PERIOD / 2);
+    }
+}

@@ -1,0 +1,222 @@
+//! The server's HTTP API as the agent uses it: the run's spec, policy documents, and
+//! whole-episode uploads (the fallback when the WebSocket is not available).
+
+use std::time::Duration;
+
+use reqwest::StatusCode;
+use reqwest::header::{AUTHORIZATION, ETAG, IF_NONE_MATCH, RETRY_AFTER};
+
+use super::wire::{EpisodeRecord, ErrorEnvelope, RunInfo, UploadRequest, UploadResult};
+
+/// Most bytes of a policy document the agent accepts.
+pub const MAX_POLICY_BYTES: usize = 4 * 1024 * 1024;
+
+/// Why a request did not succeed.
+#[derive(Debug, thiserror::Error)]
+pub enum RequestError {
+    /// The server could not be reached or answered with a load or storage error: try again.
+    #[error("unavailable: {detail}")]
+    Unavailable {
+        /// What happened.
+        detail: String,
+        /// The server's `Retry-After`, if it gave one.
+        retry_after: Option<Duration>,
+    },
+    /// The server refused the request for what it contains; retrying will not help.
+    #[error("refused ({status}): {} {}", .envelope.error, .envelope.detail)]
+    Refused {
+        /// The HTTP status.
+        status: u16,
+        /// The error envelope.
+        envelope: ErrorEnvelope,
+    },
+    /// The token is not valid for this run: nothing will work until it is fixed.
+    #[error("access denied ({status}): {detail}")]
+    Denied {
+        /// The HTTP status.
+        status: u16,
+        /// The server's explanation.
+        detail: String,
+    },
+}
+
+/// A policy fetch's outcome.
+#[derive(Debug)]
+pub enum PolicyFetch {
+    /// The document is the one named in `If-None-Match`.
+    NotModified,
+    /// No policy has been published yet.
+    NoPolicy,
+    /// A document, with its `ETag` (the content hash, unquoted).
+    Document {
+        /// The body as received.
+        bytes: Vec<u8>,
+        /// The `ETag`, without quotes.
+        etag: Option<String>,
+    },
+}
+
+/// A client of one run on one server.
+#[derive(Clone, Debug)]
+pub struct ServerClient {
+    http: reqwest::Client,
+    base: String,
+    run_id: String,
+    token: String,
+}
+
+async fn classify(response: reqwest::Response) -> RequestError {
+    let status = response.status();
+    let retry_after = response
+        .headers()
+        .get(RETRY_AFTER)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok())
+        .map(Duration::from_secs);
+    let body = response.bytes().await.unwrap_or_default();
+    let envelope: ErrorEnvelope = serde_json::from_slice(&body).unwrap_or_else(|_| ErrorEnvelope {
+        error: status.as_str().into(),
+        detail: String::from_utf8_lossy(&body).chars().take(200).collect(),
+        field: None,
+    });
+    match status {
+        StatusCode::UNAUTHORIZED | StatusCode::FORBIDDEN => RequestError::Denied {
+            status: status.as_u16(),
+            detail: envelope.detail,
+        },
+        StatusCode::TOO_MANY_REQUESTS
+        | StatusCode::SERVICE_UNAVAILABLE
+        | StatusCode::INSUFFICIENT_STORAGE
+        | StatusCode::REQUEST_TIMEOUT => RequestError::Unavailable {
+            detail: format!("{status}: {}", envelope.detail),
+            retry_after,
+        },
+        s if s.is_server_error() => RequestError::Unavailable {
+            detail: format!("{status}: {}", envelope.detail),
+            retry_after,
+        },
+        _ => RequestError::Refused {
+            status: status.as_u16(),
+            envelope,
+        },
+    }
+}
+
+fn unreachable(e: reqwest::Error) -> RequestError {
+    RequestError::Unavailable {
+        detail: e.to_string(),
+        retry_after: None,
+    }
+}
+
+impl ServerClient {
+    /// A client for run `run_id` at `base` (e.g. `http://127.0.0.1:8080`) with the run's agent token.
+    pub fn new(base: &str, run_id: &str, token: &str) -> anyhow::Result<Self> {
+        let base = base.trim_end_matches('/').to_string();
+        if !(base.starts_with("http://") || base.starts_with("https://")) {
+            anyhow::bail!("--server must be an http:// or https:// URL, got {base:?}");
+        }
+        let http = reqwest::Client::builder()
+            .connect_timeout(Duration::from_secs(5))
+            .timeout(Duration::from_secs(30))
+            .build()?;
+        Ok(Self {
+            http,
+            base,
+            run_id: run_id.into(),
+            token: token.into(),
+        })
+    }
+
+    /// The run's id.
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+
+    /// The WebSocket URL of the run.
+    pub fn ws_url(&self) -> String {
+        let rest = self
+            .base
+            .strip_prefix("https://")
+            .map(|r| format!("wss://{r}"))
+            .unwrap_or_else(|| format!("ws://{}", self.base.trim_start_matches("http://")));
+        format!("{rest}/api/runs/{}/ws", self.run_id)
+    }
+
+    /// The `Authorization` header value.
+    pub fn bearer(&self) -> String {
+        format!("Bearer {}", self.token)
+    }
+
+    /// `GET /api/runs/{id}`: the run and its spec.
+    pub async fn run_info(&self) -> Result<RunInfo, RequestError> {
+        let url = format!("{}/api/runs/{}", self.base, self.run_id);
+        let response = self.http.get(url).send().await.map_err(unreachable)?;
+        if !response.status().is_success() {
+            return Err(classify(response).await);
+        }
+        response.json().await.map_err(unreachable)
+    }
+
+    /// `GET /api/runs/{id}/policy` (the newest) or `.../policies/{version}`, conditional on
+    /// `if_none_match` (a content hash).
+    pub async fn policy(
+        &self,
+        version: Option<u64>,
+        if_none_match: Option<&str>,
+    ) -> Result<PolicyFetch, RequestError> {
+        let url = match version {
+            None => format!("{}/api/runs/{}/policy", self.base, self.run_id),
+            Some(v) => format!("{}/api/runs/{}/policies/{v}", self.base, self.run_id),
+        };
+        let mut request = self.http.get(url);
+        if let Some(hash) = if_none_match {
+            request = request.header(IF_NONE_MATCH, format!("\"{hash}\""));
+        }
+        let response = request.send().await.map_err(unreachable)?;
+        match response.status() {
+            StatusCode::NOT_MODIFIED => Ok(PolicyFetch::NotModified),
+            StatusCode::NOT_FOUND => Ok(PolicyFetch::NoPolicy),
+            s if s.is_success() => {
+                let etag = response
+                    .headers()
+                    .get(ETAG)
+                    .and_then(|v| v.to_str().ok())
+                    .map(|v| v.trim_start_matches("W/").trim_matches('"').to_string());
+                if response
+                    .content_length()
+                    .is_some_and(|n| n as usize > MAX_POLICY_BYTES)
+                {
+                    return Err(RequestError::Refused {
+                        status: s.as_u16(),
+                        envelope: ErrorEnvelope {
+                            error: "policy_too_large".into(),
+                            detail: format!("a policy document over {MAX_POLICY_BYTES} bytes"),
+                            field: None,
+                        },
+                    });
+                }
+                let bytes = response.bytes().await.map_err(unreachable)?.to_vec();
+                Ok(PolicyFetch::Document { bytes, etag })
+            }
+            _ => Err(classify(response).await),
+        }
+    }
+
+    /// `POST /api/runs/{id}/episodes`: answered after the server committed them.
+    pub async fn upload(&self, episodes: &[EpisodeRecord]) -> Result<UploadResult, RequestError> {
+        let url = format!("{}/api/runs/{}/episodes", self.base, self.run_id);
+        let response = self
+            .http
+            .post(url)
+            .header(AUTHORIZATION, self.bearer())
+            .json(&UploadRequest { episodes })
+            .send()
+            .await
+            .map_err(unreachable)?;
+        if !response.status().is_success() {
+            return Err(classify(response).await);
+        }
+        response.json().await.map_err(unreachable)
+    }
+}

@@ -1,0 +1,26 @@
+//! The networked agent (`robot-agent run`): the 33 ms control loop on a [`crate::robot::Robot`],
+//! the durable outbox, the uplink to the server and the policy source.
+//!
+//! Layout:
+//! - [`args`]: the command-line options; [`run`]: the lifecycle that ties the parts together.
+//! - [`control_loop`]: one episode, one decision per control cycle, paced or not.
+//! - [`outbox`]: recorded episodes on disk until the server acknowledges them.
+//! - [`uplink`]: WebSocket or HTTP, with backoff; [`ws`]: one WebSocket session;
+//!   [`http`]: the HTTP API; [`backoff`]: retry delays with jitter.
+//! - [`policy_source`]: announced and polled policy versions, verified before use.
+//! - [`stats`]: timing histograms and counters (`--stats`); [`wire`]: the protocol's messages.
+
+pub mod args;
+pub mod backoff;
+pub mod control_loop;
+pub mod http;
+pub mod outbox;
+pub mod policy_source;
+pub mod run;
+pub mod stats;
+pub mod uplink;
+pub mod wire;
+pub mod ws;
+
+pub use args::RunArgs;
+pub use run::{run, run_blocking};

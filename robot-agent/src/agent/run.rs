@@ -1,0 +1,358 @@
+//! `robot-agent run`: the agent's lifecycle. Join the run, then loop (take the newest verified
+//! policy, run an episode, write it to the outbox) while the uplink sends the outbox and the
+//! policy source follows new versions; at the end, send the backlog and write the statistics.
+
+use std::io::Write as _;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use qbatch_core::{GreedyPolicy, TaskSpec};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tokio::sync::{mpsc, watch};
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+
+use super::args::RunArgs;
+use super::backoff::Backoff;
+use super::control_loop::{CONTROL_PERIOD, Decider, Pacer, run_episode};
+use super::http::{RequestError, ServerClient};
+use super::outbox::Outbox;
+use super::policy_source::{PolicySlot, PolicySource};
+use super::stats::{AgentStats, StatsReport, write_report};
+use super::uplink::{self, Uplink};
+use super::ws::SessionContext;
+use crate::robot::{Robot, SimulatedRobot};
+
+/// Most episodes sent over the WebSocket and not yet acknowledged.
+const WS_WINDOW: usize = 16;
+/// How often `--stats` is rewritten while running.
+const STATS_EVERY: Duration = Duration::from_secs(2);
+
+/// The agent's stable name: `--name`, else the one kept in the data directory (created once).
+fn agent_name(args: &RunArgs) -> anyhow::Result<String> {
+    if let Some(n) = &args.name {
+        return Ok(n.clone());
+    }
+    let path = args.data_dir.join("agent-name");
+    if let Ok(name) = std::fs::read_to_string(&path) {
+        let name = name.trim().to_string();
+        if !name.is_empty() {
+            return Ok(name);
+        }
+    }
+    let name = format!("robot-{}", &uuid::Uuid::new_v4().simple().to_string()[..12]);
+    std::fs::write(&path, &name).with_context(|| format!("writing {}", path.display()))?;
+    Ok(name)
+}
+
+/// Reads the run's spec, retrying while the server is unreachable.
+async fn join(
+    client: &ServerClient,
+    cancel: &CancellationToken,
+) -> anyhow::Result<Option<TaskSpec>> {
+    let mut backoff = Backoff::new(Duration::from_millis(200), Duration::from_secs(5));
+    let mut rng = ChaCha8Rng::from_os_rng();
+    loop {
+        match client.run_info().await {
+            Ok(info) => return Ok(Some(info.spec)),
+            Err(RequestError::Unavailable {
+                detail,
+                retry_after,
+            }) => {
+                let wait = backoff
+                    .next_delay(&mut rng)
+                    .max(retry_after.unwrap_or_default());
+                tracing::warn!(%detail, retry_in_ms = wait.as_millis() as u64, "the server is not reachable yet");
+                tokio::select! {
+                    _ = cancel.cancelled() => return Ok(None),
+                    _ = tokio::time::sleep(wait) => {}
+                }
+            }
+            Err(e) => return Err(e).context(format!("joining run {}", client.run_id())),
+        }
+    }
+}
+
+fn check_robot_fits(robot: &dyn Robot, spec: &TaskSpec) -> anyhow::Result<()> {
+    let mine = robot.spec();
+    if mine.state_dim() != spec.state_dim() || mine.actions != spec.actions {
+        anyhow::bail!(
+            "the robot's task {} (state size {}, {} actions) does not fit the run's task {} (state size {}, {} actions)",
+            mine.name,
+            mine.state_dim(),
+            mine.actions.len(),
+            spec.name,
+            spec.state_dim(),
+            spec.actions.len()
+        );
+    }
+    Ok(())
+}
+
+fn append_recorded_log(data_dir: &Path, id: uuid::Uuid) -> std::io::Result<()> {
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(data_dir.join("recorded.log"))?;
+    writeln!(f, "{id}")
+}
+
+/// Runs the agent until `shutdown`, `--episodes` or `--duration`; then sends the backlog (up
+/// to `--drain-timeout`) and returns the final statistics. `robot` defaults to the simulated
+/// task of the run.
+pub async fn run(
+    args: RunArgs,
+    robot: Option<Box<dyn Robot>>,
+    shutdown: CancellationToken,
+) -> anyhow::Result<StatsReport> {
+    args.validate()?;
+    let started = Instant::now();
+    std::fs::create_dir_all(&args.data_dir)
+        .with_context(|| format!("creating {}", args.data_dir.display()))?;
+    let name = agent_name(&args)?;
+    let (outbox, recovery) = Outbox::open(&args.data_dir)
+        .with_context(|| format!("opening the outbox in {}", args.data_dir.display()))?;
+    let outbox = Arc::new(outbox);
+    let stats = Arc::new(AgentStats::default());
+    stats.recovered(recovery.pending as u64);
+    tracing::info!(agent = %name, pending = recovery.pending, removed_partial = recovery.removed_partial, "outbox open");
+
+    let client = ServerClient::new(&args.server, &args.run, &args.token)?;
+    let Some(spec) = join(&client, &shutdown).await? else {
+        return Ok(stats.report(&name, &args.run, args.realtime, outbox.len()? as u64));
+    };
+    let mut robot = match robot {
+        Some(r) => r,
+        None => Box::new(SimulatedRobot::by_name(
+            args.task.as_deref().unwrap_or(&spec.name),
+        )?),
+    };
+    check_robot_fits(robot.as_ref(), &spec)?;
+    let per_version = args
+        .episodes_per_version
+        .unwrap_or(u64::from(spec.episodes_per_phase));
+    tracing::info!(agent = %name, run = %args.run, task = %spec.name, realtime = args.realtime, per_version, "joined");
+
+    let seed = args.seed.unwrap_or_else(|| rand::rng().random());
+    let (announce_tx, announce_rx) = mpsc::channel(16);
+    let (source, mut slot) = PolicySource::new(
+        client.clone(),
+        spec.clone(),
+        announce_rx,
+        Duration::from_secs_f64(args.poll_interval),
+        stats.clone(),
+    );
+    let background = CancellationToken::new();
+    let source_task = tokio::spawn(source.run(background.clone()));
+    let (recorded_tx, recorded_rx) = watch::channel(0u64);
+    let ctx = SessionContext {
+        outbox: outbox.clone(),
+        agent: name.clone(),
+        stats: stats.clone(),
+        announcements: announce_tx,
+        recorded: recorded_rx,
+        window: WS_WINDOW,
+    };
+    let uplink = uplink::spawn(Uplink::new(
+        client,
+        ctx.clone(),
+        args.transport,
+        seed ^ 0x5eed,
+    ));
+    let stats_task = args.stats.clone().map(|path| {
+        let (stats, name, run, realtime, outbox) = (
+            stats.clone(),
+            name.clone(),
+            args.run.clone(),
+            args.realtime,
+            outbox.clone(),
+        );
+        let cancel = background.clone();
+        tokio::spawn(async move {
+            let mut every = tokio::time::interval(STATS_EVERY);
+            loop {
+                tokio::select! {
+                    _ = cancel.cancelled() => return,
+                    _ = every.tick() => {}
+                }
+                let report = stats.report(&name, &run, realtime, outbox.len().unwrap_or(0) as u64);
+                if let Err(e) = write_report(&path, &report) {
+                    tracing::warn!(error = %e, path = %path.display(), "writing the statistics");
+                }
+            }
+        })
+    });
+
+    let recording = record(
+        &args,
+        robot.as_mut(),
+        &spec,
+        &mut slot,
+        &outbox,
+        &stats,
+        &recorded_tx,
+        seed,
+        per_version,
+        started,
+        &shutdown,
+        &uplink.task,
+    )
+    .await;
+
+    // Send the backlog, unless the uplink already gave up.
+    let drain_until = Instant::now() + Duration::from_secs_f64(args.drain_timeout);
+    while !uplink.task.is_finished() && Instant::now() < drain_until && !outbox.is_empty()? {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    uplink.cancel.cancel();
+    background.cancel();
+    let uplink_result = uplink.task.await.context("the uplink task")?;
+    let _ = source_task.await;
+    if let Some(t) = stats_task {
+        let _ = t.await;
+    }
+    let report = stats.report(&name, &args.run, args.realtime, outbox.len()? as u64);
+    if let Some(path) = &args.stats {
+        write_report(path, &report).with_context(|| format!("writing {}", path.display()))?;
+    }
+    tracing::info!(
+        recorded = report.episodes_recorded,
+        acknowledged = report.episodes_acknowledged,
+        pending = report.outbox_pending,
+        decision_median_us = ?report.decision_time.median_us,
+        decision_p99_us = ?report.decision_time.p99_us,
+        lateness_p99_us = ?report.tick_lateness.p99_us,
+        "stopped"
+    );
+    recording?;
+    uplink_result?;
+    Ok(report)
+}
+
+/// The recording loop: between episodes, swap to the newest verified policy; run the episode;
+/// write it to the outbox.
+#[allow(clippy::too_many_arguments)]
+async fn record(
+    args: &RunArgs,
+    robot: &mut dyn Robot,
+    spec: &TaskSpec,
+    slot: &mut PolicySlot,
+    outbox: &Arc<Outbox>,
+    stats: &Arc<AgentStats>,
+    recorded_tx: &watch::Sender<u64>,
+    seed: u64,
+    per_version: u64,
+    started: Instant,
+    shutdown: &CancellationToken,
+    uplink: &tokio::task::JoinHandle<Result<(), uplink::UplinkError>>,
+) -> anyhow::Result<()> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut pacer = if args.realtime {
+        Pacer::realtime(CONTROL_PERIOD)
+    } else {
+        Pacer::unpaced()
+    };
+    let deadline = args.duration().map(|d| started + d);
+    let mut policy: Option<GreedyPolicy> = None;
+    let mut with_this_version = 0u64;
+    let mut recorded = 0u64;
+    loop {
+        let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
+        if shutdown.is_cancelled()
+            || out_of_time
+            || uplink.is_finished()
+            || args.episodes.is_some_and(|n| recorded >= n)
+        {
+            return Ok(());
+        }
+        // Swap policies only here, between episodes.
+        let newest = slot.borrow_and_update().clone();
+        if let Some(newest) = newest
+            && policy.as_ref().map(GreedyPolicy::version) != Some(newest.document.version)
+        {
+            policy = Some(GreedyPolicy::from_document(&newest.document)?);
+            with_this_version = 0;
+            stats.swapped(newest.document.version, newest.received_unix_ms);
+            tracing::info!(version = newest.document.version, "policy in use");
+        }
+        if per_version > 0 && with_this_version >= per_version {
+            let wait_until = deadline.unwrap_or_else(|| Instant::now() + Duration::from_secs(3600));
+            tokio::select! {
+                _ = shutdown.cancelled() => {}
+                _ = tokio::time::sleep_until(wait_until) => {}
+                _ = slot.changed() => {}
+                _ = tokio::time::sleep(Duration::from_millis(250)) => {}
+            }
+            continue;
+        }
+        let mut decider = Decider {
+            policy: policy.as_mut(),
+            epsilon: spec.exploration.epsilon,
+            rng: &mut rng,
+        };
+        let start_seed = decider.rng.random::<u64>();
+        let episode = run_episode(robot, &mut decider, start_seed, &mut pacer, stats).await;
+        let (outbox, data_dir) = (outbox.clone(), args.data_dir.clone());
+        tokio::task::spawn_blocking(move || {
+            outbox.put(&episode)?;
+            append_recorded_log(&data_dir, episode.id)
+        })
+        .await
+        .context("the outbox task")?
+        .context("writing an episode to the outbox")?;
+        stats.recorded();
+        recorded += 1;
+        with_this_version += 1;
+        recorded_tx.send_modify(|n| *n += 1);
+    }
+}
+
+/// The command line's entry: a runtime, Ctrl-C / SIGTERM for a clean stop, the agent.
+pub fn run_blocking(args: RunArgs) -> anyhow::Result<()> {
+    let _ = tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .try_init();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    runtime.block_on(async move {
+        let shutdown = CancellationToken::new();
+        let stop = shutdown.clone();
+        tokio::spawn(async move {
+            stop_signal().await;
+            tracing::info!("stopping: finishing the episode and sending the backlog");
+            stop.cancel();
+        });
+        let report = run(args, None, shutdown).await?;
+        println!("{}", serde_json::to_string(&report)?);
+        Ok(())
+    })
+}
+
+async fn stop_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = terminate => {}
+    }
+}

@@ -1,0 +1,335 @@
+//! What the agent measures about itself: control-cycle timing, episodes recorded and
+//! acknowledged, policies used and refused. Logged, and written as JSON by `--stats`.
+
+use std::path::Path;
+use std::sync::Mutex;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use serde::Serialize;
+
+/// Sub-buckets per power of two: quantiles are exact to within 1/64 (about 1.6 %).
+const SUB_BUCKETS: u64 = 64;
+const SUB_BITS: u32 = 6;
+
+/// A log-linear histogram of durations in nanoseconds: constant memory, any run length.
+#[derive(Clone, Debug)]
+pub struct Histogram {
+    counts: Vec<u64>,
+    total: u64,
+    max_ns: u64,
+}
+
+impl Default for Histogram {
+    fn default() -> Self {
+        Self {
+            counts: vec![0; (SUB_BUCKETS + (64 - SUB_BITS as u64) * SUB_BUCKETS) as usize],
+            total: 0,
+            max_ns: 0,
+        }
+    }
+}
+
+fn bucket(ns: u64) -> usize {
+    if ns < SUB_BUCKETS {
+        return ns as usize;
+    }
+    let exp = 63 - ns.leading_zeros();
+    let sub = (ns >> (exp - SUB_BITS)) & (SUB_BUCKETS - 1);
+    (SUB_BUCKETS + u64::from(exp - SUB_BITS) * SUB_BUCKETS + sub) as usize
+}
+
+/// The smallest value of a bucket.
+fn bucket_low(index: usize) -> u64 {
+    let i = index as u64;
+    if i < SUB_BUCKETS {
+        return i;
+    }
+    let exp = (i - SUB_BUCKETS) / SUB_BUCKETS + u64::from(SUB_BITS);
+    let sub = (i - SUB_BUCKETS) % SUB_BUCKETS;
+    (1 << exp) | (sub << (exp - u64::from(SUB_BITS)))
+}
+
+impl Histogram {
+    /// Counts one duration.
+    pub fn record(&mut self, d: Duration) {
+        let ns = u64::try_from(d.as_nanos()).unwrap_or(u64::MAX);
+        self.counts[bucket(ns)] += 1;
+        self.total += 1;
+        self.max_ns = self.max_ns.max(ns);
+    }
+
+    /// How many durations were counted.
+    pub fn count(&self) -> u64 {
+        self.total
+    }
+
+    /// The `q`-quantile (0 ≤ q ≤ 1) in nanoseconds, as the lower edge of its bucket; `None` when empty.
+    pub fn quantile_ns(&self, q: f64) -> Option<u64> {
+        if self.total == 0 {
+            return None;
+        }
+        let rank = ((q.clamp(0.0, 1.0) * self.total as f64).ceil() as u64).max(1);
+        let mut seen = 0;
+        for (i, &c) in self.counts.iter().enumerate() {
+            seen += c;
+            if seen >= rank {
+                return Some(bucket_low(i).min(self.max_ns));
+            }
+        }
+        Some(self.max_ns)
+    }
+
+    /// Median, p99 and maximum in microseconds.
+    pub fn summary(&self) -> TimingSummary {
+        let us = |ns: Option<u64>| ns.map(|v| v as f64 / 1000.0);
+        TimingSummary {
+            count: self.total,
+            median_us: us(self.quantile_ns(0.5)),
+            p99_us: us(self.quantile_ns(0.99)),
+            max_us: us((self.total > 0).then_some(self.max_ns)),
+        }
+    }
+}
+
+/// A timing distribution in microseconds.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct TimingSummary {
+    /// Samples.
+    pub count: u64,
+    /// Median, µs.
+    pub median_us: Option<f64>,
+    /// 99th percentile, µs.
+    pub p99_us: Option<f64>,
+    /// Largest, µs.
+    pub max_us: Option<f64>,
+}
+
+/// When the agent started using a policy version.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct PolicySwap {
+    /// The version.
+    pub version: u64,
+    /// When the policy was received and verified (Unix time, ms).
+    pub received_unix_ms: u64,
+    /// When the first episode with it started (Unix time, ms).
+    pub used_unix_ms: u64,
+}
+
+/// The agent's counters, shared between its tasks.
+#[derive(Debug, Default)]
+pub struct AgentStats {
+    inner: Mutex<StatsInner>,
+}
+
+#[derive(Debug, Default)]
+struct StatsInner {
+    decision: Histogram,
+    lateness: Histogram,
+    missed_ticks: u64,
+    cycles: u64,
+    recorded: u64,
+    acknowledged: u64,
+    rejected: u64,
+    recovered: u64,
+    policy_version: Option<u64>,
+    swaps: Vec<PolicySwap>,
+    refused: Vec<String>,
+    ws_sessions: u64,
+    http_uploads: u64,
+}
+
+/// A snapshot of [`AgentStats`], as `--stats` writes it.
+#[derive(Clone, Debug, Serialize)]
+pub struct StatsReport {
+    /// The agent's name.
+    pub agent: String,
+    /// The run.
+    pub run_id: String,
+    /// Whether steps were paced by the 33 ms clock.
+    pub realtime: bool,
+    /// Control cycles run.
+    pub cycles: u64,
+    /// Time from observation to chosen action, per cycle.
+    pub decision_time: TimingSummary,
+    /// How late each tick of the 33 ms clock was served (realtime only).
+    pub tick_lateness: TimingSummary,
+    /// Ticks skipped because a cycle overran (realtime only).
+    pub missed_ticks: u64,
+    /// Episodes written to the outbox by this process.
+    pub episodes_recorded: u64,
+    /// Episodes the server acknowledged to this process (including leftovers of earlier ones).
+    pub episodes_acknowledged: u64,
+    /// Episodes the server refused as invalid (moved to `rejected/`).
+    pub episodes_rejected: u64,
+    /// Episodes found in the outbox at start.
+    pub episodes_recovered: u64,
+    /// Episodes still waiting in the outbox.
+    pub outbox_pending: u64,
+    /// The policy version in use.
+    pub policy_version: Option<u64>,
+    /// Every policy version used, in order.
+    pub policy_swaps: Vec<PolicySwap>,
+    /// Why policies were refused.
+    pub policies_refused: Vec<String>,
+    /// WebSocket sessions opened.
+    pub ws_sessions: u64,
+    /// Whole-episode HTTP uploads acknowledged.
+    pub http_uploads: u64,
+}
+
+/// Milliseconds since the Unix epoch.
+pub fn unix_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
+}
+
+impl AgentStats {
+    fn with<T>(&self, f: impl FnOnce(&mut StatsInner) -> T) -> T {
+        // A poisoned lock only means another task panicked mid-update of plain counters.
+        let mut guard = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        f(&mut guard)
+    }
+
+    /// One control cycle's decision time.
+    pub fn decision(&self, d: Duration) {
+        self.with(|s| {
+            s.decision.record(d);
+            s.cycles += 1;
+        });
+    }
+
+    /// One tick's lateness, and how many ticks were skipped before it.
+    pub fn tick(&self, lateness: Duration, missed: u64) {
+        self.with(|s| {
+            s.lateness.record(lateness);
+            s.missed_ticks += missed;
+        });
+    }
+
+    /// An episode was written to the outbox.
+    pub fn recorded(&self) {
+        self.with(|s| s.recorded += 1);
+    }
+
+    /// Episodes acknowledged by the server.
+    pub fn acknowledged(&self, n: u64) {
+        self.with(|s| s.acknowledged += n);
+    }
+
+    /// An episode was refused by the server as invalid.
+    pub fn rejected(&self) {
+        self.with(|s| s.rejected += 1);
+    }
+
+    /// Episodes found in the outbox at start.
+    pub fn recovered(&self, n: u64) {
+        self.with(|s| s.recovered += n);
+    }
+
+    /// A WebSocket session was established.
+    pub fn ws_session(&self) {
+        self.with(|s| s.ws_sessions += 1);
+    }
+
+    /// An HTTP upload was acknowledged.
+    pub fn http_upload(&self) {
+        self.with(|s| s.http_uploads += 1);
+    }
+
+    /// A policy was refused.
+    pub fn refused(&self, why: String) {
+        self.with(|s| {
+            if s.refused.len() < 100 {
+                s.refused.push(why);
+            }
+        });
+    }
+
+    /// A policy version went into use.
+    pub fn swapped(&self, version: u64, received_unix_ms: u64) {
+        self.with(|s| {
+            s.policy_version = Some(version);
+            s.swaps.push(PolicySwap {
+                version,
+                received_unix_ms,
+                used_unix_ms: unix_ms(),
+            });
+        });
+    }
+
+    /// Episodes written by this process and acknowledged so far.
+    pub fn counts(&self) -> (u64, u64) {
+        self.with(|s| (s.recorded, s.acknowledged))
+    }
+
+    /// A snapshot.
+    pub fn report(
+        &self,
+        agent: &str,
+        run_id: &str,
+        realtime: bool,
+        outbox_pending: u64,
+    ) -> StatsReport {
+        self.with(|s| StatsReport {
+            agent: agent.into(),
+            run_id: run_id.into(),
+            realtime,
+            cycles: s.cycles,
+            decision_time: s.decision.summary(),
+            tick_lateness: s.lateness.summary(),
+            missed_ticks: s.missed_ticks,
+            episodes_recorded: s.recorded,
+            episodes_acknowledged: s.acknowledged,
+            episodes_rejected: s.rejected,
+            episodes_recovered: s.recovered,
+            outbox_pending,
+            policy_version: s.policy_version,
+            policy_swaps: s.swaps.clone(),
+            policies_refused: s.refused.clone(),
+            ws_sessions: s.ws_sessions,
+            http_uploads: s.http_uploads,
+        })
+    }
+}
+
+/// Writes a report as pretty JSON, atomically (temporary file, then rename).
+pub fn write_report(path: &Path, report: &StatsReport) -> std::io::Result<()> {
+    let tmp = path.with_extension("json.tmp");
+    let bytes = serde_json::to_vec_pretty(report).map_err(std::io::Error::other)?;
+    std::fs::write(&tmp, bytes)?;
+    std::fs::rename(&tmp, path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_are_within_two_percent_of_the_exact_ones() {
+        let mut h = Histogram::default();
+        for us in 1..=10_000u64 {
+            h.record(Duration::from_micros(us));
+        }
+        let median = h.quantile_ns(0.5).unwrap() as f64;
+        let p99 = h.quantile_ns(0.99).unwrap() as f64;
+        assert!((median / 5_000_000.0 - 1.0).abs() < 0.02, "{median}");
+        assert!((p99 / 9_900_000.0 - 1.0).abs() < 0.02, "{p99}");
+        assert_eq!(h.summary().max_us, Some(10_000.0));
+    }
+
+    #[test]
+    fn bucket_edges_round_trip() {
+        for ns in [0u64, 1, 63, 64, 65, 127, 128, 1000, 123_456, 1 << 40] {
+            let low = bucket_low(bucket(ns));
+            assert!(low <= ns && ns - low <= ns / 64 + 1, "{ns} {low}");
+        }
+    }
+
+    #[test]
+    fn an_empty_histogram_has_no_quantiles() {
+        let h = Histogram::default();
+        assert_eq!(h.summary(), TimingSummary::default());
+    }
+}
