@@ -1,0 +1,19 @@
+//! qbatch-demo: the main job in one command.
+//!
+//! Starts the training server in-process on the embedded SQLite store, creates one run per
+//! built-in task, starts several simulated robot agents per run (each a real agent with its own
+//! outbox, talking to the server over loopback exactly as a robot would), prints the dashboard
+//! URL and runs until Ctrl-C or a stop condition.
+//!
+//! Layout:
+//! - [`args`]: the command line; [`admin`]: creating runs and reading their progress over the API;
+//! - [`launcher`]: the server, the runs and the agents, and the clean stop;
+//!   [`propagation`]: how long a published policy takes to reach every agent.
+
+pub mod admin;
+pub mod args;
+pub mod launcher;
+pub mod propagation;
+
+pub use args::DemoArgs;
+pub use launcher::run;
