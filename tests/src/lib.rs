@@ -1,1 +1,169 @@
-//! End-to-end tests live in `tests/`; this crate has no library code.
+//! Helpers for the end-to-end tests in `tests/`: locating and building the real binaries,
+//! child processes that are killed when dropped, free loopback ports, and waiting for a
+//! server to answer `/healthz`.
+
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::thread::sleep;
+use std::time::{Duration, Instant};
+
+/// The repository's root directory.
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("the e2e package lives one level below the workspace root")
+        .to_path_buf()
+}
+
+/// The profile directory the running test binary was built into (`<target>/debug` or
+/// `<target>/release`): test binaries sit in its `deps/` folder.
+pub fn profile_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("the test binary knows its own path");
+    exe.parent()
+        .and_then(Path::parent)
+        .expect("the test binary is in <profile>/deps")
+        .to_path_buf()
+}
+
+/// Builds the workspace binaries of `packages` into the test's own target directory and
+/// profile (a no-op when they are up to date) and returns that profile directory.
+pub fn build_binaries(packages: &[&str]) -> PathBuf {
+    let profile = profile_dir();
+    let target = profile.parent().expect("a profile dir has a parent");
+    let mut cmd = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
+    cmd.arg("build")
+        .arg("--bins")
+        .arg("--target-dir")
+        .arg(target);
+    if profile.file_name().is_some_and(|n| n == "release") {
+        cmd.arg("--release");
+    }
+    for p in packages {
+        cmd.arg("-p").arg(p);
+    }
+    let status = cmd
+        .current_dir(repo_root())
+        .status()
+        .expect("cargo can be started");
+    assert!(status.success(), "building {packages:?} failed: {status}");
+    profile
+}
+
+/// A free loopback port (bound then released; good enough on a test machine).
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free loopback port")
+}
+
+/// Waits until something accepts connections and answers `GET /healthz` with 200.
+pub fn wait_healthy(addr: SocketAddr, limit: Duration) {
+    use std::io::{Read, Write};
+    let deadline = Instant::now() + limit;
+    loop {
+        if let Ok(mut s) = TcpStream::connect_timeout(&addr, Duration::from_millis(500)) {
+            let _ = s.set_read_timeout(Some(Duration::from_secs(2)));
+            let request =
+                format!("GET /healthz HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n");
+            let mut answer = String::new();
+            if s.write_all(request.as_bytes()).is_ok()
+                && s.read_to_string(&mut answer).is_ok()
+                && answer.starts_with("HTTP/1.1 200")
+            {
+                return;
+            }
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the server at {addr} did not answer /healthz with 200 within {limit:?}"
+        );
+        sleep(Duration::from_millis(100));
+    }
+}
+
+/// A child process that is killed and reaped when dropped, so a failing test leaves nothing behind.
+pub struct ChildGuard {
+    name: String,
+    child: Option<Child>,
+}
+
+impl ChildGuard {
+    /// Spawns `cmd` (stdout and stderr go to `log` when given, else are dropped unless
+    /// `TEST_LOG` is set).
+    pub fn spawn(name: &str, cmd: &mut Command, log: Option<&Path>) -> Self {
+        let verbose = std::env::var_os("TEST_LOG").is_some();
+        match log {
+            Some(path) => {
+                let f = std::fs::File::create(path).expect("a log file");
+                cmd.stdout(Stdio::from(f.try_clone().expect("a log file handle")));
+                cmd.stderr(Stdio::from(f));
+            }
+            None if verbose => {}
+            None => {
+                cmd.stdout(Stdio::null()).stderr(Stdio::null());
+            }
+        }
+        let child = cmd
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {name}: {e}"));
+        Self {
+            name: name.into(),
+            child: Some(child),
+        }
+    }
+
+    /// The process id.
+    pub fn id(&self) -> u32 {
+        self.child.as_ref().map_or(0, Child::id)
+    }
+
+    /// Sends SIGKILL and reaps the process.
+    pub fn kill(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
+    /// Sends SIGTERM (a clean stop request).
+    pub fn terminate(&self) {
+        if let Some(c) = &self.child {
+            let _ = Command::new("kill")
+                .arg("-TERM")
+                .arg(c.id().to_string())
+                .status();
+        }
+    }
+
+    /// Waits for the process to exit, at most `limit`; `None` if it is still running.
+    pub fn wait_timeout(&mut self, limit: Duration) -> Option<ExitStatus> {
+        let deadline = Instant::now() + limit;
+        let child = self.child.as_mut()?;
+        loop {
+            match child.try_wait() {
+                Ok(Some(status)) => {
+                    self.child = None;
+                    return Some(status);
+                }
+                Ok(None) if Instant::now() < deadline => sleep(Duration::from_millis(50)),
+                Ok(None) => return None,
+                Err(err) => panic!("waiting for {}: {err}", self.name),
+            }
+        }
+    }
+
+    /// Whether the process is still running.
+    pub fn is_running(&mut self) -> bool {
+        self.child
+            .as_mut()
+            .is_some_and(|c| matches!(c.try_wait(), Ok(None)))
+    }
+}
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}

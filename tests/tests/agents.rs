@@ -1,0 +1,393 @@
+//! The real server binary with several real `robot-agent run` processes over loopback.
+//!
+//! - `agents_learn_a_good_rotation_controller_through_the_server`: three agents on the rotation
+//!   task; every new policy version is downloaded and evaluated in the test on a fixed set of
+//!   50 starts, until one succeeds on at least 90 % of them. To stay within a few minutes on 2
+//!   cores the run uses fewer policy-evaluation loops and epochs than the paper
+//!   (`loops = 5`, `epochs = 150`, instead of 10 and 300) and at most 30 iterations.
+//! - `a_server_killed_mid_run_loses_and_duplicates_no_recorded_episode`: agents pace their
+//!   cycles in real time while the server is SIGKILLed and restarted on the same port; after
+//!   they stopped, the set of episode ids the agents wrote to their outboxes equals the set the
+//!   server stores, each once, and every agent ran a policy published after the restart.
+//!
+//! Quiet unless `TEST_LOG=1`; the agents' and servers' logs are in the temporary directory
+//! printed on failure.
+
+use std::collections::BTreeSet;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use qbatch_core::{GreedyPolicy, PolicyDocument};
+use qbatch_e2e::{ChildGuard, build_binaries, free_port, wait_healthy};
+use serde_json::{Value, json};
+
+const ADMIN: &str = "qbatch_admin_e2e_agents";
+
+/// The server binary on a fixed address and database, restartable.
+struct Server {
+    bin: PathBuf,
+    db: PathBuf,
+    addr: SocketAddr,
+    dir: PathBuf,
+    starts: u32,
+    child: Option<ChildGuard>,
+}
+
+impl Server {
+    fn start(profile: &Path, dir: &Path) -> Self {
+        let mut s = Self {
+            bin: profile.join("qbatch-server"),
+            db: dir.join("server.sqlite"),
+            addr: SocketAddr::from(([127, 0, 0, 1], free_port())),
+            dir: dir.into(),
+            starts: 0,
+            child: None,
+        };
+        s.restart();
+        s
+    }
+
+    fn restart(&mut self) {
+        self.starts += 1;
+        let log = self.dir.join(format!("server-{}.log", self.starts));
+        let mut cmd = Command::new(&self.bin);
+        cmd.arg("--db")
+            .arg(&self.db)
+            .arg("--bind")
+            .arg(self.addr.to_string())
+            .arg("--admin-token")
+            .arg(ADMIN)
+            .arg("--max-concurrent-fits")
+            .arg("1");
+        self.child = Some(ChildGuard::spawn("qbatch-server", &mut cmd, Some(&log)));
+        wait_healthy(self.addr, Duration::from_secs(60));
+    }
+
+    fn sigkill(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            c.kill();
+        }
+    }
+
+    fn base(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+}
+
+/// One API method per endpoint the tests use.
+struct Api {
+    http: reqwest::Client,
+    base: String,
+}
+
+impl Api {
+    async fn create_run(&self, body: Value) -> (String, String) {
+        let r = self
+            .http
+            .post(format!("{}/api/runs", self.base))
+            .bearer_auth(ADMIN)
+            .json(&body)
+            .send()
+            .await
+            .expect("POST /api/runs");
+        let status = r.status();
+        let v: Value = r.json().await.expect("a JSON answer");
+        assert!(status.is_success(), "creating a run: {status} {v}");
+        (
+            v["id"].as_str().expect("an id").into(),
+            v["agent_token"].as_str().expect("a token").into(),
+        )
+    }
+
+    async fn run(&self, id: &str) -> Value {
+        self.get_json(&format!("/api/runs/{id}")).await
+    }
+
+    async fn get_json(&self, path: &str) -> Value {
+        let r = self
+            .http
+            .get(format!("{}{path}", self.base))
+            .send()
+            .await
+            .unwrap_or_else(|e| panic!("GET {path}: {e}"));
+        assert!(r.status().is_success(), "GET {path}: {}", r.status());
+        r.json().await.expect("a JSON answer")
+    }
+
+    async fn policy(&self, id: &str, version: u64) -> Vec<u8> {
+        let path = format!("/api/runs/{id}/policies/{version}");
+        let r = self
+            .http
+            .get(format!("{}{path}", self.base))
+            .send()
+            .await
+            .unwrap_or_else(|e| panic!("GET {path}: {e}"));
+        assert!(r.status().is_success(), "GET {path}: {}", r.status());
+        r.bytes().await.expect("a body").to_vec()
+    }
+
+    async fn episode_ids(&self, id: &str) -> Vec<String> {
+        let v = self
+            .get_json(&format!("/api/runs/{id}/episodes?limit=1000"))
+            .await;
+        v["episodes"]
+            .as_array()
+            .expect("an episode list")
+            .iter()
+            .map(|e| e["id"].as_str().expect("an id").to_string())
+            .collect()
+    }
+}
+
+struct Agent {
+    dir: PathBuf,
+    stats: PathBuf,
+    child: ChildGuard,
+}
+
+fn start_agent(
+    profile: &Path,
+    root: &Path,
+    base: &str,
+    run: &str,
+    token: &str,
+    k: u32,
+    extra: &[&str],
+) -> Agent {
+    let dir = root.join(format!("agent-{k}"));
+    let stats = root.join(format!("agent-{k}-stats.json"));
+    let mut cmd = Command::new(profile.join("robot-agent"));
+    cmd.arg("run")
+        .arg("--server")
+        .arg(base)
+        .arg("--run")
+        .arg(run)
+        .arg("--data-dir")
+        .arg(&dir)
+        .arg("--name")
+        .arg(format!("agent-{k}"))
+        .arg("--stats")
+        .arg(&stats)
+        .arg("--seed")
+        .arg(k.to_string())
+        .args(extra)
+        .env("QBATCH_AGENT_TOKEN", token)
+        .env("RUST_LOG", "info");
+    let log = root.join(format!("agent-{k}.log"));
+    let child = ChildGuard::spawn("robot-agent", &mut cmd, Some(&log));
+    Agent { dir, stats, child }
+}
+
+fn read_stats(path: &Path) -> Value {
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("reading the agent statistics {}: {e}", path.display()));
+    serde_json::from_str(&text).expect("statistics are JSON")
+}
+
+fn recorded_ids(agent_dir: &Path) -> Vec<String> {
+    std::fs::read_to_string(agent_dir.join("recorded.log"))
+        .unwrap_or_default()
+        .lines()
+        .map(str::to_string)
+        .collect()
+}
+
+fn stop_agents(agents: &mut [Agent], limit: Duration) {
+    for a in agents.iter() {
+        a.child.terminate();
+    }
+    for a in agents.iter_mut() {
+        let status = a.child.wait_timeout(limit);
+        assert!(
+            status.is_some_and(|s| s.success()),
+            "agent {} did not stop cleanly within {limit:?}: {status:?}",
+            a.dir.display()
+        );
+    }
+}
+
+fn evaluate(bytes: &[u8], seeds: &[u64]) -> f64 {
+    let doc = PolicyDocument::decode(bytes).expect("the server serves valid documents");
+    let mut task = robot_agent::tasks::by_name("rotate").expect("the rotate task");
+    doc.verify(task.spec(), None).expect("a rotate policy");
+    let mut policy = GreedyPolicy::from_document(&doc).expect("a policy");
+    robot_agent::evaluation::evaluate_policy(task.as_mut(), &mut policy, seeds).success_rate
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn agents_learn_a_good_rotation_controller_through_the_server() {
+    let profile = build_binaries(&["server", "robot-agent"]);
+    let tmp = tempfile::tempdir().expect("a temp dir");
+    let root = tmp.path().to_path_buf();
+    let server = Server::start(&profile, &root);
+    let api = Api {
+        http: reqwest::Client::new(),
+        base: server.base(),
+    };
+    let (run, token) = api
+        .create_run(json!({"task": "rotate", "seed": 1, "loops": 5, "epochs": 150}))
+        .await;
+    let mut agents: Vec<Agent> = (1..=3)
+        .map(|k| {
+            start_agent(
+                &profile,
+                &root,
+                &server.base(),
+                &run,
+                &token,
+                k,
+                &["--episodes-per-version", "4"],
+            )
+        })
+        .collect();
+
+    let seeds = robot_agent::evaluation::start_seeds(1000, 50);
+    let deadline = Instant::now() + Duration::from_secs(200);
+    let mut evaluated = 0u64;
+    let mut best = (0u64, 0.0f64);
+    let mut iterations = 0;
+    while best.1 < 0.9 {
+        assert!(
+            Instant::now() < deadline && iterations <= 30,
+            "no policy reached 90 % success within the bound: best v{} at {:.0} %, {iterations} iterations (logs in {})",
+            best.0,
+            best.1 * 100.0,
+            root.display()
+        );
+        for a in agents.iter_mut() {
+            assert!(
+                a.child.is_running(),
+                "an agent exited early; see {}",
+                root.display()
+            );
+        }
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let summary = api.run(&run).await;
+        iterations = summary["iterations"].as_u64().unwrap_or(0);
+        let newest = summary["policy_version"].as_u64().unwrap_or(0);
+        for v in evaluated + 1..=newest {
+            let rate = evaluate(&api.policy(&run, v).await, &seeds);
+            if rate > best.1 {
+                best = (v, rate);
+            }
+        }
+        evaluated = newest;
+    }
+    println!(
+        "policy v{} succeeds on {:.0} % of 50 fixed starts after {iterations} iterations",
+        best.0,
+        best.1 * 100.0
+    );
+
+    stop_agents(&mut agents, Duration::from_secs(40));
+    let mut recorded = 0;
+    for a in &agents {
+        let s = read_stats(&a.stats);
+        assert_eq!(s["outbox_pending"], 0, "{s}");
+        recorded += s["episodes_recorded"].as_u64().unwrap();
+        assert!(
+            s["policy_version"].as_u64().is_some(),
+            "the agent ran learned policies: {s}"
+        );
+        assert!(s["decision_time"]["count"].as_u64().unwrap() > 0);
+    }
+    let stored = api.run(&run).await["episodes"].as_u64().unwrap();
+    assert_eq!(stored, recorded, "every recorded episode is stored, once");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_killed_mid_run_loses_and_duplicates_no_recorded_episode() {
+    let profile = build_binaries(&["server", "robot-agent"]);
+    let tmp = tempfile::tempdir().expect("a temp dir");
+    let root = tmp.path().to_path_buf();
+    let mut server = Server::start(&profile, &root);
+    let api = Api {
+        http: reqwest::Client::new(),
+        base: server.base(),
+    };
+    let (run, token) = api
+        .create_run(
+            json!({"task": "rotate", "seed": 2, "loops": 2, "epochs": 40, "episodes_per_phase": 4}),
+        )
+        .await;
+    // Real-time pacing: a rotation episode takes 70 cycles of 33 ms (2.3 s), so the agents are
+    // mid-episode and mid-upload when the server dies.
+    let episodes = 12;
+    let mut agents: Vec<Agent> = (1..=3)
+        .map(|k| {
+            start_agent(
+                &profile,
+                &root,
+                &server.base(),
+                &run,
+                &token,
+                k,
+                &[
+                    "--realtime",
+                    "--episodes",
+                    &episodes.to_string(),
+                    "--episodes-per-version",
+                    "0",
+                ],
+            )
+        })
+        .collect();
+
+    tokio::time::sleep(Duration::from_secs(7)).await;
+    let before_kill = api.run(&run).await["policy_version"].as_u64().unwrap_or(0);
+    server.sigkill();
+    // Down long enough for every agent to record into its outbox with nowhere to send.
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    server.restart();
+
+    for a in agents.iter_mut() {
+        let status = a.child.wait_timeout(Duration::from_secs(90));
+        assert!(
+            status.is_some_and(|s| s.success()),
+            "agent {} did not finish: {status:?} (logs in {})",
+            a.dir.display(),
+            root.display()
+        );
+    }
+
+    let mut recorded: Vec<String> = Vec::new();
+    let mut last_versions = Vec::new();
+    for a in &agents {
+        let s = read_stats(&a.stats);
+        assert_eq!(s["episodes_recorded"], episodes, "{s}");
+        assert_eq!(s["outbox_pending"], 0, "the backlog was sent: {s}");
+        assert_eq!(s["episodes_rejected"], 0, "{s}");
+        assert!(s["tick_lateness"]["count"].as_u64().unwrap() > 0, "{s}");
+        last_versions.push(s["policy_version"].as_u64().unwrap_or(0));
+        let ids = recorded_ids(&a.dir);
+        assert_eq!(ids.len() as u64, episodes, "one log line per outbox write");
+        recorded.extend(ids);
+    }
+    let stored = api.episode_ids(&run).await;
+    let stored_set: BTreeSet<&String> = stored.iter().collect();
+    let recorded_set: BTreeSet<&String> = recorded.iter().collect();
+    assert_eq!(stored.len(), stored_set.len(), "no episode is stored twice");
+    assert_eq!(recorded.len(), recorded_set.len(), "episode ids are unique");
+    assert_eq!(
+        stored_set, recorded_set,
+        "the server holds exactly what the agents recorded"
+    );
+    let summary = api.run(&run).await;
+    assert_eq!(summary["episodes"].as_u64().unwrap(), recorded.len() as u64);
+
+    // The trainer kept publishing after the restart, and every agent moved on to such a version.
+    let newest = summary["policy_version"].as_u64().unwrap_or(0);
+    assert!(
+        newest > before_kill,
+        "a policy was published after the restart ({before_kill} -> {newest})"
+    );
+    for (i, v) in last_versions.iter().enumerate() {
+        assert!(
+            *v > before_kill,
+            "agent {} still ran v{v}, the restart came after v{before_kill} (newest v{newest})",
+            i + 1
+        );
+    }
+}
