@@ -88,6 +88,9 @@ enum Command {
         /// Seed of the starts.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Dribble only: every episode is the 180° comparison turn instead of a random direction.
+        #[arg(long)]
+        turn_180: bool,
     },
     /// Runs the paper's Fig. 7 protocol for both rules and writes CSV, SVG and a summary.
     CompareRules {
@@ -192,10 +195,19 @@ pub fn main() -> anyhow::Result<()> {
             controller,
             episodes,
             seed,
+            turn_180,
         } => {
-            let mut sim = tasks::by_name(&task).ok_or_else(|| {
-                anyhow::anyhow!("unknown task {task:?}; known: {:?}", tasks::TASK_NAMES)
-            })?;
+            let mut sim: Box<dyn tasks::Task> = if turn_180 {
+                anyhow::ensure!(
+                    task == "dribble",
+                    "--turn-180 applies only to --task dribble"
+                );
+                Box::new(tasks::dribble::Dribble::fixed_turn(std::f32::consts::PI))
+            } else {
+                tasks::by_name(&task).ok_or_else(|| {
+                    anyhow::anyhow!("unknown task {task:?}; known: {:?}", tasks::TASK_NAMES)
+                })?
+            };
             let seeds = start_seeds(seed, episodes);
             let evaluation = if controller == "hand-coded" {
                 evaluate_hand_coded(sim.as_mut(), &seeds)
@@ -207,7 +219,12 @@ pub fn main() -> anyhow::Result<()> {
                 let mut policy = GreedyPolicy::from_document(&doc)?;
                 evaluate_policy(sim.as_mut(), &mut policy, &seeds)
             };
-            let mut out = json!({ "task": task, "controller": controller, "seed": seed });
+            let mut out = json!({
+                "task": task,
+                "controller": controller,
+                "seed": seed,
+                "turn_180": turn_180,
+            });
             let fields = serde_json::to_value(&evaluation)?;
             out.as_object_mut()
                 .expect("object")

@@ -5,8 +5,10 @@
 //! into a ball lying ahead, catches it and accelerates with it, so it carries speed; then a
 //! direction is drawn (uniform, or a fixed turn such as 180° for the comparison test).
 //! Observation ⟨|θe|, sign(θe)·vx, vy, sign(θe)·ω, b⟩ predicted one cycle ahead, where b is
-//! the engaged flag filtered so it drops only after 5 cycles in a row without the ball.
-//! Cost 1 and terminal when b drops; else 0.01·tanh²(|θe|·atanh(√0.95)/0.1). ≤ 100 cycles.
+//! the engaged flag filtered so it drops only after 5 cycles in a row without the ball (observed
+//! as the filter's remaining share, 1 while held).
+//! Cost 1 and terminal when b drops; else 0.005·tanh²(|θe|·atanh(√0.95)/0.1) (half the paper's
+//! base). ≤ 100 cycles.
 
 use std::f32::consts::PI;
 
@@ -22,8 +24,13 @@ use crate::sim::{
     wrap_angle,
 };
 
-/// Base cost of the heading error.
-pub const COST_BASE: f32 = 0.01;
+/// Base cost of the heading error (the paper's is 0.01).
+///
+/// With γ = 0.99 a heading error held for ever costs 0.01 / (1 − γ) = 1 at the paper's base,
+/// as much as losing the ball, and every state far from the target sits at the sigmoid's
+/// clipped top; half the base keeps "not turned yet" clearly cheaper than a lost ball
+/// (0.5 against 1). See `docs/deviations.md`.
+pub const COST_BASE: f32 = 0.005;
 /// Width δ of the heading cost's smooth region, rad.
 pub const COST_DELTA: f32 = 0.1;
 /// Cost of losing the ball (terminal).
@@ -133,6 +140,17 @@ impl Dribble {
         self.without_ball < LOSS_FILTER_CYCLES
     }
 
+    /// The observed ball signal: 1 while the ball is held, falling by 1/5 for each cycle in a
+    /// row without it, 0 once the filtered flag b has dropped.
+    ///
+    /// The paper observes the binary filtered flag; then the four cycles after the ball has
+    /// left look the same as holding it, and the loss that follows is not predictable from
+    /// the state (see `docs/deviations.md`).
+    pub fn ball_signal(&self) -> f32 {
+        let left = LOSS_FILTER_CYCLES.saturating_sub(self.without_ball);
+        left as f32 / LOSS_FILTER_CYCLES as f32
+    }
+
     /// Heading error, robot-frame velocity one cycle ahead.
     fn predicted(&self) -> (f32, Velocity) {
         let (pose, vel) = self.world.robot.predict();
@@ -215,13 +233,7 @@ impl Task for Dribble {
     fn observation(&self) -> Vec<f32> {
         let (e, v) = self.predicted();
         let s = sign(e);
-        vec![
-            e.abs(),
-            s * v.vx,
-            v.vy,
-            s * v.omega,
-            f32::from(u8::from(self.filtered_engaged())),
-        ]
+        vec![e.abs(), s * v.vx, v.vy, s * v.omega, self.ball_signal()]
     }
 
     fn action_control(&self, index: usize) -> Control {

@@ -29,10 +29,18 @@ use crate::sim::{
     wrap_angle,
 };
 
-/// Constant cost per cycle (keeps the robot moving if the ball stops).
-pub const STEP_COST: f32 = 0.01;
-/// Base of the position and velocity penalties r_y, r_x.
-pub const PENALTY_BASE: f32 = 0.01;
+/// The factor applied to the paper's immediate costs (0.01 + r_y + r_x, up to 0.03 a cycle).
+///
+/// At the paper's scale an episode sums to 1 to 3 before the ball arrives, as much as or
+/// more than a lost pass (1), so with γ = 1 losing looked no worse than receiving and the
+/// targets of early states were clipped at the sigmoid's top. Scaled by ¼, the longest
+/// episode's summed cost (100 × 0.0075) stays below the failure cost, as Riedmiller's
+/// guidance asks; the three terms keep their proportions. See `docs/deviations.md`.
+pub const COST_SCALE: f32 = 0.25;
+/// Constant cost per cycle (keeps the robot moving if the ball stops): the paper's 0.01, scaled.
+pub const STEP_COST: f32 = 0.01 * COST_SCALE;
+/// Base of the position and velocity penalties r_y, r_x: the paper's 0.01, scaled.
+pub const PENALTY_BASE: f32 = 0.01 * COST_SCALE;
 /// Width δ of the penalties' smooth region (m for r_y, m/s for r_x).
 pub const PENALTY_DELTA: f32 = 0.1;
 /// Cost of a lost pass (terminal).

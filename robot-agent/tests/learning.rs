@@ -1,0 +1,60 @@
+//! Learning tests bounded in time: shortened dribble and pass experiments whose best greedy
+//! policy must clearly beat the policy of the first iteration on the fixed evaluation starts.
+//!
+//! Both runs are deterministic (one seed, one thread), so a pass is not luck of the draw; the
+//! margins leave room for small numeric differences between machines (AVX-512 or AVX2 kernels).
+
+use qbatch_core::UpdateRule;
+use robot_agent::experiment::{ExperimentConfig, IterationReport, run};
+
+/// Runs `iterations` of the task's paper protocol and returns every iteration's report.
+fn learn(task: &str, iterations: u32, eval_episodes: usize) -> Vec<IterationReport> {
+    let config = ExperimentConfig {
+        task: task.into(),
+        rule: UpdateRule::QBatch,
+        iterations,
+        seed: 1,
+        episodes_per_phase: None,
+        eval_episodes,
+        eval_seed: 1000,
+        threads: 1,
+    };
+    let mut reports = Vec::new();
+    let best = run(&config, |r| reports.push(r.clone()))
+        .unwrap_or_else(|e| panic!("the {task} experiment failed: {e}"));
+    assert!(best.is_some(), "an evaluated run keeps a best policy");
+    assert_eq!(reports.len(), iterations as usize);
+    reports
+}
+
+fn success(report: &IterationReport) -> f64 {
+    report
+        .success_rate
+        .unwrap_or_else(|| panic!("iteration {} was not evaluated", report.iteration))
+}
+
+#[test]
+fn dribble_learns_to_turn_with_the_ball_within_six_iterations() {
+    let reports = learn("dribble", 6, 50);
+    let first = success(&reports[0]);
+    let best = reports.iter().map(success).fold(0.0, f64::max);
+    assert!(
+        best >= first + 0.2,
+        "expected the best success to beat the first iteration's {first} by 0.2, got {best}: {:?}",
+        reports.iter().map(success).collect::<Vec<_>>()
+    );
+    assert!(reports.iter().all(|r| !r.diverged), "no fit may diverge");
+}
+
+#[test]
+fn pass_learns_to_receive_within_thirteen_iterations() {
+    let reports = learn("pass", 13, 50);
+    let first = success(&reports[0]);
+    let best = reports.iter().map(success).fold(0.0, f64::max);
+    assert!(
+        best >= first + 0.1,
+        "expected the best success to beat the first iteration's {first} by 0.1, got {best}: {:?}",
+        reports.iter().map(success).collect::<Vec<_>>()
+    );
+    assert!(reports.iter().all(|r| !r.diverged), "no fit may diverge");
+}
