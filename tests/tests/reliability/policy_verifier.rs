@@ -1,0 +1,148 @@
+//! The robot never runs a bad policy: thousands of random mutations of a valid policy document
+//! (bit flips, truncation, a swapped hash, NaN/Inf weights with and without a recomputed hash,
+//! wrong layer sizes, an older version, another task's document) are all refused by the agent's
+//! verifier, `robot_agent::agent::policy_source::verify_policy`, while the original passes.
+
+use qbatch_core::{FitOptions, FittedQ, PolicyDocument, TaskSpec, presets};
+use rand::Rng;
+use robot_agent::agent::policy_source::verify_policy;
+use serde_json::Value;
+
+use crate::support;
+
+const MUTATIONS: usize = 5000;
+
+fn document(spec: &TaskSpec, version: u64, rng: &mut impl Rng) -> PolicyDocument {
+    let network = FittedQ::new(spec, FitOptions::default()).fresh_network(rng);
+    PolicyDocument::from_network(spec, &network, version)
+}
+
+fn encode(doc: &PolicyDocument) -> Vec<u8> {
+    serde_json::to_vec(doc).expect("a document serialises")
+}
+
+/// Rehashes after an edit, so only the edit itself can make the document bad.
+fn rehashed(mut doc: PolicyDocument) -> Vec<u8> {
+    doc.content_hash = doc.digest();
+    encode(&doc)
+}
+
+#[test]
+fn thousands_of_mutated_policy_documents_are_all_refused() {
+    let seed = support::seed("policy verifier");
+    let mut rng = support::rng(seed);
+    let spec = presets::rotate();
+    let current = document(&spec, 5, &mut rng);
+    let next = document(&spec, 6, &mut rng);
+    let good = encode(&next);
+    let current_ref = Some((current.version, current.content_hash.as_str()));
+    verify_policy(&good, &spec, current_ref, None).expect("the unmutated document passes");
+    verify_policy(&good, &spec, current_ref, Some(&next.content_hash))
+        .expect("with its announced hash too");
+    let original: Value = serde_json::from_slice(&good).unwrap();
+    let other_task = encode(&document(&presets::dribble(), 6, &mut rng));
+
+    let mut refused = [0usize; 8];
+    let mut benign = 0;
+    for i in 0..MUTATIONS {
+        let kind = i % 8;
+        let bytes: Vec<u8> = match kind {
+            0 => {
+                let mut b = good.clone();
+                let flips = rng.random_range(1..=3);
+                for _ in 0..flips {
+                    let at = rng.random_range(0..b.len());
+                    b[at] ^= 1 << rng.random_range(0..8);
+                }
+                b
+            }
+            1 => good[..rng.random_range(0..good.len())].to_vec(),
+            2 => {
+                let mut d = next.clone();
+                d.content_hash = if rng.random_bool(0.5) {
+                    current.content_hash.clone()
+                } else {
+                    format!("sha256:{:064x}", rng.random::<u128>())
+                };
+                encode(&d)
+            }
+            3 => {
+                // A non-finite weight written as JSON text (`NaN`, `Infinity`, `1e39`).
+                let text = String::from_utf8(good.clone()).unwrap();
+                let w = next.layers[0].weights[0][0];
+                let needle = serde_json::to_string(&w).unwrap();
+                let bad = ["NaN", "Infinity", "-Infinity", "1e39", "null"][rng.random_range(0..5)];
+                text.replacen(&needle, bad, 1).into_bytes()
+            }
+            4 => {
+                // A non-finite weight with a correctly recomputed hash.
+                let mut d = next.clone();
+                let l = rng.random_range(0..d.layers.len());
+                let r = rng.random_range(0..d.layers[l].weights.len());
+                let c = rng.random_range(0..d.layers[l].weights[r].len());
+                d.layers[l].weights[r][c] =
+                    [f32::NAN, f32::INFINITY, f32::NEG_INFINITY][rng.random_range(0..3)];
+                rehashed(d)
+            }
+            5 => {
+                // Wrong layer sizes, rehashed.
+                let mut d = next.clone();
+                let l = rng.random_range(0..d.layers.len());
+                match rng.random_range(0..4) {
+                    0 => {
+                        d.layers[l].weights.pop();
+                    }
+                    1 => {
+                        let row = d.layers[l].weights[0].clone();
+                        d.layers[l].weights.push(row);
+                        d.layers[l].biases.push(0.0);
+                        d.layers[l].outputs += 1;
+                    }
+                    2 => {
+                        d.layers[l].weights[0].push(0.1);
+                    }
+                    _ => {
+                        d.layers[l].inputs += 1;
+                    }
+                }
+                rehashed(d)
+            }
+            6 => {
+                // An older version, rehashed; or the same version as in use with other content.
+                let mut d = next.clone();
+                d.version = if rng.random_bool(0.5) {
+                    rng.random_range(0..current.version)
+                } else {
+                    current.version
+                };
+                rehashed(d)
+            }
+            _ => other_task.clone(),
+        };
+        if serde_json::from_slice::<Value>(&bytes).is_ok_and(|v| v == original) {
+            // A flip that leaves the same JSON (e.g. `e` to `E` in an exponent): not a mutation.
+            benign += 1;
+            continue;
+        }
+        let verdict = verify_policy(&bytes, &spec, current_ref, None);
+        assert!(
+            verdict.is_err(),
+            "mutation {i} (kind {kind}) was accepted:\n{}",
+            String::from_utf8_lossy(&bytes)
+        );
+        refused[kind] += 1;
+    }
+    let total: usize = refused.iter().sum();
+    println!(
+        "policy verifier: {total} mutations refused (bit flips {}, truncations {}, swapped hashes {}, non-finite text {}, non-finite rehashed {}, layer sizes {}, versions {}, other task {}), {benign} flips left the JSON unchanged",
+        refused[0],
+        refused[1],
+        refused[2],
+        refused[3],
+        refused[4],
+        refused[5],
+        refused[6],
+        refused[7]
+    );
+    assert!(total >= MUTATIONS - benign && total >= 4000);
+}
