@@ -39,7 +39,7 @@ fn thousands_of_mutated_policy_documents_are_all_refused() {
     verify_policy(&good, &spec, current_ref, None).expect("the unmutated document passes");
     verify_policy(&good, &spec, current_ref, Some(&next.content_hash))
         .expect("with its announced hash too");
-    let original: Value = serde_json::from_slice(&good).unwrap();
+    let original = serde_json::to_value(&next).unwrap();
     let other_task = encode(&document(&presets::dribble(), 6, &mut rng));
 
     let mut refused = [0usize; 8];
@@ -119,22 +119,28 @@ fn thousands_of_mutated_policy_documents_are_all_refused() {
             }
             _ => other_task.clone(),
         };
-        if serde_json::from_slice::<Value>(&bytes).is_ok_and(|v| v == original) {
-            // A flip that leaves the same JSON (e.g. `e` to `E` in an exponent): not a mutation.
+        if serde_json::from_slice::<PolicyDocument>(&bytes)
+            .is_ok_and(|d| serde_json::to_value(&d).is_ok_and(|v| v == original))
+        {
+            // A flip that leaves the same content (e.g. `e` to `E` in an exponent, or a last
+            // digit that rounds to the same f32): not a mutation.
             benign += 1;
             continue;
         }
         let verdict = verify_policy(&bytes, &spec, current_ref, None);
         assert!(
             verdict.is_err(),
-            "mutation {i} (kind {kind}) was accepted:\n{}",
-            String::from_utf8_lossy(&bytes)
+            "mutation {i} (kind {kind}) was accepted; changed bytes {:?}",
+            (
+                diff(&good, &bytes),
+                String::from_utf8_lossy(&good[good.len().min(1930)..good.len().min(1990)])
+            )
         );
         refused[kind] += 1;
     }
     let total: usize = refused.iter().sum();
     println!(
-        "policy verifier: {total} mutations refused (bit flips {}, truncations {}, swapped hashes {}, non-finite text {}, non-finite rehashed {}, layer sizes {}, versions {}, other task {}), {benign} flips left the JSON unchanged",
+        "policy verifier: {total} mutations refused (bit flips {}, truncations {}, swapped hashes {}, non-finite text {}, non-finite rehashed {}, layer sizes {}, versions {}, other task {}), {benign} flips left the content unchanged",
         refused[0],
         refused[1],
         refused[2],
@@ -145,4 +151,14 @@ fn thousands_of_mutated_policy_documents_are_all_refused() {
         refused[7]
     );
     assert!(total >= MUTATIONS - benign && total >= 4000);
+}
+
+/// The changed bytes (position, original, mutated) when the lengths agree.
+fn diff(a: &[u8], b: &[u8]) -> Vec<(usize, char, char)> {
+    a.iter()
+        .zip(b)
+        .enumerate()
+        .filter(|(_, (x, y))| x != y)
+        .map(|(i, (x, y))| (i, *x as char, *y as char))
+        .collect()
 }

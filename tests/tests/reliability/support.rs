@@ -300,7 +300,7 @@ impl Api {
         )
     }
 
-    /// A rotation run whose trainer never starts a phase (it waits for 100,000 episodes).
+    /// A rotation run whose trainer never starts a phase (it waits for 10,000 episodes).
     pub async fn quiet_run(&self) -> (String, String) {
         self.create_run(json!({"task": "rotate", "episodes_per_phase": 10_000}))
             .await
