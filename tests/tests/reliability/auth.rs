@@ -63,7 +63,7 @@ async fn fixture(server: &Server, rng: &mut impl Rng) -> Fixture {
     let (_, other) = api.quiet_run().await;
     let ep = support::episode(rng, 5);
     let a = api
-        .upload(&run, &agent, &[ep.clone()])
+        .upload(&run, &agent, std::slice::from_ref(&ep))
         .await
         .expect("upload");
     assert_eq!(a.status, 200, "{}", a.body);

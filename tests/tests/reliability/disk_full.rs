@@ -21,7 +21,10 @@ async fn fill(api: &Api, run: &str, token: &str, rng: &mut impl Rng, limit: usiz
     let mut acked = Vec::new();
     for _ in 0..limit {
         let ep = support::episode(rng, 400);
-        let a = api.upload(run, token, &[ep.clone()]).await.expect("upload");
+        let a = api
+            .upload(run, token, std::slice::from_ref(&ep))
+            .await
+            .expect("upload");
         match a.status {
             200 => acked.push(ep),
             507 => {
@@ -145,7 +148,7 @@ async fn a_full_file_system_refuses_with_507_and_recovers_without_a_restart() {
     // Warm the WAL up, then leave about 1 MiB free.
     let first = support::episode(&mut rng, 100);
     assert_eq!(
-        api.upload(&run, &token, &[first.clone()])
+        api.upload(&run, &token, std::slice::from_ref(&first))
             .await
             .expect("upload")
             .status,
@@ -163,7 +166,7 @@ async fn a_full_file_system_refuses_with_507_and_recovers_without_a_restart() {
     for attempt in 0..20 {
         let ep = support::episode(&mut rng, 400);
         let a = api
-            .upload(&run, &token, &[ep.clone()])
+            .upload(&run, &token, std::slice::from_ref(&ep))
             .await
             .expect("upload");
         if a.status == 200 {

@@ -141,7 +141,7 @@ async fn malformed_input_is_refused_with_the_envelope_and_writes_nothing() {
     // A stored episode, for the conflicting-duplicate cases.
     let stored = support::episode(&mut rng, 3);
     let a = api
-        .upload(&run, &agent, &[stored.clone()])
+        .upload(&run, &agent, std::slice::from_ref(&stored))
         .await
         .expect("upload");
     assert_eq!(a.status, 200, "the control upload: {}", a.body);
@@ -431,9 +431,7 @@ async fn malformed_input_is_refused_with_the_envelope_and_writes_nothing() {
         ep("an empty body", Vec::new(), 400, None),
         ep(
             "truncated JSON",
-            json!({"episodes": [base]}).to_string()[..40]
-                .as_bytes()
-                .to_vec(),
+            json!({"episodes": [base]}).to_string().as_bytes()[..40].to_vec(),
             400,
             None,
         ),

@@ -6,7 +6,6 @@
 use qbatch_core::{FitOptions, FittedQ, PolicyDocument, TaskSpec, presets};
 use rand::Rng;
 use robot_agent::agent::policy_source::verify_policy;
-use serde_json::Value;
 
 use crate::support;
 

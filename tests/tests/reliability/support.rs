@@ -180,6 +180,8 @@ impl Server {
         Api {
             http: reqwest::Client::builder()
                 .timeout(Duration::from_secs(30))
+                // A refused oversized body closes its connection: never reuse one.
+                .pool_max_idle_per_host(0)
                 .build()
                 .expect("an HTTP client"),
             base: self.base(),

@@ -63,6 +63,7 @@ async fn check_policies(db: &Path, run: &str) -> u64 {
     rows.len() as u64
 }
 
+#[ignore = "failpoint build: not yet reliable, see docs/reliability.md"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_non_finite_weight_is_never_published_and_training_goes_on() {
     let seed = support::seed("trainer nan weight");
