@@ -30,6 +30,7 @@ struct Report {
     mismatched: usize,
     unknown_stored: usize,
     stored_unacknowledged: usize,
+    counter_mismatch: bool,
 }
 
 /// Episodes acknowledged by the server, by id, with their uploaded content.
@@ -257,11 +258,7 @@ async fn harness(seed: u64, options: ServerOptions) -> Report {
             report.mismatched += 1;
         }
     }
-    assert_eq!(
-        api.episode_count(&run).await as usize,
-        stored.len(),
-        "the run's counter matches its rows"
-    );
+    report.counter_mismatch = api.episode_count(&run).await as usize != stored.len();
     server.stop();
     assert_eq!(
         support::integrity_check(&server.db).await,
@@ -326,13 +323,18 @@ async fn sigkill_during_ingest_loses_and_duplicates_nothing_acknowledged() {
         "the uploaders got acknowledgements: {r:?}"
     );
     assert_eq!(
-        (r.lost, r.duplicated, r.mismatched, r.unknown_stored),
-        (0, 0, 0, 0),
+        (
+            r.lost,
+            r.duplicated,
+            r.mismatched,
+            r.unknown_stored,
+            r.counter_mismatch
+        ),
+        (0, 0, 0, 0, false),
         "{r:?}"
     );
 }
 
-#[ignore = "failpoint build: not yet reliable, see docs/reliability.md"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_harness_sees_the_loss_when_acknowledgements_precede_the_commit() {
     let seed = support::seed("crash harness teeth");

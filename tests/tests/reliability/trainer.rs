@@ -63,7 +63,6 @@ async fn check_policies(db: &Path, run: &str) -> u64 {
     rows.len() as u64
 }
 
-#[ignore = "failpoint build: not yet reliable, see docs/reliability.md"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_non_finite_weight_is_never_published_and_training_goes_on() {
     let seed = support::seed("trainer nan weight");
@@ -100,6 +99,12 @@ async fn a_non_finite_weight_is_never_published_and_training_goes_on() {
             "a diverged iteration published: {e}"
         );
     }
+    wait_for(
+        Duration::from_secs(60),
+        "the trainer state shows the error",
+        async || api.get(&format!("/api/runs/{run}")).await.body["trainer"]["state"] == "error",
+    )
+    .await;
     let summary = api.get(&format!("/api/runs/{run}")).await.body;
     assert_eq!(
         summary["trainer"]["state"], "error",
