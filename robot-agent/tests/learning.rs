@@ -1,4 +1,5 @@
-//! Learning tests bounded in time: shortened dribble and pass experiments whose best greedy
+//! Learning tests bounded in time: a shortened rotation experiment must find a controller that
+//! succeeds on most evaluation starts; shortened dribble and pass experiments' best greedy
 //! policy must clearly beat the policy of the first iteration on the fixed evaluation starts.
 //!
 //! Both runs are deterministic (one seed, one thread), so a pass is not luck of the draw; the
@@ -31,6 +32,18 @@ fn success(report: &IterationReport) -> f64 {
     report
         .success_rate
         .unwrap_or_else(|| panic!("iteration {} was not evaluated", report.iteration))
+}
+
+#[test]
+fn rotation_learns_a_controller_that_succeeds_on_most_evaluation_starts() {
+    let reports = learn("rotate", 6, 50);
+    let best = reports.iter().map(success).fold(0.0, f64::max);
+    assert!(
+        best >= 0.8,
+        "expected a greedy policy with at least 80 % success within 6 iterations, got {:?}",
+        reports.iter().map(success).collect::<Vec<_>>()
+    );
+    assert!(reports.iter().all(|r| !r.diverged), "no fit may diverge");
 }
 
 #[test]
