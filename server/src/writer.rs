@@ -10,7 +10,8 @@
 //! Test builds with the `failpoints` feature can set [`crate::settings::Failpoints`]'s
 //! `ack_before_commit`: the answers go out before the commit, which is then delayed, so a crash
 //! loses acknowledged data.
-//! The reliability tests use it to show that their harness notices such a loss.
+//! The reliability tests use it to show that their harness notices such a loss. Its
+//! `writer_stall` holds each group for a while before the transaction, so the queue fills.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -239,8 +240,23 @@ impl Writer {
         stop: CancellationToken,
         ack_before_commit: bool,
     ) -> (Self, tokio::task::JoinHandle<()>) {
+        let faults = WriterFaults {
+            ack_before_commit,
+            stall: None,
+        };
+        Self::start_with_faults(conn, queue, hub, stop, faults)
+    }
+
+    /// [`Writer::start`] with injected faults (test builds with the `failpoints` feature).
+    pub fn start_with_faults(
+        conn: SqliteConnection,
+        queue: usize,
+        hub: Hub,
+        stop: CancellationToken,
+        faults: WriterFaults,
+    ) -> (Self, tokio::task::JoinHandle<()>) {
         let (tx, rx) = mpsc::channel(queue.max(1));
-        let task = tokio::spawn(run(conn, rx, hub, stop, ack_before_commit));
+        let task = tokio::spawn(run(conn, rx, hub, stop, faults));
         (Self { tx }, task)
     }
 
@@ -343,6 +359,24 @@ impl Writer {
     }
 }
 
+/// The writer's injected faults (see [`crate::settings::Failpoints`]).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct WriterFaults {
+    /// Answer before the commit, and delay the commit.
+    pub ack_before_commit: bool,
+    /// Hold each group this long before its transaction.
+    pub stall: Option<Duration>,
+}
+
+impl From<crate::settings::Failpoints> for WriterFaults {
+    fn from(f: crate::settings::Failpoints) -> Self {
+        Self {
+            ack_before_commit: f.ack_before_commit,
+            stall: f.writer_stall,
+        }
+    }
+}
+
 /// Something to do once the transaction is committed.
 enum Effect {
     RunChanged(String),
@@ -372,8 +406,9 @@ async fn run(
     mut rx: mpsc::Receiver<Command>,
     hub: Hub,
     stop: CancellationToken,
-    early_ack: bool,
+    faults: WriterFaults,
 ) {
+    let early_ack = faults.ack_before_commit;
     if early_ack {
         tracing::warn!("failpoint ack-before-commit is active: acknowledgements are NOT durable");
     }
@@ -389,6 +424,9 @@ async fn run(
             }
         };
         let Some(first) = next else { break };
+        if let Some(stall) = faults.stall {
+            tokio::time::sleep(stall).await;
+        }
         let mut group = vec![first];
         while group.len() < MAX_GROUP {
             match rx.try_recv() {
