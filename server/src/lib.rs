@@ -66,12 +66,12 @@ impl Application {
             .with_context(|| format!("binding {}", settings.bind))?;
         let hub = hub::Hub::new();
         let writer_stop = CancellationToken::new();
-        let (writer, writer_task) = writer::Writer::start(
+        let (writer, writer_task) = writer::Writer::start_with_faults(
             store.writer,
             settings.limits.write_queue,
             hub.clone(),
             writer_stop.clone(),
-            settings.failpoints.active().ack_before_commit,
+            writer::WriterFaults::from(settings.failpoints.active()),
         );
         let cancel = CancellationToken::new();
         let tracker = TaskTracker::new();
@@ -84,7 +84,7 @@ impl Application {
             cancel.clone(),
             tracker.clone(),
             settings.trainer_enabled,
-            settings.failpoints.active().trainer_nan_weight,
+            settings.failpoints.active(),
         );
         let admin_digest = auth::digest(&settings.admin_token);
         let mut settings = settings;

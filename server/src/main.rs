@@ -37,6 +37,12 @@ struct Args {
     /// Requests per second allowed per token.
     #[arg(long, env = "QBATCH_RATE_LIMIT", default_value_t = server::Limits::default().requests_per_second)]
     rate_limit: f64,
+    /// Requests a token may send in one burst before the rate limit applies.
+    #[arg(long, env = "QBATCH_RATE_BURST", default_value_t = server::Limits::default().request_burst)]
+    rate_burst: f64,
+    /// Write requests that may wait for the writer before new ones get `503`.
+    #[arg(long, env = "QBATCH_WRITE_QUEUE", default_value_t = server::Limits::default().write_queue, value_parser = clap::value_parser!(u32).range(1..=1_000_000).map(|v| v as usize))]
+    write_queue: usize,
     /// Cap the database at this many pages (SQLite max_page_count), e.g. to test a full disk.
     #[arg(long, env = "QBATCH_MAX_DB_PAGES")]
     max_db_pages: Option<u64>,
@@ -60,6 +66,14 @@ async fn main() -> anyhow::Result<()> {
             t
         }
     };
+    for (flag, value, min) in [
+        ("--rate-limit", args.rate_limit, 0.001),
+        ("--rate-burst", args.rate_burst, 1.0),
+    ] {
+        if !(value.is_finite() && value >= min) {
+            anyhow::bail!("{flag} must be a finite number of at least {min}, got {value}");
+        }
+    }
     let mut settings = Settings::for_database(args.db);
     settings.bind = args.bind;
     settings.admin_token = admin_token;
@@ -69,6 +83,8 @@ async fn main() -> anyhow::Result<()> {
     settings.open_reads = !args.private_reads;
     settings.limits.max_body_bytes = args.max_body_bytes;
     settings.limits.requests_per_second = args.rate_limit;
+    settings.limits.request_burst = args.rate_burst;
+    settings.limits.write_queue = args.write_queue;
     settings.max_db_pages = args.max_db_pages;
     if cfg!(feature = "failpoints") {
         let list = std::env::var("QBATCH_FAILPOINT").unwrap_or_default();

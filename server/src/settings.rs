@@ -36,24 +36,103 @@ pub struct Settings {
 
 /// Faults a test build can inject (feature `failpoints`; `main` reads `QBATCH_FAILPOINT`, a
 /// comma-separated list of the names below).
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Failpoints {
     /// `ack-before-commit`: the writer answers before it commits, and delays the commit, so a
     /// crash loses acknowledged data.
     pub ack_before_commit: bool,
-    /// `trainer-nan-weight`: every fitted network gets a NaN weight before it is published.
-    pub trainer_nan_weight: bool,
+    /// `trainer-nan-weight`, `trainer-nan-loss` or `trainer-inf-gradient`, each optionally
+    /// `@N` (only the N-th fit of the process): a divergence injected into the trainer.
+    pub trainer: Option<TrainerFault>,
+    /// `trainer-publish-delay-ms=N`: the trainer waits N ms after a fit, just before it asks
+    /// the writer to commit the publication (a window to kill the server in).
+    pub trainer_publish_delay: Option<Duration>,
+    /// `writer-stall-ms=N`: the writer waits N ms before each transaction, so its queue fills.
+    pub writer_stall: Option<Duration>,
+}
+
+/// How an injected trainer fault makes a fit diverge.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TrainerFaultKind {
+    /// `trainer-nan-weight`: the fitted network gets a NaN weight before the publish check.
+    NanWeight,
+    /// `trainer-nan-loss`: the phase's starting network gets a NaN weight, so the training
+    /// targets and the fit's loss are NaN and the fit's own loss check stops it.
+    NanLoss,
+    /// `trainer-inf-gradient`: an output-layer weight of the starting network is +∞; the
+    /// output saturates (the loss stays finite) and the back-propagated gradient is not finite,
+    /// which the fit's gradient check catches. Reaches the fit only when it starts from that
+    /// network (the spec's `fit_start: "warm"`).
+    InfGradient,
+}
+
+/// A trainer fault and when it fires.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TrainerFault {
+    /// What is injected.
+    pub kind: TrainerFaultKind,
+    /// Only the N-th fit this process runs (1-based); every fit when `None`.
+    pub only_fit: Option<u64>,
+}
+
+impl TrainerFault {
+    /// Whether the fault fires for the `fit`-th fit (1-based) of this process.
+    pub fn fires_at(&self, fit: u64) -> bool {
+        self.only_fit.is_none_or(|n| n == fit)
+    }
+}
+
+fn millis(name: &str, value: &str) -> Result<Duration, String> {
+    value
+        .parse::<u64>()
+        .ok()
+        .filter(|ms| *ms <= 600_000)
+        .map(Duration::from_millis)
+        .ok_or_else(|| {
+            format!("failpoint {name}: a number of milliseconds up to 600000, got {value:?}")
+        })
 }
 
 impl Failpoints {
-    /// Parses `ack-before-commit,trainer-nan-weight`; unknown names are an error.
+    /// Parses e.g. `ack-before-commit`, `trainer-nan-loss@2,writer-stall-ms=500`; unknown
+    /// names and bad values are an error.
     pub fn parse(list: &str) -> Result<Self, String> {
         let mut f = Self::default();
-        for name in list.split(',').map(str::trim).filter(|n| !n.is_empty()) {
-            match name {
-                "ack-before-commit" => f.ack_before_commit = true,
-                "trainer-nan-weight" => f.trainer_nan_weight = true,
-                other => return Err(format!("unknown failpoint {other:?}")),
+        for item in list.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+            let (name, at) = match item.split_once('@') {
+                Some((n, at)) => {
+                    let at = at.parse::<u64>().ok().filter(|n| *n >= 1).ok_or_else(|| {
+                        format!("failpoint {n}: @N needs a fit number N >= 1, got {at:?}")
+                    })?;
+                    (n, Some(at))
+                }
+                None => (item, None),
+            };
+            let kind = match name {
+                "trainer-nan-weight" => Some(TrainerFaultKind::NanWeight),
+                "trainer-nan-loss" => Some(TrainerFaultKind::NanLoss),
+                "trainer-inf-gradient" => Some(TrainerFaultKind::InfGradient),
+                _ => None,
+            };
+            if let Some(kind) = kind {
+                if f.trainer.is_some() {
+                    return Err("only one trainer failpoint at a time".into());
+                }
+                f.trainer = Some(TrainerFault { kind, only_fit: at });
+                continue;
+            }
+            if at.is_some() {
+                return Err(format!("failpoint {name:?} takes no @N"));
+            }
+            match name.split_once('=') {
+                None if name == "ack-before-commit" => f.ack_before_commit = true,
+                Some(("writer-stall-ms", v)) => {
+                    f.writer_stall = Some(millis("writer-stall-ms", v)?)
+                }
+                Some(("trainer-publish-delay-ms", v)) => {
+                    f.trainer_publish_delay = Some(millis("trainer-publish-delay-ms", v)?)
+                }
+                _ => return Err(format!("unknown failpoint {name:?}")),
             }
         }
         Ok(f)
@@ -117,6 +196,53 @@ impl Settings {
             limits: Limits::default(),
             max_db_pages: None,
             failpoints: Failpoints::default(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn failpoints_parse_with_counts_and_durations() {
+        let f =
+            Failpoints::parse("ack-before-commit, trainer-nan-loss@2,writer-stall-ms=250").unwrap();
+        assert!(f.ack_before_commit);
+        let t = f.trainer.unwrap();
+        assert_eq!(t.kind, TrainerFaultKind::NanLoss);
+        assert!(!t.fires_at(1) && t.fires_at(2) && !t.fires_at(3));
+        assert_eq!(f.writer_stall, Some(Duration::from_millis(250)));
+        let every = Failpoints::parse("trainer-inf-gradient")
+            .unwrap()
+            .trainer
+            .unwrap();
+        assert!(every.fires_at(1) && every.fires_at(9));
+        assert_eq!(
+            Failpoints::parse("trainer-publish-delay-ms=3000")
+                .unwrap()
+                .trainer_publish_delay,
+            Some(Duration::from_secs(3))
+        );
+        assert_eq!(Failpoints::parse("").unwrap(), Failpoints::default());
+    }
+
+    #[test]
+    fn bad_failpoints_are_refused_with_the_reason() {
+        for (list, needle) in [
+            ("nope", "unknown failpoint"),
+            ("trainer-nan-weight@0", "N >= 1"),
+            ("trainer-nan-weight@x", "N >= 1"),
+            ("writer-stall-ms=-1", "milliseconds"),
+            ("writer-stall-ms=999999999", "milliseconds"),
+            ("ack-before-commit@2", "no @N"),
+            (
+                "trainer-nan-weight,trainer-nan-loss",
+                "one trainer failpoint",
+            ),
+        ] {
+            let e = Failpoints::parse(list).unwrap_err();
+            assert!(e.contains(needle), "{list}: {e}");
         }
     }
 }

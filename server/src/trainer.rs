@@ -11,6 +11,7 @@
 //! database, so after a restart training resumes where it stopped.
 
 use std::collections::HashSet;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -25,6 +26,7 @@ use tokio_util::task::TaskTracker;
 
 use crate::db::{episodes, metrics, policies, runs};
 use crate::hub::Hub;
+use crate::settings::{Failpoints, TrainerFaultKind};
 use crate::wire::MetricEntry;
 use crate::writer::{Publication, Writer};
 
@@ -69,7 +71,9 @@ struct Inner {
     cancel: CancellationToken,
     tracker: TaskTracker,
     enabled: bool,
-    nan_weight_failpoint: bool,
+    failpoints: Failpoints,
+    /// Fits started by this process (the failpoints' `@N` counts these).
+    fits_started: AtomicU64,
     // std Mutex: only inserted into, never held across an await.
     jobs: Mutex<HashSet<String>>,
 }
@@ -82,7 +86,7 @@ pub fn iteration_seed(run_seed: u64, iteration: u64) -> u64 {
 
 impl Trainer {
     /// A trainer; `enabled = false` starts no jobs (tests then call [`Trainer::run_once`]);
-    /// `nan_weight_failpoint` poisons every fitted network (fault injection, test builds only).
+    /// `failpoints` are the injected faults (test builds only; [`Failpoints::active`]).
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         readers: SqlitePool,
@@ -93,7 +97,7 @@ impl Trainer {
         cancel: CancellationToken,
         tracker: TaskTracker,
         enabled: bool,
-        nan_weight_failpoint: bool,
+        failpoints: Failpoints,
     ) -> Self {
         Self {
             inner: Arc::new(Inner {
@@ -105,7 +109,8 @@ impl Trainer {
                 cancel,
                 tracker,
                 enabled,
-                nan_weight_failpoint,
+                failpoints,
+                fits_started: AtomicU64::new(0),
                 jobs: Mutex::new(HashSet::new()),
             }),
         }
@@ -205,18 +210,29 @@ impl Trainer {
         .await?;
 
         // ---- the phase, off the async threads ------------------------------------------------
+        let fit_number = inner.fits_started.fetch_add(1, Ordering::SeqCst) + 1;
+        let fault = inner
+            .failpoints
+            .trainer
+            .filter(|f| f.fires_at(fit_number))
+            .map(|f| f.kind);
+        if let Some(kind) = fault {
+            tracing::warn!(run = %run_id, fit = fit_number, ?kind, "failpoint: injecting a trainer fault");
+        }
         let threads = inner.fit_threads;
         let cancel = inner.cancel.clone();
         let seed = iteration_seed(run.seed, iteration);
-        let phase_spec = spec.clone();
+        let mut phase_spec = spec.clone();
+        poison_spec(&mut phase_spec, fault);
         let began = Instant::now();
         let outcome = tokio::task::spawn_blocking(move || {
             let mut learner = FittedQ::new(&phase_spec, FitOptions { threads });
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            let start = match start {
+            let mut start = match start {
                 Some(doc) => doc.network(),
                 None => learner.fresh_network(&mut rng),
             };
+            poison_start(&mut start, fault);
             learner.run_phase(&stored, &start, &mut rng, &|| cancel.is_cancelled())
         })
         .await
@@ -227,7 +243,7 @@ impl Trainer {
             return Ok(Step::Cancelled);
         }
         let mut network = outcome.network;
-        if inner.nan_weight_failpoint
+        if fault == Some(TrainerFaultKind::NanWeight)
             && let Some(w) = network.params_mut().first_mut()
         {
             *w = f32::NAN;
@@ -273,6 +289,16 @@ impl Trainer {
         if diverged {
             tracing::warn!(run = %run_id, iteration, "fit diverged; nothing published");
         }
+        if let Some(delay) = inner.failpoints.trainer_publish_delay {
+            tracing::warn!(run = %run_id, iteration, ms = delay.as_millis() as u64, "failpoint: waiting before the publish commit");
+            tokio::select! {
+                _ = tokio::time::sleep(delay) => {}
+                _ = inner.cancel.cancelled() => {
+                    let _ = inner.writer.trainer_state(run_id, "idle", None).await;
+                    return Ok(Step::Cancelled);
+                }
+            }
+        }
         inner
             .writer
             .publish(Publication {
@@ -291,5 +317,88 @@ impl Trainer {
             tracing::info!(run = %run_id, iteration, version, fit_seconds, "policy published");
             Ok(Step::Published { iteration, version })
         }
+    }
+}
+
+/// `trainer-nan-loss`: the phase's discount γ is NaN, so every training target and the fit's
+/// loss are NaN and the fit's own loss check stops it (a NaN weight would not do: the
+/// output's logit clip turns a NaN activation into a finite one).
+fn poison_spec(spec: &mut qbatch_core::TaskSpec, fault: Option<TrainerFaultKind>) {
+    if fault == Some(TrainerFaultKind::NanLoss) {
+        spec.gamma = f32::NAN;
+    }
+}
+
+/// `trainer-inf-gradient`: +∞ on the first output-layer weight of the phase's starting network,
+/// so the output saturates (the loss stays finite) and the back-propagated gradient is not
+/// finite; the fit's own gradient check stops it. Reaches the fit only with warm starts.
+fn poison_start(start: &mut qbatch_core::Mlp, fault: Option<TrainerFaultKind>) {
+    let sizes = start.sizes().to_vec();
+    let params = start.params_mut();
+    match fault {
+        Some(TrainerFaultKind::InfGradient) => {
+            if let Some(output) = qbatch_core::mlp::layer_shapes(&sizes).last()
+                && let Some(w) = params.get_mut(output.weights)
+            {
+                *w = f32::INFINITY;
+            }
+        }
+        Some(TrainerFaultKind::NanWeight | TrainerFaultKind::NanLoss) | None => {}
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use qbatch_core::Episode;
+    use qbatch_core::spec::FitStart;
+
+    /// A phase of the rotation task on a few random episodes, from a poisoned start network.
+    fn phase(fault: Option<TrainerFaultKind>, fit_start: FitStart) -> qbatch_core::PhaseOutcome {
+        let mut spec = qbatch_core::presets::rotate();
+        spec.loops = 2;
+        spec.epochs = 5;
+        spec.fit_start = fit_start;
+        poison_spec(&mut spec, fault);
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let episodes: Vec<Episode> = (0..4)
+            .map(|k| {
+                let states: Vec<Vec<f32>> = (0..=10)
+                    .map(|i| {
+                        vec![
+                            (i as f32 * 0.2 + k as f32 * 0.1) % 3.0,
+                            0.5 - i as f32 * 0.1,
+                        ]
+                    })
+                    .collect();
+                Episode::new(&spec, states, vec![1; 10], vec![0.01; 10], false).unwrap()
+            })
+            .collect();
+        let mut learner = FittedQ::new(&spec, FitOptions { threads: 1 });
+        let mut start = learner.fresh_network(&mut rng);
+        poison_start(&mut start, fault);
+        learner.run_phase(&episodes, &start, &mut rng, &|| false)
+    }
+
+    #[test]
+    fn the_start_network_faults_trip_the_fits_own_divergence_checks() {
+        for fit_start in [FitStart::Fresh, FitStart::Warm] {
+            let healthy = phase(None, fit_start);
+            assert!(
+                !healthy.diverged && healthy.network.is_finite(),
+                "{fit_start:?}"
+            );
+            let nan_loss = phase(Some(TrainerFaultKind::NanLoss), fit_start);
+            assert!(
+                nan_loss.diverged,
+                "a NaN loss stops the fit ({fit_start:?})"
+            );
+        }
+        let inf = phase(Some(TrainerFaultKind::InfGradient), FitStart::Warm);
+        assert!(
+            inf.diverged,
+            "an infinite output weight gives a non-finite gradient"
+        );
+        assert!(inf.loops.is_empty(), "the first fit already diverged");
     }
 }
