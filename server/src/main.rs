@@ -41,8 +41,8 @@ struct Args {
     #[arg(long, env = "QBATCH_RATE_BURST", default_value_t = server::Limits::default().request_burst)]
     rate_burst: f64,
     /// Write requests that may wait for the writer before new ones get `503`.
-    #[arg(long, env = "QBATCH_WRITE_QUEUE", default_value_t = server::Limits::default().write_queue, value_parser = clap::value_parser!(u32).range(1..=1_000_000).map(|v| v as usize))]
-    write_queue: usize,
+    #[arg(long, env = "QBATCH_WRITE_QUEUE", default_value_t = server::Limits::default().write_queue as u32, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    write_queue: u32,
     /// Cap the database at this many pages (SQLite max_page_count), e.g. to test a full disk.
     #[arg(long, env = "QBATCH_MAX_DB_PAGES")]
     max_db_pages: Option<u64>,
@@ -84,7 +84,7 @@ async fn main() -> anyhow::Result<()> {
     settings.limits.max_body_bytes = args.max_body_bytes;
     settings.limits.requests_per_second = args.rate_limit;
     settings.limits.request_burst = args.rate_burst;
-    settings.limits.write_queue = args.write_queue;
+    settings.limits.write_queue = args.write_queue as usize;
     settings.max_db_pages = args.max_db_pages;
     if cfg!(feature = "failpoints") {
         let list = std::env::var("QBATCH_FAILPOINT").unwrap_or_default();

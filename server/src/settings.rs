@@ -44,6 +44,9 @@ pub struct Failpoints {
     /// `trainer-nan-weight`, `trainer-nan-loss` or `trainer-inf-gradient`, each optionally
     /// `@N` (only the N-th fit of the process): a divergence injected into the trainer.
     pub trainer: Option<TrainerFault>,
+    /// Shorthand kept for in-process tests: every fit gets a NaN weight, as
+    /// `trainer: Some(TrainerFault { kind: NanWeight, only_fit: None })`.
+    pub trainer_nan_weight: bool,
     /// `trainer-publish-delay-ms=N`: the trainer waits N ms after a fit, just before it asks
     /// the writer to commit the publication (a window to kill the server in).
     pub trainer_publish_delay: Option<Duration>,
@@ -94,6 +97,15 @@ fn millis(name: &str, value: &str) -> Result<Duration, String> {
 }
 
 impl Failpoints {
+    /// The trainer fault in effect (`trainer`, else the `trainer_nan_weight` shorthand).
+    pub fn trainer_fault(&self) -> Option<TrainerFault> {
+        self.trainer
+            .or(self.trainer_nan_weight.then_some(TrainerFault {
+                kind: TrainerFaultKind::NanWeight,
+                only_fit: None,
+            }))
+    }
+
     /// Parses e.g. `ack-before-commit`, `trainer-nan-loss@2,writer-stall-ms=500`; unknown
     /// names and bad values are an error.
     pub fn parse(list: &str) -> Result<Self, String> {

@@ -213,7 +213,7 @@ impl Trainer {
         let fit_number = inner.fits_started.fetch_add(1, Ordering::SeqCst) + 1;
         let fault = inner
             .failpoints
-            .trainer
+            .trainer_fault()
             .filter(|f| f.fires_at(fit_number))
             .map(|f| f.kind);
         if let Some(kind) = fault {
