@@ -12,12 +12,14 @@
 //! [`crate::linalg`] holds the f64 reference this kernel is tested against.
 
 mod layers;
+mod pool;
 pub mod simd;
 mod values;
 
 use std::ops::Range;
 
 pub(crate) use layers::{activate as layer_activate, dense_tile as layer_dense_tile};
+use pool::{Disjoint, Pool};
 pub use simd::Isa;
 use simd::{Portable, Simd};
 
@@ -114,6 +116,9 @@ struct Workspace {
     delta_prev: Vec<f32>,
     /// `lanes[p·LANES + k]`: lane k's share of parameter p's gradient.
     lanes: Vec<f32>,
+    /// This thread's gradient (the lanes summed) and Σ(y − t)² after a training pass.
+    grad: Vec<f32>,
+    sse: f64,
 }
 
 /// The widest vector any instruction set uses, which sizes the lane accumulators.
@@ -127,6 +132,15 @@ impl Workspace {
             delta: vec![0.0; widest * BLOCK],
             delta_prev: vec![0.0; widest * BLOCK],
             lanes: vec![0.0; param_count(sizes) * MAX_LANES],
+            grad: vec![0.0; param_count(sizes)],
+            sse: 0.0,
+        }
+    }
+
+    /// Sums the lane accumulators of `lanes` lanes into `grad`.
+    fn reduce_lanes(&mut self, lanes: usize) {
+        for (g, chunk) in self.grad.iter_mut().zip(self.lanes.chunks_exact(lanes)) {
+            *g = chunk.iter().sum();
         }
     }
 }
@@ -138,6 +152,8 @@ pub struct TrainKernel {
     net: Net,
     isa: Isa,
     workspaces: Vec<Workspace>,
+    /// The threads the passes run on (as many as workspaces).
+    pool: Pool,
     /// The first layer's per-action terms of [`TrainKernel::min_over_actions`], kept to reuse.
     action_terms: Vec<f32>,
 }
@@ -161,6 +177,7 @@ impl TrainKernel {
             },
             isa: Isa::detect(),
             workspaces: (0..threads).map(|_| Workspace::new(sizes)).collect(),
+            pool: Pool::new(threads),
             action_terms: Vec::new(),
         }
     }
@@ -198,44 +215,27 @@ impl TrainKernel {
         assert_eq!(params.len(), self.param_count());
         assert_eq!(grad.len(), self.param_count());
         assert_eq!(patterns.dim(), self.sizes[0], "pattern width");
-        let blocks = patterns.blocks();
-        let threads = self.workspaces.len().min(blocks).max(1);
-        let per_thread = blocks.div_ceil(threads);
+        let split = Split::new(patterns.blocks(), self.pool.threads());
         let (net, isa) = (&self.net, self.isa);
-        let (first, rest) = self.workspaces[..threads].split_at_mut(1);
-        let sse = std::thread::scope(|scope| {
-            let helpers: Vec<_> = rest
-                .iter_mut()
-                .enumerate()
-                .map(|(t, ws)| {
-                    let range = (t + 1) * per_thread..((t + 2) * per_thread).min(blocks);
-                    scope.spawn(move || {
-                        run_blocks(isa, net, params, patterns, range, ws, Pass::Train)
-                    })
-                })
-                .collect();
-            let own = run_blocks(
-                isa,
-                net,
-                params,
-                patterns,
-                0..per_thread.min(blocks),
-                &mut first[0],
-                Pass::Train,
-            );
-            own + helpers
-                .into_iter()
-                .map(|h| h.join().expect("kernel thread panicked"))
-                .sum::<f64>()
+        let slots = Disjoint::new(&mut self.workspaces);
+        self.pool.run(&|t| {
+            if t >= split.active {
+                return;
+            }
+            // SAFETY: thread t alone uses workspace t.
+            let ws = unsafe { slots.item(t) };
+            let pass = Pass::Train;
+            ws.sse = run_blocks(isa, net, params, patterns, split.blocks(t), ws, pass);
+            ws.reduce_lanes(isa_lanes(isa));
         });
-        let lanes = isa_lanes(isa);
-        grad.fill(0.0);
-        for ws in &self.workspaces[..threads] {
-            for (g, chunk) in grad.iter_mut().zip(ws.lanes.chunks_exact(lanes)) {
-                *g += chunk.iter().sum::<f32>();
+        let active = &self.workspaces[..split.active];
+        grad.copy_from_slice(&active[0].grad);
+        for ws in &active[1..] {
+            for (g, w) in grad.iter_mut().zip(&ws.grad) {
+                *g += w;
             }
         }
-        sse
+        active.iter().map(|ws| ws.sse).sum()
     }
 
     /// The network's output for every pattern, written to `out` (one value per pattern).
@@ -302,25 +302,52 @@ impl TrainKernel {
     ) {
         assert_eq!(params.len(), self.param_count());
         assert_eq!(out.len(), patterns.len(), "one output per pattern");
-        let blocks = patterns.blocks();
-        let threads = self.workspaces.len().min(blocks).max(1);
-        let per_thread = blocks.div_ceil(threads);
+        let split = Split::new(patterns.blocks(), self.pool.threads());
         let (net, isa) = (&self.net, self.isa);
-        let (first, rest) = self.workspaces[..threads].split_at_mut(1);
-        let (own_out, mut rest_out) = out.split_at_mut((per_thread * BLOCK).min(out.len()));
-        std::thread::scope(|scope| {
-            for (t, ws) in rest.iter_mut().enumerate() {
-                let range = (t + 1) * per_thread..((t + 2) * per_thread).min(blocks);
-                let n = (range.len() * BLOCK).min(rest_out.len());
-                let (chunk, tail) = std::mem::take(&mut rest_out).split_at_mut(n);
-                rest_out = tail;
-                let pass = Pass::PerPattern(output, chunk);
-                scope.spawn(move || run_blocks(isa, net, params, patterns, range, ws, pass));
+        let slots = Disjoint::new(&mut self.workspaces);
+        let len = out.len();
+        let outs = Disjoint::new(out);
+        self.pool.run(&|t| {
+            if t >= split.active {
+                return;
             }
-            let range = 0..per_thread.min(blocks);
-            let pass = Pass::PerPattern(output, own_out);
-            run_blocks(isa, net, params, patterns, range, &mut first[0], pass);
+            let blocks = split.blocks(t);
+            let (start, end) = (
+                (blocks.start * BLOCK).min(len),
+                (blocks.end * BLOCK).min(len),
+            );
+            // SAFETY: thread t alone uses workspace t and the outputs of its own blocks.
+            let (ws, chunk) = unsafe { (slots.item(t), outs.range(start, end)) };
+            let pass = Pass::PerPattern(output, chunk);
+            run_blocks(isa, net, params, patterns, blocks, ws, pass);
         });
+    }
+}
+
+/// Contiguous ranges of blocks, one per thread that has any.
+#[derive(Clone, Copy, Debug)]
+struct Split {
+    /// Blocks in all.
+    blocks: usize,
+    /// Blocks per thread (the last may have fewer).
+    per_thread: usize,
+    /// Threads with work: at most one per block.
+    active: usize,
+}
+
+impl Split {
+    fn new(blocks: usize, threads: usize) -> Self {
+        let active = threads.min(blocks).max(1);
+        Self {
+            blocks,
+            per_thread: blocks.div_ceil(active),
+            active,
+        }
+    }
+
+    /// Thread t's blocks.
+    fn blocks(&self, t: usize) -> Range<usize> {
+        (t * self.per_thread).min(self.blocks)..((t + 1) * self.per_thread).min(self.blocks)
     }
 }
 
