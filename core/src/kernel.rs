@@ -419,8 +419,9 @@ fn run_avx512(
     ws: &mut Workspace,
     pass: Pass<'_>,
 ) -> f64 {
-    // 32 registers: 4 × 2 forward accumulators, 4 × 4 gradient accumulators.
-    run_generic::<simd::Avx512, 2, 4>(s, net, params, patterns, range, ws, pass)
+    // 32 registers: 4 units × 4 vectors (the whole block) of forward and back-propagation
+    // accumulators, 4 × 4 gradient accumulators.
+    run_generic::<simd::Avx512, 4, 4>(s, net, params, patterns, range, ws, pass)
 }
 
 #[cfg(target_arch = "x86_64")]
