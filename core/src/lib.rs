@@ -16,6 +16,8 @@
 //! - [`scaling`]: input scaling; [`greedy`]: the argmin policy with ε-greedy exploration;
 //!   [`action_values`]: every action's Q̂ of one state in one vector pass (the decision path).
 //! - [`policy`]: the versioned, hashed policy document that travels to the robots.
+//! - [`wire`]: the JSON protocol between the server and the agents (uploads, runs, policies,
+//!   WebSocket messages, events, errors); `openapi` feature: their OpenAPI schemas.
 
 pub mod action_values;
 pub mod activation;
@@ -33,6 +35,7 @@ pub mod scaling;
 pub mod spec;
 pub mod successor_values;
 pub mod targets;
+pub mod wire;
 
 pub use activation::Activation;
 pub use episode::{Episode, EpisodeError};

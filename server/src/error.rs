@@ -15,7 +15,6 @@ use axum::extract::{FromRequest, Request};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
-use utoipa::ToSchema;
 
 /// An API error; each variant has one status code.
 #[derive(Debug, thiserror::Error)]
@@ -67,17 +66,8 @@ pub enum ApiError {
     Internal(#[from] anyhow::Error),
 }
 
-/// The JSON error envelope.
-#[derive(Debug, Serialize, ToSchema)]
-pub struct ErrorBody {
-    /// Machine-readable kind, e.g. `invalid_episode`, `not_found`, `conflict`.
-    pub error: String,
-    /// Human-readable explanation.
-    pub detail: String,
-    /// The offending input field, dotted, when one is to blame.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub field: Option<String>,
-}
+/// The JSON error envelope, defined with the other wire types.
+pub use crate::wire::ErrorBody;
 
 impl ApiError {
     /// A `400` with a field.

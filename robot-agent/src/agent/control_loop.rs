@@ -16,8 +16,8 @@ use tokio::time::{Interval, MissedTickBehavior};
 use uuid::Uuid;
 
 use super::stats::AgentStats;
-use super::wire::EpisodeRecord;
 use crate::robot::Robot;
+use qbatch_core::wire::EpisodeUpload;
 
 /// The paper's control cycle.
 pub const CONTROL_PERIOD: Duration = Duration::from_millis(33);
@@ -107,12 +107,12 @@ pub async fn run_episode<R: Rng>(
     seed: u64,
     pacer: &mut Pacer,
     stats: &AgentStats,
-) -> EpisodeRecord {
+) -> EpisodeUpload {
     let max_steps = robot.spec().max_steps as usize;
     let actions = robot.spec().actions.len();
     robot.reset(seed);
     pacer.restart();
-    let mut record = EpisodeRecord {
+    let mut record = EpisodeUpload {
         id: Uuid::new_v4(),
         states: Vec::with_capacity(max_steps + 1),
         actions: Vec::with_capacity(max_steps),

@@ -6,7 +6,7 @@ use std::time::Duration;
 use reqwest::StatusCode;
 use reqwest::header::{AUTHORIZATION, ETAG, IF_NONE_MATCH, RETRY_AFTER};
 
-use super::wire::{EpisodeRecord, ErrorEnvelope, RunInfo, UploadRequest, UploadResult};
+use qbatch_core::wire::{EpisodeUpload, ErrorBody, RunSummary, UploadRequest, UploadResult};
 
 /// Most bytes of a policy document the agent accepts.
 pub const MAX_POLICY_BYTES: usize = 4 * 1024 * 1024;
@@ -28,7 +28,7 @@ pub enum RequestError {
         /// The HTTP status.
         status: u16,
         /// The error envelope.
-        envelope: ErrorEnvelope,
+        envelope: ErrorBody,
     },
     /// The token is not valid for this run: nothing will work until it is fixed.
     #[error("access denied ({status}): {detail}")]
@@ -74,7 +74,7 @@ async fn classify(response: reqwest::Response) -> RequestError {
         .and_then(|v| v.trim().parse::<u64>().ok())
         .map(Duration::from_secs);
     let body = response.bytes().await.unwrap_or_default();
-    let envelope: ErrorEnvelope = serde_json::from_slice(&body).unwrap_or_else(|_| ErrorEnvelope {
+    let envelope: ErrorBody = serde_json::from_slice(&body).unwrap_or_else(|_| ErrorBody {
         error: status.as_str().into(),
         detail: String::from_utf8_lossy(&body).chars().take(200).collect(),
         field: None,
@@ -149,7 +149,7 @@ impl ServerClient {
     }
 
     /// `GET /api/runs/{id}`: the run and its spec.
-    pub async fn run_info(&self) -> Result<RunInfo, RequestError> {
+    pub async fn run_info(&self) -> Result<RunSummary, RequestError> {
         let url = format!("{}/api/runs/{}", self.base, self.run_id);
         let response = self.http.get(url).send().await.map_err(unreachable)?;
         if !response.status().is_success() {
@@ -189,7 +189,7 @@ impl ServerClient {
                 {
                     return Err(RequestError::Refused {
                         status: s.as_u16(),
-                        envelope: ErrorEnvelope {
+                        envelope: ErrorBody {
                             error: "policy_too_large".into(),
                             detail: format!("a policy document over {MAX_POLICY_BYTES} bytes"),
                             field: None,
@@ -204,13 +204,15 @@ impl ServerClient {
     }
 
     /// `POST /api/runs/{id}/episodes`: answered after the server committed them.
-    pub async fn upload(&self, episodes: &[EpisodeRecord]) -> Result<UploadResult, RequestError> {
+    pub async fn upload(&self, episodes: &[EpisodeUpload]) -> Result<UploadResult, RequestError> {
         let url = format!("{}/api/runs/{}/episodes", self.base, self.run_id);
         let response = self
             .http
             .post(url)
             .header(AUTHORIZATION, self.bearer())
-            .json(&UploadRequest { episodes })
+            .json(&UploadRequest {
+                episodes: episodes.to_vec(),
+            })
             .send()
             .await
             .map_err(unreachable)?;

@@ -8,7 +8,9 @@
 //! - [`uplink`]: WebSocket or HTTP, with backoff; [`ws`]: one WebSocket session;
 //!   [`http`]: the HTTP API; [`backoff`]: retry delays with jitter.
 //! - [`policy_source`]: announced and polled policy versions, verified before use.
-//! - [`stats`]: timing histograms and counters (`--stats`); [`wire`]: the protocol's messages.
+//! - [`stats`]: timing histograms and counters (`--stats`).
+//!
+//! The protocol's messages are [`qbatch_core::wire`]'s, shared with the server.
 
 pub mod args;
 pub mod backoff;
@@ -19,7 +21,6 @@ pub mod policy_source;
 pub mod run;
 pub mod stats;
 pub mod uplink;
-pub mod wire;
 pub mod ws;
 
 pub use args::RunArgs;

@@ -15,7 +15,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use uuid::Uuid;
 
-use super::wire::EpisodeRecord;
+use qbatch_core::wire::EpisodeUpload;
 
 const SUFFIX: &str = ".json";
 const TMP_PREFIX: &str = ".tmp-";
@@ -98,7 +98,7 @@ impl Outbox {
     }
 
     /// Writes an episode durably; when this returns, it survives a crash or power loss.
-    pub fn put(&self, episode: &EpisodeRecord) -> io::Result<Entry> {
+    pub fn put(&self, episode: &EpisodeUpload) -> io::Result<Entry> {
         let entry = Entry {
             seq: self.next_seq.fetch_add(1, Ordering::SeqCst),
             id: episode.id,
@@ -136,7 +136,7 @@ impl Outbox {
     }
 
     /// Reads a waiting episode.
-    pub fn load(&self, entry: &Entry) -> io::Result<EpisodeRecord> {
+    pub fn load(&self, entry: &Entry) -> io::Result<EpisodeUpload> {
         let bytes = fs::read(self.dir.join(entry.file_name()))?;
         serde_json::from_slice(&bytes).map_err(|e| {
             io::Error::new(
@@ -171,8 +171,8 @@ impl Outbox {
 mod tests {
     use super::*;
 
-    fn episode(steps: usize) -> EpisodeRecord {
-        EpisodeRecord {
+    fn episode(steps: usize) -> EpisodeUpload {
+        EpisodeUpload {
             id: Uuid::new_v4(),
             states: (0..=steps).map(|i| vec![i as f32, 0.5]).collect(),
             actions: vec![1; steps],

@@ -15,7 +15,7 @@ use tokio_util::sync::CancellationToken;
 
 use super::http::{MAX_POLICY_BYTES, PolicyFetch, ServerClient};
 use super::stats::{AgentStats, unix_ms};
-use super::wire::PolicyRef;
+use qbatch_core::wire::PolicyRef;
 
 /// A policy that passed [`verify_policy`].
 #[derive(Clone, Debug)]

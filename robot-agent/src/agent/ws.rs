@@ -22,7 +22,7 @@ use uuid::Uuid;
 
 use super::outbox::{Entry, Outbox};
 use super::stats::AgentStats;
-use super::wire::{AgentMessage, PolicyRef, ServerMessage, WS_PROTOCOL, is_transient};
+use qbatch_core::wire::{AgentMessage, PolicyRef, ServerMessage, WS_PROTOCOL, is_transient};
 
 /// How long the server may take to answer `hello`.
 pub const WELCOME_TIMEOUT: Duration = Duration::from_secs(10);
@@ -284,8 +284,8 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::agent::wire::{EpisodeRecord, OpenEpisode};
     use futures::channel::mpsc as fmpsc;
+    use qbatch_core::wire::{EpisodeUpload, OpenEpisode};
 
     struct Harness {
         ctx: SessionContext,
@@ -314,8 +314,8 @@ mod tests {
         }
     }
 
-    fn episode(steps: usize) -> EpisodeRecord {
-        EpisodeRecord {
+    fn episode(steps: usize) -> EpisodeUpload {
+        EpisodeUpload {
             id: Uuid::new_v4(),
             states: (0..=steps).map(|i| vec![i as f32, 0.0]).collect(),
             actions: vec![2; steps],
@@ -439,6 +439,7 @@ mod tests {
         let open = OpenEpisode {
             episode: e.id.to_string(),
             committed_steps: 4,
+            policy_version: None,
         };
         to_agent
             .unbounded_send(server_text(&welcome(vec![open], None)))

@@ -1,0 +1,37 @@
+//! The JSON protocol between the server and its clients (`docs/protocol.md`), defined once.
+//!
+//! The server serves these shapes and the robot agent sends and reads them; both import them from
+//! here, so the two sides cannot drift apart. Numbers are f32 on the wire wherever the learner uses
+//! f32. With the `openapi` feature every HTTP body also derives `utoipa::ToSchema`, for the
+//! server's `/api/openapi.json`.
+//!
+//! Layout:
+//! - [`health`]: `GET /healthz`.
+//! - [`runs`]: creating, listing and showing runs.
+//! - [`episodes`]: whole-episode uploads and their answers, episode listings and details.
+//! - [`policies`]: the listing of a run's policy versions.
+//! - [`metrics`]: the learning curve.
+//! - [`events`]: the Server-Sent Events.
+//! - [`ws`]: the WebSocket messages of both directions.
+//! - [`errors`]: the error envelope of every refusal and which of its kinds are transient.
+
+pub mod episodes;
+pub mod errors;
+pub mod events;
+pub mod health;
+pub mod metrics;
+pub mod policies;
+pub mod runs;
+pub mod ws;
+
+pub use episodes::{
+    EpisodeDetail, EpisodeList, EpisodeStatus, EpisodeSummary, EpisodeUpload, UploadRequest,
+    UploadResult,
+};
+pub use errors::{ErrorBody, is_transient};
+pub use events::{MetricEvent, PolicyEvent};
+pub use health::Health;
+pub use metrics::{MetricEntry, MetricList};
+pub use policies::{PolicyList, PolicySummary};
+pub use runs::{CreateRun, RunCreated, RunList, RunSummary, TrainerStatus};
+pub use ws::{AgentMessage, OpenEpisode, PolicyRef, ServerMessage, WS_PROTOCOL};

@@ -1,0 +1,180 @@
+//! Episodes: whole-episode uploads (`POST /api/runs/{id}/episodes`) and the listings.
+
+use serde::{Deserialize, Serialize};
+use uuid::Uuid;
+
+/// One episode as uploaded: what the agent records (and keeps in its outbox) and the server
+/// validates and stores.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct EpisodeUpload {
+    /// Chosen by the agent; the idempotency key.
+    #[cfg_attr(
+        feature = "openapi",
+        schema(value_type = String, example = "0b7e4c5e-8d6f-4c8e-9a57-1f2e3d4c5b6a")
+    )]
+    pub id: Uuid,
+    /// States `s_0 .. s_T`, each of the spec's state size.
+    pub states: Vec<Vec<f32>>,
+    /// Action indices `a_0 .. a_{T-1}`.
+    pub actions: Vec<u32>,
+    /// Costs `c_1 .. c_T`.
+    pub costs: Vec<f32>,
+    /// Whether `s_T` is terminal (else the episode was truncated).
+    pub terminal: bool,
+    /// The policy version that chose the actions (`null` before the first policy).
+    #[serde(default)]
+    pub policy_version: Option<u64>,
+    /// Whether the episode reached its goal, if the agent knows.
+    #[serde(default)]
+    pub success: Option<bool>,
+    /// Optional per-state rows for display (one per state, equal widths of 1 to 16 numbers).
+    #[serde(default)]
+    pub trace: Option<Vec<Vec<f32>>>,
+}
+
+impl EpisodeUpload {
+    /// The number of transitions (actions).
+    pub fn steps(&self) -> usize {
+        self.actions.len()
+    }
+}
+
+/// `POST /api/runs/{id}/episodes`.
+#[derive(Debug, Deserialize, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct UploadRequest {
+    /// One or more episodes.
+    pub episodes: Vec<EpisodeUpload>,
+}
+
+/// What happened to one uploaded episode.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct EpisodeStatus {
+    /// The episode id.
+    pub id: String,
+    /// `stored` (new) or `duplicate` (already stored with the same content).
+    pub status: String,
+    /// Its index within the run.
+    pub index: u64,
+}
+
+/// The answer of an upload, sent after the commit.
+#[derive(Debug, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct UploadResult {
+    /// Newly stored episodes.
+    pub stored: u64,
+    /// Episodes that were already stored.
+    pub duplicates: u64,
+    /// Per episode, in request order.
+    pub episodes: Vec<EpisodeStatus>,
+}
+
+/// An episode in a listing.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct EpisodeSummary {
+    /// The agent-chosen id.
+    pub id: String,
+    /// 0-based storage order within the run.
+    pub index: u64,
+    /// Transitions.
+    pub steps: u64,
+    /// Whether it ended in a terminal state.
+    pub terminal: bool,
+    /// The policy version that produced it.
+    pub policy_version: Option<u64>,
+    /// Mean cost per cycle.
+    pub mean_cost: f64,
+    /// Whether it succeeded, if reported.
+    pub success: Option<bool>,
+    /// RFC 3339, UTC.
+    pub created_at: String,
+}
+
+/// `GET /api/runs/{id}/episodes`.
+#[derive(Debug, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct EpisodeList {
+    /// Newest first.
+    pub episodes: Vec<EpisodeSummary>,
+}
+
+/// `GET /api/runs/{id}/episodes/{episode_id}`: a full stored episode.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct EpisodeDetail {
+    /// The agent-chosen id.
+    pub id: String,
+    /// 0-based storage order within the run.
+    pub index: u64,
+    /// States `s_0 .. s_T`.
+    pub states: Vec<Vec<f32>>,
+    /// Actions `a_0 .. a_{T-1}`.
+    pub actions: Vec<u32>,
+    /// Costs `c_1 .. c_T`.
+    pub costs: Vec<f32>,
+    /// Whether `s_T` is terminal.
+    pub terminal: bool,
+    /// The policy version that produced it.
+    pub policy_version: Option<u64>,
+    /// Whether it succeeded, if reported.
+    pub success: Option<bool>,
+    /// The display rows, if uploaded.
+    pub trace: Option<Vec<Vec<f32>>>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_upload_without_optional_fields_reads_them_as_absent() {
+        let json = r#"{"id":"0b7e4c5e-8d6f-4c8e-9a57-1f2e3d4c5b6a","states":[[0.0],[1.0]],
+            "actions":[2],"costs":[0.5],"terminal":true}"#;
+        let upload: EpisodeUpload = serde_json::from_str(json).unwrap();
+        assert_eq!(upload.steps(), 1);
+        assert_eq!(upload.policy_version, None);
+        assert_eq!(upload.success, None);
+        assert_eq!(upload.trace, None);
+    }
+
+    #[test]
+    fn an_upload_serializes_every_field_and_reads_back_equal() {
+        let upload = EpisodeUpload {
+            id: Uuid::nil(),
+            states: vec![vec![0.0, 1.0], vec![0.5, 0.25]],
+            actions: vec![1],
+            costs: vec![0.01],
+            terminal: false,
+            policy_version: Some(3),
+            success: Some(true),
+            trace: None,
+        };
+        let value = serde_json::to_value(&upload).unwrap();
+        let keys: Vec<&str> = value
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(String::as_str)
+            .collect();
+        for key in [
+            "id",
+            "states",
+            "actions",
+            "costs",
+            "terminal",
+            "policy_version",
+            "success",
+            "trace",
+        ] {
+            assert!(keys.contains(&key), "missing {key} in {value}");
+        }
+        assert_eq!(
+            serde_json::from_value::<EpisodeUpload>(value).unwrap(),
+            upload
+        );
+    }
+}

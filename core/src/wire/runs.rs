@@ -1,0 +1,92 @@
+//! Runs: `POST /api/runs`, `GET /api/runs`, `GET /api/runs/{id}`.
+
+use serde::{Deserialize, Serialize};
+
+use crate::TaskSpec;
+
+/// `POST /api/runs`: a built-in task with overrides, or a full spec.
+///
+/// Either `{"task": "rotate", "rule": "q-batch", "loops": 5, ...}` where every other key sets
+/// the top-level spec field of that name, or `{"name": "mine", "spec": {...}}`.
+#[derive(Debug, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct CreateRun {
+    /// A built-in task: `rotate`, `dribble` or `pass`.
+    pub task: Option<String>,
+    /// The update rule, `q-batch` or `q-learning` (default: the spec's).
+    pub rule: Option<String>,
+    /// The run's display name (default: the task's name).
+    pub name: Option<String>,
+    /// A full task spec, instead of `task`.
+    #[cfg_attr(feature = "openapi", schema(value_type = Option<Object>))]
+    pub spec: Option<serde_json::Value>,
+    /// The trainer's RNG seed (default: random, and recorded).
+    pub seed: Option<u64>,
+    /// Overrides of top-level spec fields (`episodes_per_phase`, `loops`, `epochs`, ...).
+    #[serde(flatten)]
+    #[cfg_attr(feature = "openapi", schema(value_type = Object))]
+    pub overrides: serde_json::Map<String, serde_json::Value>,
+}
+
+/// The answer of `POST /api/runs`; the agent token is shown only here.
+#[derive(Debug, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct RunCreated {
+    /// The run's id.
+    pub id: String,
+    /// The bearer token agents use to upload to this run.
+    pub agent_token: String,
+    /// The new run.
+    pub run: RunSummary,
+}
+
+/// The trainer's state for a run.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct TrainerStatus {
+    /// `idle`, `training` or `error` (the last phase diverged or failed).
+    pub state: String,
+    /// What went wrong, for `error`.
+    pub detail: Option<String>,
+}
+
+/// A run with its counts: `GET /api/runs/{id}`, which the agent reads its spec from.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct RunSummary {
+    /// The run's id (UUID).
+    pub id: String,
+    /// Display name.
+    pub name: String,
+    /// The task's name (the spec's `name`).
+    pub task: String,
+    /// `q-batch` or `q-learning`.
+    pub rule: String,
+    /// The full task spec.
+    #[cfg_attr(feature = "openapi", schema(value_type = Object))]
+    pub spec: TaskSpec,
+    /// The trainer's RNG seed.
+    pub seed: u64,
+    /// RFC 3339, UTC.
+    pub created_at: String,
+    /// Stored episodes.
+    pub episodes: u64,
+    /// Stored transitions.
+    pub transitions: u64,
+    /// Training iterations done (including diverged ones).
+    pub iterations: u64,
+    /// The newest policy version.
+    pub policy_version: Option<u64>,
+    /// The policy version with the lowest measured cost per cycle.
+    pub best_version: Option<u64>,
+    /// The trainer's state.
+    pub trainer: TrainerStatus,
+}
+
+/// `GET /api/runs`.
+#[derive(Debug, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct RunList {
+    /// Every run, oldest first.
+    pub runs: Vec<RunSummary>,
+}
