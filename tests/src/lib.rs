@@ -1,6 +1,8 @@
 //! Helpers for the end-to-end tests in `tests/`: locating and building the real binaries,
 //! child processes that are killed when dropped, free loopback ports, and waiting for a
-//! server to answer `/healthz`.
+//! server to answer `/healthz`; [`fault_proxy`], a TCP proxy that injects network faults.
+
+pub mod fault_proxy;
 
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::{Path, PathBuf};

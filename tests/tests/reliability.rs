@@ -31,6 +31,8 @@ mod crash;
 mod disk_full;
 #[path = "reliability/malformed.rs"]
 mod malformed;
+#[path = "reliability/network.rs"]
+mod network;
 #[path = "reliability/policy_verifier.rs"]
 mod policy_verifier;
 #[path = "reliability/support.rs"]
