@@ -1,13 +1,13 @@
 //! The command line: one subcommand per workload, each printing one JSON object per figure.
 //!
-//! `ingest` and `stream` (the server-side workloads) are further variants of [`Command`]; each
-//! workload module owns its `clap::Args` struct and a `run` returning its figures.
+//! Each workload module owns its `clap::Args` struct and a `run` returning its figures;
+//! `ingest`, `stream` and `memory` measure the real server (see [`crate::harness`]).
 
 use clap::{Parser, Subcommand, ValueEnum};
 use qbatch_core::kernel::Isa;
 use serde_json::Value;
 
-use crate::{decision, fit, phase, targets};
+use crate::{decision, fit, ingest, memory, phase, stream, targets};
 
 /// Benchmarks of the qbatch trainer and policy; every figure is one JSON line on stdout.
 #[derive(Debug, Parser)]
@@ -29,6 +29,12 @@ pub enum Command {
     Decision(decision::DecisionArgs),
     /// One learning phase (K loops of targets + fit) end to end.
     Phase(phase::PhaseArgs),
+    /// Durable whole-episode uploads over HTTP into the real server, beside raw SQLite.
+    Ingest(ingest::IngestArgs),
+    /// Step streaming over the WebSocket: nominal load, a sweep upward, and while training.
+    Stream(stream::StreamArgs),
+    /// Resident memory of the server (a million stored transitions, a phase running) and agent.
+    Memory(memory::MemoryArgs),
 }
 
 /// Which instruction set the kernel uses.
@@ -74,6 +80,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Targets(args) => targets::run(&args)?,
         Command::Decision(args) => decision::run(&args)?,
         Command::Phase(args) => phase::run(&args)?,
+        Command::Ingest(args) => ingest::run(&args)?,
+        Command::Stream(args) => stream::run(&args)?,
+        Command::Memory(args) => memory::run(&args)?,
     };
     for figure in figures {
         println!("{figure}");

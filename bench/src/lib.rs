@@ -10,14 +10,25 @@
 //! - [`data`]: the synthetic pattern sets and episodes the workloads run on.
 //! - [`fit`], [`targets`], [`decision`], [`phase`]: the workloads.
 //! - [`alloc_count`]: the counting global allocator that proves a decision allocates nothing.
+//! - [`load`]: the open-loop load generator (HTTP uploads, WebSocket streams; loopback only),
+//!   also run on its own by the `qbatch-load` binary.
+//! - [`harness`]: the server under test, in this process or as a child process.
+//! - [`ingest`], [`stream`], [`memory`]: the server-side workloads; [`raw_sqlite`] the raw insert
+//!   that ingestion is compared with.
 
 pub mod alloc_count;
 pub mod cli;
 pub mod data;
 pub mod decision;
 pub mod fit;
+pub mod harness;
+pub mod ingest;
+pub mod load;
+pub mod memory;
 pub mod phase;
+pub mod raw_sqlite;
 pub mod stats;
+pub mod stream;
 pub mod targets;
 
 pub use cli::{Cli, Command, run};
