@@ -3,6 +3,15 @@
 //! same database under a healthy build trains on; SIGKILL during fits leaves policy versions
 //! strictly increasing from 1 without gaps, every stored digest matching its content, and
 //! training resumed after each restart.
+//!
+//! Within one process: `trainer-nan-weight@2`, `trainer-nan-loss@2` and
+//! `trainer-inf-gradient@2` make only the second fit diverge (a NaN weight in the fitted
+//! network; a NaN discount, so NaN targets and a NaN loss that the fit's own loss check
+//! catches; an infinite output weight in the warm-started network, so a non-finite gradient
+//! that the fit's gradient check catches). Version 1 is published before, nothing for the
+//! diverged iteration (which shows in the metrics and the trainer state), and version 2 after
+//! it, trained from version 1. `trainer-publish-delay-ms` holds a finished fit just before its
+//! publish commit, where the test SIGKILLs the server.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -196,5 +205,152 @@ async fn sigkill_during_fits_leaves_versions_without_gaps_and_training_resumes()
     let n = check_policies(&server.db, &run).await;
     println!(
         "trainer kill -9: {kills} kills during fits, {n} versions 1..={n} without gaps, digests match, training resumed after every restart"
+    );
+}
+
+/// Waits until the run has `n` recorded iterations; returns the metrics.
+async fn wait_iterations(api: &Api, run: &str, n: usize) -> Vec<serde_json::Value> {
+    let path = format!("/api/runs/{run}/metrics");
+    wait_for(
+        Duration::from_secs(60),
+        &format!("iteration {n} is recorded"),
+        async || {
+            api.get(&path).await.body["metrics"]
+                .as_array()
+                .is_some_and(|m| m.len() >= n)
+        },
+    )
+    .await;
+    api.get(&path).await.body["metrics"]
+        .as_array()
+        .expect("metrics")
+        .clone()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_divergence_in_one_fit_publishes_nothing_and_the_next_fit_goes_on_from_the_last_good_weights()
+ {
+    let seed = support::seed("trainer faults at the second fit");
+    let mut rng = support::rng(seed);
+    for fault in [
+        "trainer-nan-weight@2",
+        "trainer-nan-loss@2",
+        "trainer-inf-gradient@2",
+    ] {
+        let mut server = Server::start(ServerOptions {
+            failpoint: Some(fault.into()),
+            ..Default::default()
+        });
+        let api = server.api();
+        let (run, token) = api
+            .create_run(
+                json!({"task": "rotate", "episodes_per_phase": 1, "loops": 1,
+                "epochs": 5, "fit_start": "warm"}),
+            )
+            .await;
+        let mut states = Vec::new();
+        for fit in 1..=3usize {
+            let a = api
+                .upload(&run, &token, &[support::episode(&mut rng, 20)])
+                .await
+                .expect("upload");
+            assert_eq!(a.status, 200, "{fault}: {}", a.body);
+            wait_iterations(&api, &run, fit).await;
+            wait_for(Duration::from_secs(30), "the trainer settles", async || {
+                let s = &api.get(&format!("/api/runs/{run}")).await.body["trainer"]["state"];
+                s == "idle" || s == "error"
+            })
+            .await;
+            let summary = api.get(&format!("/api/runs/{run}")).await.body;
+            states.push((
+                summary["trainer"]["state"]
+                    .as_str()
+                    .unwrap_or("?")
+                    .to_string(),
+                summary["policy_version"].as_u64(),
+            ));
+        }
+        let metrics = wait_iterations(&api, &run, 3).await;
+        let shape: Vec<(bool, Option<u64>)> = metrics
+            .iter()
+            .map(|m| (m["diverged"] == true, m["policy_version"].as_u64()))
+            .collect();
+        assert_eq!(
+            shape,
+            vec![(false, Some(1)), (true, Some(1)), (false, Some(2))],
+            "{fault}: iteration 1 publishes v1, 2 diverges keeping v1, 3 publishes v2: {metrics:?}"
+        );
+        assert_eq!(
+            states,
+            vec![
+                ("idle".to_string(), Some(1)),
+                ("error".to_string(), Some(1)),
+                ("idle".to_string(), Some(2))
+            ],
+            "{fault}: the trainer state after each fit"
+        );
+        assert!(
+            server
+                .logs()
+                .contains("failpoint: injecting a trainer fault"),
+            "{fault}: the failpoint fired"
+        );
+        server.stop();
+        assert_eq!(check_policies(&server.db, &run).await, 2, "{fault}");
+        println!(
+            "trainer faults: {fault}: v1 published, iteration 2 diverged and published nothing (state error, v1 kept), iteration 3 published v2"
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigkill_just_before_the_publish_commit_leaves_no_gap_and_training_resumes() {
+    let seed = support::seed("trainer kill before publish");
+    let mut rng = support::rng(seed);
+    let mut server = Server::start(ServerOptions {
+        failpoint: Some("trainer-publish-delay-ms=1500".into()),
+        ..Default::default()
+    });
+    let (run, token) = eager_run(&server.api(), 5).await;
+    const WINDOW: &str = "failpoint: waiting before the publish commit";
+    let rounds = 3u64;
+    for round in 1..=rounds {
+        let api = server.api();
+        let before = server.logs().matches(WINDOW).count();
+        let a = api
+            .upload(&run, &token, &[support::episode(&mut rng, 20)])
+            .await
+            .expect("upload");
+        assert_eq!(a.status, 200, "{}", a.body);
+        wait_for(
+            Duration::from_secs(60),
+            "the fit reaches the publish window",
+            async || server.logs().matches(WINDOW).count() > before,
+        )
+        .await;
+        server.sigkill();
+        assert_eq!(
+            check_policies(&server.db, &run).await,
+            round - 1,
+            "a publication killed before its commit is not stored"
+        );
+        // After the restart the same iteration runs again and, left alone, publishes.
+        server.restart();
+        let api = server.api();
+        wait_for(
+            Duration::from_secs(60),
+            "training resumes and publishes",
+            async || {
+                api.get(&format!("/api/runs/{run}")).await.body["policy_version"].as_u64()
+                    == Some(round)
+            },
+        )
+        .await;
+    }
+    server.stop();
+    let n = check_policies(&server.db, &run).await;
+    assert_eq!(n, rounds);
+    println!(
+        "trainer kill before publish: {rounds} SIGKILLs in the window just before the publish commit; versions 1..={n} without gaps, digests match, each iteration published after the restart"
     );
 }
