@@ -29,6 +29,8 @@ mod auth;
 mod crash;
 #[path = "reliability/disk_full.rs"]
 mod disk_full;
+#[path = "reliability/limits.rs"]
+mod limits;
 #[path = "reliability/malformed.rs"]
 mod malformed;
 #[path = "reliability/network.rs"]
