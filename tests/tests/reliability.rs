@@ -35,6 +35,8 @@ mod limits;
 mod malformed;
 #[path = "reliability/network.rs"]
 mod network;
+#[path = "reliability/policy_cycle.rs"]
+mod policy_cycle;
 #[path = "reliability/policy_verifier.rs"]
 mod policy_verifier;
 #[path = "reliability/support.rs"]

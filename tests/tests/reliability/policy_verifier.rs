@@ -11,12 +11,12 @@ use crate::support;
 
 const MUTATIONS: usize = 5000;
 
-fn document(spec: &TaskSpec, version: u64, rng: &mut impl Rng) -> PolicyDocument {
+pub fn document(spec: &TaskSpec, version: u64, rng: &mut impl Rng) -> PolicyDocument {
     let network = FittedQ::new(spec, FitOptions::default()).fresh_network(rng);
     PolicyDocument::from_network(spec, &network, version)
 }
 
-fn encode(doc: &PolicyDocument) -> Vec<u8> {
+pub fn encode(doc: &PolicyDocument) -> Vec<u8> {
     serde_json::to_vec(doc).expect("a document serialises")
 }
 
@@ -26,28 +26,44 @@ fn rehashed(mut doc: PolicyDocument) -> Vec<u8> {
     encode(&doc)
 }
 
-#[test]
-fn thousands_of_mutated_policy_documents_are_all_refused() {
-    let seed = support::seed("policy verifier");
-    let mut rng = support::rng(seed);
-    let spec = presets::rotate();
-    let current = document(&spec, 5, &mut rng);
-    let next = document(&spec, 6, &mut rng);
-    let good = encode(&next);
-    let current_ref = Some((current.version, current.content_hash.as_str()));
-    verify_policy(&good, &spec, current_ref, None).expect("the unmutated document passes");
-    verify_policy(&good, &spec, current_ref, Some(&next.content_hash))
-        .expect("with its announced hash too");
-    let original = serde_json::to_value(&next).unwrap();
-    let other_task = encode(&document(&presets::dribble(), 6, &mut rng));
+/// Makes mutated documents of one valid document (`next`, the version after `current`).
+pub struct Mutator {
+    /// The valid document's bytes.
+    pub good: Vec<u8>,
+    /// The valid document.
+    pub next: PolicyDocument,
+    /// The document in use.
+    pub current: PolicyDocument,
+    /// A valid document of another task.
+    pub other_task: Vec<u8>,
+}
 
-    let mut refused = [0usize; 8];
-    let mut benign = 0;
-    for i in 0..MUTATIONS {
-        let kind = i % 8;
-        let bytes: Vec<u8> = match kind {
+/// The kinds of mutation [`Mutator::mutation`] makes.
+pub const KINDS: usize = 8;
+
+impl Mutator {
+    /// A mutator of a fresh valid document of `spec` with version `current.version + 1`.
+    pub fn new(spec: &TaskSpec, current: PolicyDocument, rng: &mut impl Rng) -> Self {
+        let next = document(spec, current.version + 1, rng);
+        let other_spec = if spec.name == "dribble" {
+            presets::rotate()
+        } else {
+            presets::dribble()
+        };
+        Self {
+            good: encode(&next),
+            other_task: encode(&document(&other_spec, current.version + 1, rng)),
+            next,
+            current,
+        }
+    }
+
+    /// Mutation `kind` (0..[`KINDS`]): bit flips, truncation, a swapped hash, non-finite text,
+    /// a non-finite weight rehashed, wrong layer sizes, an old or reused version, another task.
+    pub fn mutation(&self, kind: usize, rng: &mut impl Rng) -> Vec<u8> {
+        match kind {
             0 => {
-                let mut b = good.clone();
+                let mut b = self.good.clone();
                 let flips = rng.random_range(1..=3);
                 for _ in 0..flips {
                     let at = rng.random_range(0..b.len());
@@ -55,11 +71,11 @@ fn thousands_of_mutated_policy_documents_are_all_refused() {
                 }
                 b
             }
-            1 => good[..rng.random_range(0..good.len())].to_vec(),
+            1 => self.good[..rng.random_range(0..self.good.len())].to_vec(),
             2 => {
-                let mut d = next.clone();
+                let mut d = self.next.clone();
                 d.content_hash = if rng.random_bool(0.5) {
-                    current.content_hash.clone()
+                    self.current.content_hash.clone()
                 } else {
                     format!("sha256:{:064x}", rng.random::<u128>())
                 };
@@ -67,15 +83,15 @@ fn thousands_of_mutated_policy_documents_are_all_refused() {
             }
             3 => {
                 // A non-finite weight written as JSON text (`NaN`, `Infinity`, `1e39`).
-                let text = String::from_utf8(good.clone()).unwrap();
-                let w = next.layers[0].weights[0][0];
+                let text = String::from_utf8(self.good.clone()).unwrap();
+                let w = self.next.layers[0].weights[0][0];
                 let needle = serde_json::to_string(&w).unwrap();
                 let bad = ["NaN", "Infinity", "-Infinity", "1e39", "null"][rng.random_range(0..5)];
                 text.replacen(&needle, bad, 1).into_bytes()
             }
             4 => {
                 // A non-finite weight with a correctly recomputed hash.
-                let mut d = next.clone();
+                let mut d = self.next.clone();
                 let l = rng.random_range(0..d.layers.len());
                 let r = rng.random_range(0..d.layers[l].weights.len());
                 let c = rng.random_range(0..d.layers[l].weights[r].len());
@@ -85,7 +101,7 @@ fn thousands_of_mutated_policy_documents_are_all_refused() {
             }
             5 => {
                 // Wrong layer sizes, rehashed.
-                let mut d = next.clone();
+                let mut d = self.next.clone();
                 let l = rng.random_range(0..d.layers.len());
                 match rng.random_range(0..4) {
                     0 => {
@@ -108,16 +124,38 @@ fn thousands_of_mutated_policy_documents_are_all_refused() {
             }
             6 => {
                 // An older version, rehashed; or the same version as in use with other content.
-                let mut d = next.clone();
+                let mut d = self.next.clone();
                 d.version = if rng.random_bool(0.5) {
-                    rng.random_range(0..current.version)
+                    rng.random_range(0..self.current.version)
                 } else {
-                    current.version
+                    self.current.version
                 };
                 rehashed(d)
             }
-            _ => other_task.clone(),
-        };
+            _ => self.other_task.clone(),
+        }
+    }
+}
+
+#[test]
+fn thousands_of_mutated_policy_documents_are_all_refused() {
+    let seed = support::seed("policy verifier");
+    let mut rng = support::rng(seed);
+    let spec = presets::rotate();
+    let current = document(&spec, 5, &mut rng);
+    let mutator = Mutator::new(&spec, current.clone(), &mut rng);
+    let (next, good) = (mutator.next.clone(), mutator.good.clone());
+    let current_ref = Some((current.version, current.content_hash.as_str()));
+    verify_policy(&good, &spec, current_ref, None).expect("the unmutated document passes");
+    verify_policy(&good, &spec, current_ref, Some(&next.content_hash))
+        .expect("with its announced hash too");
+    let original = serde_json::to_value(&next).unwrap();
+
+    let mut refused = [0usize; KINDS];
+    let mut benign = 0;
+    for i in 0..MUTATIONS {
+        let kind = i % KINDS;
+        let bytes = mutator.mutation(kind, &mut rng);
         if serde_json::from_slice::<PolicyDocument>(&bytes)
             .is_ok_and(|d| serde_json::to_value(&d).is_ok_and(|v| v == original))
         {
