@@ -321,8 +321,9 @@ impl Trainer {
 }
 
 /// `trainer-nan-loss`: the phase's discount γ is NaN, so every training target and the fit's
-/// loss are NaN and the fit's own loss check stops it (a NaN weight would not do: the
-/// output's logit clip turns a NaN activation into a finite one).
+/// loss are NaN and the fit's own loss check stops it (a NaN weight in the starting network
+/// does not do it with fresh fits: the targets stay finite, as `f32::min` in the target rules
+/// passes over NaN).
 fn poison_spec(spec: &mut qbatch_core::TaskSpec, fault: Option<TrainerFaultKind>) {
     if fault == Some(TrainerFaultKind::NanLoss) {
         spec.gamma = f32::NAN;
