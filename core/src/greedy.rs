@@ -6,7 +6,7 @@ use crate::action_values::ActionValues;
 use crate::mlp::Mlp;
 use crate::policy::{PolicyDocument, PolicyError};
 use crate::scaling::InputScaling;
-use crate::spec::TaskSpec;
+use crate::spec::{Exploration, TaskSpec};
 
 /// A network ready to decide: scaled action inputs prepared once, every action evaluated in one
 /// vector pass ([`ActionValues`]) with owned buffers, so a decision allocates nothing.
@@ -130,6 +130,56 @@ impl GreedyPolicy {
     }
 }
 
+/// ε-greedy exploration whose random actions are held: when no random action is running,
+/// each cycle starts one with probability ε (drawn uniformly from the action set) and keeps
+/// it for [`Exploration::hold_cycles`] cycles; otherwise the greedy action is taken.
+///
+/// With `hold_cycles = 1` this is [`GreedyPolicy::decide_exploring`], with the same random
+/// draws. Create one per episode (or call [`Explorer::restart`]) so no hold crosses episodes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Explorer {
+    exploration: Exploration,
+    action: usize,
+    left: u32,
+}
+
+impl Explorer {
+    /// An explorer with nothing held yet.
+    pub fn new(exploration: Exploration) -> Self {
+        Self {
+            exploration,
+            action: 0,
+            left: 0,
+        }
+    }
+
+    /// Drops a held action (call at the start of an episode).
+    pub fn restart(&mut self) {
+        self.left = 0;
+    }
+
+    /// The action for `state`: the held random one, a new random one, or the greedy one.
+    pub fn decide(
+        &mut self,
+        policy: &mut GreedyPolicy,
+        state: &[f32],
+        rng: &mut impl Rng,
+    ) -> usize {
+        if self.left > 0 {
+            self.left -= 1;
+            return self.action;
+        }
+        let epsilon = self.exploration.epsilon;
+        if epsilon > 0.0 && rng.random::<f32>() < epsilon {
+            self.action = rng.random_range(0..policy.action_count());
+            self.left = self.exploration.hold_cycles.saturating_sub(1);
+            self.action
+        } else {
+            policy.decide(state)
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -151,5 +201,53 @@ mod tests {
         let mut q = [0.0; 3];
         policy.q_values(&[1.0, 0.0], &mut q);
         assert!(q[0] < q[1] && q[1] < q[2], "{q:?}");
+    }
+
+    fn constant_policy() -> GreedyPolicy {
+        // Q = the scaled action feature: action 0 is always greedy.
+        let mlp = Mlp::from_parts(
+            vec![3, 1, 1],
+            vec![Activation::Linear, Activation::Linear],
+            vec![0.0, 0.0, 1.0, 0.0, 1.0, 0.0],
+        )
+        .unwrap();
+        GreedyPolicy::new(&presets::rotate(), mlp, 1)
+    }
+
+    #[test]
+    fn an_explorer_holding_one_cycle_draws_like_epsilon_greedy() {
+        use rand::SeedableRng;
+        let mut policy = constant_policy();
+        let mut a = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut b = a.clone();
+        let mut explorer = Explorer::new(Exploration::epsilon_greedy(0.3));
+        for _ in 0..200 {
+            let x = explorer.decide(&mut policy, &[1.0, 0.0], &mut a);
+            let y = policy.decide_exploring(&[1.0, 0.0], 0.3, &mut b);
+            assert_eq!(x, y);
+        }
+    }
+
+    #[test]
+    fn an_explorer_holds_each_random_action_for_its_cycles() {
+        use rand::SeedableRng;
+        let mut policy = constant_policy();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut explorer = Explorer::new(Exploration {
+            epsilon: 1.0,
+            hold_cycles: 4,
+        });
+        let actions: Vec<usize> = (0..40)
+            .map(|_| explorer.decide(&mut policy, &[1.0, 0.0], &mut rng))
+            .collect();
+        for block in actions.chunks(4) {
+            assert!(block.iter().all(|&a| a == block[0]), "{actions:?}");
+        }
+        assert!(actions.iter().any(|&a| a != 0), "{actions:?}");
+        let mut never = Explorer::new(Exploration {
+            epsilon: 0.0,
+            hold_cycles: 4,
+        });
+        assert_eq!(never.decide(&mut policy, &[1.0, 0.0], &mut rng), 0);
     }
 }

@@ -33,6 +33,8 @@ pub mod limits {
     pub const MAX_HINT_REPEATS: u32 = 10_000;
     /// Most steps in one episode.
     pub const MAX_EPISODE_STEPS: usize = 10_000;
+    /// Most cycles an exploratory action is held.
+    pub const MAX_HOLD_CYCLES: u32 = 1_000;
 }
 
 /// The inclusive range `[low, high]` a state dimension is expected to lie in; used to scale inputs.
@@ -99,8 +101,27 @@ pub struct Hint {
 /// How the agent explores while collecting episodes.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Exploration {
-    /// Probability of a uniformly random action per control cycle; range [0, 1].
+    /// Probability per control cycle of starting a uniformly random action; range [0, 1].
     pub epsilon: f32,
+    /// Control cycles a random action is held once started (1: plain ε-greedy); range
+    /// [1, 1000]. One cycle of a different set-point barely changes where a task goes, so
+    /// held random actions are what shows the learner the return of *doing* an action.
+    #[serde(default = "default_hold_cycles")]
+    pub hold_cycles: u32,
+}
+
+impl Exploration {
+    /// ε-greedy with each random action held for one cycle.
+    pub const fn epsilon_greedy(epsilon: f32) -> Self {
+        Self {
+            epsilon,
+            hold_cycles: 1,
+        }
+    }
+}
+
+fn default_hold_cycles() -> u32 {
+    1
 }
 
 /// Everything the learner needs to know about a task.
@@ -286,6 +307,12 @@ impl TaskSpec {
             return Err(err("exploration.epsilon", "must be finite"));
         }
         check_range("exploration.epsilon", e, 0.0, 1.0)?;
+        check_range(
+            "exploration.hold_cycles",
+            self.exploration.hold_cycles,
+            1,
+            MAX_HOLD_CYCLES,
+        )?;
         if let Some(r) = self.target_range
             && !(r.low.is_finite() && r.high.is_finite() && r.low < r.high)
         {
@@ -325,6 +352,22 @@ mod tests {
         let mut spec = presets::rotate();
         spec.hints[0].state.pop();
         assert_eq!(spec.validate().unwrap_err().field, "hints[0].state");
+    }
+
+    #[test]
+    fn a_spec_without_hold_cycles_explores_one_cycle_at_a_time_and_zero_is_refused() {
+        let mut json = serde_json::to_value(presets::rotate()).unwrap();
+        json["exploration"]
+            .as_object_mut()
+            .unwrap()
+            .remove("hold_cycles");
+        let spec: crate::TaskSpec = serde_json::from_value(json).unwrap();
+        assert_eq!(spec.exploration.hold_cycles, 1);
+        let mut spec = spec;
+        spec.exploration.hold_cycles = 0;
+        let e = spec.validate().unwrap_err();
+        assert_eq!(e.field, "exploration.hold_cycles");
+        assert!(e.message.contains("[1, 1000]"), "{e}");
     }
 
     #[test]
