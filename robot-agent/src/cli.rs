@@ -73,6 +73,10 @@ enum Command {
         /// Writes the best-evaluated policy document here.
         #[arg(long)]
         save_policy: Option<PathBuf>,
+        /// A JSON merge patch applied to the task's spec (learner options only), e.g.
+        /// '{"fit_start":"warm"}'.
+        #[arg(long)]
+        spec_patch: Option<String>,
     },
     /// Evaluates a controller; prints one JSON object.
     Eval {
@@ -91,6 +95,9 @@ enum Command {
         /// Dribble only: every episode is the 180° comparison turn instead of a random direction.
         #[arg(long)]
         turn_180: bool,
+        /// The spec patch the policy was learned with (its network's shape is checked against it).
+        #[arg(long)]
+        spec_patch: Option<String>,
     },
     /// Runs the paper's Fig. 7 protocol for both rules and writes CSV, SVG and a summary.
     CompareRules {
@@ -139,6 +146,12 @@ enum Command {
     Run(crate::agent::args::RunArgs),
 }
 
+/// Parses a `--spec-patch` argument.
+fn parse_patch(text: Option<&str>) -> anyhow::Result<Option<serde_json::Value>> {
+    text.map(|t| serde_json::from_str(t).context("--spec-patch is not valid JSON"))
+        .transpose()
+}
+
 /// Runs the command line.
 pub fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
@@ -153,6 +166,7 @@ pub fn main() -> anyhow::Result<()> {
             eval_seed,
             threads,
             save_policy,
+            spec_patch,
         } => {
             let config = ExperimentConfig {
                 task,
@@ -163,6 +177,7 @@ pub fn main() -> anyhow::Result<()> {
                 eval_episodes,
                 eval_seed,
                 threads,
+                spec_patch: parse_patch(spec_patch.as_deref())?,
             };
             let stdout = std::io::stdout();
             let best = experiment::run(&config, |report| {
@@ -196,6 +211,7 @@ pub fn main() -> anyhow::Result<()> {
             episodes,
             seed,
             turn_180,
+            spec_patch,
         } => {
             let mut sim: Box<dyn tasks::Task> = if turn_180 {
                 anyhow::ensure!(
@@ -215,7 +231,12 @@ pub fn main() -> anyhow::Result<()> {
                 let bytes = std::fs::read(&controller)
                     .with_context(|| format!("reading the policy {controller}"))?;
                 let doc = PolicyDocument::decode(&bytes)?;
-                doc.verify(sim.spec(), None)?;
+                match parse_patch(spec_patch.as_deref())? {
+                    Some(patch) => {
+                        doc.verify(&experiment::patch_spec(sim.spec(), &patch)?, None)?
+                    }
+                    None => doc.verify(sim.spec(), None)?,
+                }
                 let mut policy = GreedyPolicy::from_document(&doc)?;
                 evaluate_policy(sim.as_mut(), &mut policy, &seeds)
             };

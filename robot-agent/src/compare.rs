@@ -70,6 +70,7 @@ pub fn run(config: &CompareConfig) -> anyhow::Result<Vec<Row>> {
                         eval_episodes: config.eval_episodes,
                         eval_seed: config.seed ^ 0xE7A1,
                         threads: 1,
+                        spec_patch: None,
                     };
                     let mut mine = Vec::new();
                     let result = experiment::run(&cfg, |r: &IterationReport| {

@@ -57,7 +57,7 @@ pub fn evaluate_policy(
         .map(|&s| {
             let mut controller = Controller::Policy {
                 policy,
-                epsilon: 0.0,
+                exploration: qbatch_core::spec::Exploration::epsilon_greedy(0.0),
                 rng: &mut unused,
             };
             run_episode(task, s, &mut controller, false).run

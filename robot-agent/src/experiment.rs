@@ -35,6 +35,9 @@ pub struct ExperimentConfig {
     pub eval_seed: u64,
     /// Threads for the fits.
     pub threads: usize,
+    /// A JSON merge patch (RFC 7396) applied to the task's spec, e.g.
+    /// `{"fit_start": "warm"}`; `None` keeps the preset. See [`patch_spec`].
+    pub spec_patch: Option<serde_json::Value>,
 }
 
 /// One iteration's figures, printed as one JSON line by `robot-agent learn`.
@@ -71,14 +74,64 @@ pub struct BestPolicy {
     pub document: PolicyDocument,
 }
 
-/// The task spec of an experiment: the task's preset with the rule and phase size applied.
-pub fn experiment_spec(task: &dyn Task, config: &ExperimentConfig) -> TaskSpec {
-    let mut spec = task.spec().clone();
+/// The task spec of an experiment: the task's preset with the spec patch, the rule and the
+/// phase size applied, validated.
+pub fn experiment_spec(task: &dyn Task, config: &ExperimentConfig) -> anyhow::Result<TaskSpec> {
+    let mut spec = match &config.spec_patch {
+        Some(patch) => patch_spec(task.spec(), patch)?,
+        None => task.spec().clone(),
+    };
     spec.rule = config.rule;
     if let Some(n) = config.episodes_per_phase {
         spec.episodes_per_phase = n;
     }
-    spec
+    spec.validate()?;
+    Ok(spec)
+}
+
+/// Applies a JSON merge patch (RFC 7396: objects merge key by key, `null` removes a key, any
+/// other value replaces) to a task's spec and validates the result.
+///
+/// The task's dynamics fix its state size and action set, so a patch may change only the
+/// learner's side (network, γ, loops, epochs, hints, exploration, fit start, target range,
+/// RProp); a patch that changes the state size or the actions is refused.
+pub fn patch_spec(spec: &TaskSpec, patch: &serde_json::Value) -> anyhow::Result<TaskSpec> {
+    anyhow::ensure!(
+        patch.is_object(),
+        "a spec patch must be a JSON object, got {patch}"
+    );
+    let mut value = serde_json::to_value(spec)?;
+    merge_patch(&mut value, patch);
+    let patched: TaskSpec = serde_json::from_value(value)
+        .map_err(|e| anyhow::anyhow!("the patched {} spec does not parse: {e}", spec.name))?;
+    anyhow::ensure!(
+        patched.state_bounds.len() == spec.state_bounds.len() && patched.actions == spec.actions,
+        "a spec patch may not change the {} task's state size or action set",
+        spec.name
+    );
+    patched.validate()?;
+    Ok(patched)
+}
+
+fn merge_patch(target: &mut serde_json::Value, patch: &serde_json::Value) {
+    use serde_json::Value;
+    let Value::Object(changes) = patch else {
+        *target = patch.clone();
+        return;
+    };
+    if !target.is_object() {
+        *target = Value::Object(serde_json::Map::new());
+    }
+    let Value::Object(fields) = target else {
+        unreachable!("made an object above")
+    };
+    for (key, change) in changes {
+        if change.is_null() {
+            fields.remove(key);
+        } else {
+            merge_patch(fields.entry(key.clone()).or_insert(Value::Null), change);
+        }
+    }
 }
 
 /// Runs an experiment, calling `on_iteration` after each iteration; returns the best policy
@@ -89,8 +142,7 @@ pub fn run(
 ) -> anyhow::Result<Option<BestPolicy>> {
     let mut task = tasks::by_name(&config.task)
         .ok_or_else(|| anyhow::anyhow!("unknown task {:?}", config.task))?;
-    let spec = experiment_spec(task.as_ref(), config);
-    spec.validate()?;
+    let spec = experiment_spec(task.as_ref(), config)?;
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let mut learner = FittedQ::new(
         &spec,
@@ -111,7 +163,7 @@ pub fn run(
             let seed = rng.random();
             let mut controller = Controller::Policy {
                 policy: &mut policy,
-                epsilon: spec.exploration.epsilon,
+                exploration: spec.exploration,
                 rng: &mut rng,
             };
             let rollout = run_episode(task.as_mut(), seed, &mut controller, false);
@@ -156,4 +208,40 @@ pub fn run(
         });
     }
     Ok(best)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use qbatch_core::presets;
+    use qbatch_core::spec::FitStart;
+    use serde_json::json;
+
+    #[test]
+    fn a_spec_patch_changes_only_the_fields_it_names() {
+        let preset = presets::dribble();
+        let patched = patch_spec(
+            &preset,
+            &json!({"fit_start": "warm", "exploration": {"hold_cycles": 10}}),
+        )
+        .unwrap();
+        assert_eq!(patched.fit_start, FitStart::Warm);
+        assert_eq!(patched.exploration.hold_cycles, 10);
+        assert_eq!(patched.exploration.epsilon, preset.exploration.epsilon);
+        assert_eq!(patched.gamma, preset.gamma);
+        let unclipped = patch_spec(&preset, &json!({"target_range": null})).unwrap();
+        assert_eq!(unclipped.target_range, None);
+    }
+
+    #[test]
+    fn a_spec_patch_may_not_change_the_task_or_break_the_spec() {
+        let preset = presets::pass();
+        let actions = patch_spec(&preset, &json!({"actions": [[0.0, 0.0]]})).unwrap_err();
+        assert!(actions.to_string().contains("action set"), "{actions}");
+        let range = patch_spec(&preset, &json!({"gamma": 2.0})).unwrap_err();
+        assert!(range.to_string().contains("gamma"), "{range}");
+        let shape = patch_spec(&preset, &json!({"loops": "ten"})).unwrap_err();
+        assert!(shape.to_string().contains("does not parse"), "{shape}");
+        assert!(patch_spec(&preset, &json!([1, 2])).is_err());
+    }
 }

@@ -59,7 +59,7 @@ fn both(
         let mut unused = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
         let mut c = Controller::Policy {
             policy: p,
-            epsilon: 0.0,
+            exploration: qbatch_core::spec::Exploration::epsilon_greedy(0.0),
             rng: &mut unused,
         };
         run_episode(task, seed, &mut c, true).run

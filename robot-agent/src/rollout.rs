@@ -1,6 +1,8 @@
 //! Running one episode of a task with a controller, the learned policy or the hand-coded
 //! baseline, recording what the learner needs (observations and action indices).
 
+use qbatch_core::greedy::Explorer;
+use qbatch_core::spec::Exploration;
 use qbatch_core::{Episode, EpisodeError, GreedyPolicy, TaskSpec};
 use rand::Rng;
 
@@ -11,12 +13,12 @@ use crate::tasks::runner::{self, EpisodeRun};
 pub enum Controller<'a, R: Rng> {
     /// The task's hand-coded baseline.
     HandCoded,
-    /// A learned greedy policy, with ε-greedy exploration drawn from `rng`.
+    /// A learned greedy policy, exploring as `exploration` says with draws from `rng`.
     Policy {
         /// The policy.
         policy: &'a mut GreedyPolicy,
-        /// Probability of a random action per cycle.
-        epsilon: f32,
+        /// How it explores ([`Exploration::epsilon_greedy`]`(0.0)`: never).
+        exploration: Exploration,
         /// The exploration randomness.
         rng: &'a mut R,
     },
@@ -55,17 +57,17 @@ pub fn run_episode<R: Rng>(
 ) -> Rollout {
     let mut states = Vec::new();
     let mut actions = Vec::new();
+    let mut explorer = match controller {
+        Controller::Policy { exploration, .. } => Explorer::new(*exploration),
+        Controller::HandCoded => Explorer::new(Exploration::epsilon_greedy(0.0)),
+    };
     let run = runner::run(task, seed, record_trace, |task| {
         let observation = task.observation();
         states.extend_from_slice(&observation);
         match controller {
             Controller::HandCoded => task.hand_coded_control(),
-            Controller::Policy {
-                policy,
-                epsilon,
-                rng,
-            } => {
-                let action = policy.decide_exploring(&observation, *epsilon, *rng);
+            Controller::Policy { policy, rng, .. } => {
+                let action = explorer.decide(policy, &observation, *rng);
                 actions.push(action as u32);
                 task.action_control(action)
             }

@@ -19,6 +19,7 @@ fn learn(task: &str, iterations: u32, eval_episodes: usize) -> Vec<IterationRepo
         eval_episodes,
         eval_seed: 1000,
         threads: 1,
+        spec_patch: None,
     };
     let mut reports = Vec::new();
     let best = run(&config, |r| reports.push(r.clone()))
