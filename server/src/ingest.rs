@@ -5,6 +5,7 @@
 //! trace must have one finite row per state. The digest decides whether a retry with a known
 //! episode id is the same episode (answered as stored) or a different one (`409`).
 
+use qbatch_core::spec::limits::MAX_EPISODE_STEPS;
 use qbatch_core::{Episode, TaskSpec};
 use sha2::{Digest, Sha256};
 
@@ -105,6 +106,43 @@ pub fn check_state(spec: &TaskSpec, state: &[f32]) -> Result<(), String> {
         Some(j) => Err(format!("[{j}] must be a finite number")),
         None => Ok(()),
     }
+}
+
+/// Checks a streamed step before it goes to the writer: the index under the step limit, the
+/// state, the action index and the cost; on refusal, the field and the message.
+pub fn check_step(
+    spec: &TaskSpec,
+    index: u32,
+    state: &[f32],
+    action: u32,
+    cost: f32,
+) -> Result<(), (String, String)> {
+    if index as usize >= MAX_EPISODE_STEPS {
+        return Err((
+            "index".into(),
+            format!("index: at most {MAX_EPISODE_STEPS} steps per episode"),
+        ));
+    }
+    check_state(spec, state).map_err(|m| ("state".into(), format!("state{m}")))?;
+    let n = spec.actions.len() as u32;
+    if action >= n {
+        return Err((
+            "action".into(),
+            format!(
+                "action: must be an action index in [0, {}], got {action}",
+                n - 1
+            ),
+        ));
+    }
+    if !cost.is_finite() {
+        return Err(("cost".into(), "cost: must be a finite number".into()));
+    }
+    Ok(())
+}
+
+/// Whether a WebSocket agent name is acceptable: 1 to 64 characters, none a control character.
+pub fn valid_agent_name(name: &str) -> bool {
+    !name.is_empty() && name.chars().count() <= 64 && !name.chars().any(char::is_control)
 }
 
 fn check_trace(rows: &[Vec<f32>], states: usize) -> Result<(), (String, String)> {
@@ -230,6 +268,25 @@ mod tests {
         let mut u = upload();
         u.trace = Some(vec![vec![0.0; 6]; 3]);
         assert!(validate_upload(&spec, u, "").is_ok());
+    }
+
+    #[test]
+    fn a_streamed_step_names_the_field_it_breaks() {
+        let spec = presets::rotate();
+        let field = |r: Result<(), (String, String)>| r.unwrap_err().0;
+        assert!(check_step(&spec, 0, &[1.0, 0.0], 2, 0.01).is_ok());
+        assert_eq!(
+            field(check_step(&spec, 10_000, &[1.0, 0.0], 2, 0.01)),
+            "index"
+        );
+        assert_eq!(field(check_step(&spec, 0, &[1.0], 2, 0.01)), "state");
+        assert_eq!(field(check_step(&spec, 0, &[1.0, 0.0], 3, 0.01)), "action");
+        assert_eq!(
+            field(check_step(&spec, 0, &[1.0, 0.0], 2, f32::NAN)),
+            "cost"
+        );
+        assert!(valid_agent_name("robot-1") && !valid_agent_name(""));
+        assert!(!valid_agent_name(&"x".repeat(65)) && !valid_agent_name("a\nb"));
     }
 
     #[test]

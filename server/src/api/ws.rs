@@ -4,8 +4,15 @@
 //! in-memory channels. Commands are submitted to the writer in arrival order and acknowledged
 //! in that order once committed, while later frames keep arriving (the writer commits them in
 //! groups). The resume point a reconnecting agent gets in `welcome` is read from the database.
+//!
+//! A refused `step` leaves its episode incomplete on this connection: the connection keeps a
+//! [`Ledger`] per episode since its last `begin`, and an `end` first waits for that episode's
+//! outstanding steps, then is refused (`episode_incomplete`) if any of them was refused, so no
+//! episode with a missing step is ever assembled. A new `begin` starts a fresh ledger, for an
+//! agent that resends the steps from the committed count.
 
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use axum::Router;
@@ -19,15 +26,15 @@ use futures::future::BoxFuture;
 use futures::stream::FuturesOrdered;
 use futures::{FutureExt, Sink, SinkExt, Stream, StreamExt};
 use qbatch_core::TaskSpec;
-use qbatch_core::spec::limits::MAX_EPISODE_STEPS;
 use sqlx::SqlitePool;
-use tokio::sync::broadcast;
+use tokio::sync::{Notify, broadcast};
 use tokio_util::sync::CancellationToken;
+use uuid::Uuid;
 
 use crate::db;
 use crate::error::{ApiError, ApiPath, ErrorBody};
 use crate::hub::ServerEvent;
-use crate::ingest::check_state;
+use crate::ingest::{check_state, check_step, valid_agent_name};
 use crate::state::AppState;
 use crate::wire::{AgentMessage, PolicyRef, ServerMessage, WS_PROTOCOL};
 use crate::writer::{Command, EndWrite, StepWrite, WriteError, Writer};
@@ -121,6 +128,96 @@ pub struct Session {
 
 type Outcome = (u64, Result<(), WriteError>);
 
+/// What one connection knows of one episode since its last `begin`: how many of its steps
+/// still wait for their commit, and the first refusal of one of them.
+#[derive(Default)]
+struct Ledger {
+    /// A std mutex, not a Tokio one: it is never held across an `.await`.
+    state: Mutex<LedgerState>,
+    /// Woken whenever an outstanding step is answered.
+    settled: Notify,
+}
+
+#[derive(Default)]
+struct LedgerState {
+    outstanding: usize,
+    refused: Option<String>,
+}
+
+impl Ledger {
+    fn lock(&self) -> std::sync::MutexGuard<'_, LedgerState> {
+        // The state stays consistent even if a holder panicked: every update is one assignment.
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Records a refused step (the first reason is kept).
+    fn refuse(&self, reason: String) {
+        self.lock().refused.get_or_insert(reason);
+    }
+
+    /// A step was submitted to the writer.
+    fn submitted(&self) {
+        self.lock().outstanding += 1;
+    }
+
+    /// A submitted step was answered.
+    fn answered(&self, index: u32, result: &Result<(), WriteError>) {
+        {
+            let mut state = self.lock();
+            state.outstanding -= 1;
+            if let Err(e) = result {
+                state
+                    .refused
+                    .get_or_insert_with(|| format!("step {index}: {e}"));
+            }
+        }
+        self.settled.notify_waiters();
+    }
+
+    /// Waits until every submitted step is answered; the first refusal, if any.
+    async fn settle(&self) -> Option<String> {
+        loop {
+            let answered = self.settled.notified();
+            {
+                let state = self.lock();
+                if state.outstanding == 0 {
+                    return state.refused.clone();
+                }
+            }
+            answered.await;
+        }
+    }
+}
+
+/// The refusal of an `end` whose episode had a step refused on this connection.
+fn incomplete(episode: Uuid, reason: &str) -> WriteError {
+    WriteError::Invalid {
+        code: "episode_incomplete",
+        field: Some("episode".into()),
+        detail: format!(
+            "episode {episode}: not stored, a step was refused on this connection ({reason}); \
+             send begin and the steps from the committed step count again"
+        ),
+    }
+}
+
+/// The per-connection state of a session.
+#[derive(Default)]
+struct Connection {
+    /// The agent's name, once `hello` was accepted.
+    agent: Option<String>,
+    /// The highest sequence number accepted.
+    last_seq: u64,
+    /// The episodes with a `begin` or a `step` on this connection and no `end` yet.
+    ledgers: HashMap<Uuid, Arc<Ledger>>,
+}
+
+impl Connection {
+    fn ledger(&mut self, episode: Uuid) -> Arc<Ledger> {
+        self.ledgers.entry(episode).or_default().clone()
+    }
+}
+
 fn text(msg: &ServerMessage) -> Message {
     Message::Text(serde_json::to_string(msg).unwrap_or_default().into())
 }
@@ -152,8 +249,7 @@ impl Session {
         S: Sink<Message> + Unpin,
         R: Stream<Item = Result<Message, E>> + Unpin,
     {
-        let mut agent: Option<String> = None;
-        let mut last_seq = 0u64;
+        let mut conn = Connection::default();
         let mut pending: FuturesOrdered<BoxFuture<'static, Outcome>> = FuturesOrdered::new();
         let cancel = self.cancel.clone();
         loop {
@@ -169,7 +265,7 @@ impl Session {
                     }
                 }
                 event = self.events.recv() => match event {
-                    Ok(ServerEvent::Policy(p)) if p.run_id == self.run_id && agent.is_some() => {
+                    Ok(ServerEvent::Policy(p)) if p.run_id == self.run_id && conn.agent.is_some() => {
                         let push = ServerMessage::Policy { version: p.version, content_hash: p.content_hash };
                         if sink.send(text(&push)).await.is_err() {
                             return;
@@ -184,7 +280,7 @@ impl Session {
                         Some(Err(_)) | None => return,
                     };
                     let reply = match frame {
-                        Message::Text(t) => self.handle(t.as_str(), &mut agent, &mut last_seq, &mut pending).await,
+                        Message::Text(t) => self.handle(t.as_str(), &mut conn, &mut pending).await,
                         Message::Binary(_) => Some(error_message(None, "invalid_message", "binary frames are not part of the protocol", None)),
                         Message::Close(_) => return,
                         Message::Ping(_) | Message::Pong(_) => None,
@@ -217,22 +313,36 @@ impl Session {
     async fn handle(
         &mut self,
         text: &str,
-        agent: &mut Option<String>,
-        last_seq: &mut u64,
+        conn: &mut Connection,
         pending: &mut FuturesOrdered<BoxFuture<'static, Outcome>>,
     ) -> Option<ServerMessage> {
         let msg: AgentMessage = match serde_json::from_str(text) {
             Ok(m) => m,
-            Err(e) => return Some(error_message(None, "invalid_message", e.to_string(), None)),
+            Err(e) => {
+                let undecodable = Undecodable::read(text);
+                let reason = format!("an undecodable step: {e}");
+                match undecodable.episode {
+                    Some(Some(episode)) => conn.ledger(episode).refuse(reason),
+                    // A step of an unknown episode: any open one may miss it.
+                    Some(None) => conn.ledgers.values().for_each(|l| l.refuse(reason.clone())),
+                    None => {}
+                }
+                return Some(error_message(
+                    undecodable.seq,
+                    "invalid_message",
+                    e.to_string(),
+                    None,
+                ));
+            }
         };
         let (seq, command) = match msg {
             AgentMessage::Hello {
                 protocol,
                 agent: name,
             } => {
-                return Some(self.hello(protocol, name, agent).await);
+                return Some(self.hello(protocol, name, &mut conn.agent).await);
             }
-            _ if agent.is_none() => {
+            _ if conn.agent.is_none() => {
                 return Some(error_message(
                     None,
                     "invalid_message",
@@ -244,7 +354,7 @@ impl Session {
                 seq,
                 episode,
                 policy_version,
-            } => (seq, Msg::Begin(episode.to_string(), policy_version)),
+            } => (seq, Msg::Begin(episode, policy_version)),
             AgentMessage::Step {
                 seq,
                 episode,
@@ -253,19 +363,24 @@ impl Session {
                 action,
                 cost,
             } => {
-                if let Err(m) = self.check_step(index, &state, action, cost) {
+                if let Err(m) = check_step(&self.spec, index, &state, action, cost) {
+                    conn.ledger(episode)
+                        .refuse(format!("step {index}: {}", m.1));
                     return Some(error_message(Some(seq), "invalid_message", m.1, Some(m.0)));
                 }
                 (
                     seq,
-                    Msg::Step(StepWrite {
-                        run_id: self.run_id.clone(),
-                        episode_id: episode.to_string(),
-                        index,
-                        state,
-                        action,
-                        cost,
-                    }),
+                    Msg::Step(
+                        episode,
+                        StepWrite {
+                            run_id: self.run_id.clone(),
+                            episode_id: episode.to_string(),
+                            index,
+                            state,
+                            action,
+                            cost,
+                        },
+                    ),
                 )
             }
             AgentMessage::End {
@@ -286,19 +401,27 @@ impl Session {
                 }
                 (
                     seq,
-                    Msg::End(EndWrite {
-                        run_id: self.run_id.clone(),
-                        spec: self.spec.clone(),
-                        episode_id: episode.to_string(),
-                        final_state,
-                        terminal,
-                        success,
-                        trace,
-                    }),
+                    Msg::End(
+                        episode,
+                        EndWrite {
+                            run_id: self.run_id.clone(),
+                            spec: self.spec.clone(),
+                            episode_id: episode.to_string(),
+                            final_state,
+                            terminal,
+                            success,
+                            trace,
+                        },
+                    ),
                 )
             }
         };
-        if seq <= *last_seq {
+        if seq <= conn.last_seq {
+            if let Msg::Step(episode, step) = &command {
+                conn.ledger(*episode)
+                    .refuse(format!("step {}: seq did not increase", step.index));
+            }
+            let last_seq = conn.last_seq;
             return Some(error_message(
                 Some(seq),
                 "invalid_message",
@@ -306,39 +429,70 @@ impl Session {
                 Some("seq".into()),
             ));
         }
-        *last_seq = seq;
-        let name = agent.clone().unwrap_or_default();
+        conn.last_seq = seq;
+        let name = conn.agent.clone().unwrap_or_default();
         let submitted = match command {
-            Msg::Begin(episode_id, policy_version) => self
-                .writer
-                .submit(|reply| Command::Begin {
-                    run_id: self.run_id.clone(),
-                    agent: name,
-                    episode_id,
-                    policy_version,
-                    reply,
-                })
-                .await
-                .map(|rx| {
-                    rx.map(|r| r.unwrap_or(Err(WriteError::Closed)).map(drop))
-                        .boxed()
-                }),
-            Msg::Step(step) => self
-                .writer
-                .submit(|reply| Command::Step(step, reply))
-                .await
-                .map(|rx| {
-                    rx.map(|r| r.unwrap_or(Err(WriteError::Closed)).map(drop))
-                        .boxed()
-                }),
-            Msg::End(end) => self
-                .writer
-                .submit(|reply| Command::End(end, reply))
-                .await
-                .map(|rx| {
-                    rx.map(|r| r.unwrap_or(Err(WriteError::Closed)).map(drop))
-                        .boxed()
-                }),
+            Msg::Begin(episode, policy_version) => {
+                conn.ledgers.insert(episode, Arc::default());
+                self.writer
+                    .submit(|reply| Command::Begin {
+                        run_id: self.run_id.clone(),
+                        agent: name,
+                        episode_id: episode.to_string(),
+                        policy_version,
+                        reply,
+                    })
+                    .await
+                    .map(|rx| {
+                        rx.map(|r| r.unwrap_or(Err(WriteError::Closed)).map(drop))
+                            .boxed()
+                    })
+            }
+            Msg::Step(episode, step) => {
+                let ledger = conn.ledger(episode);
+                let index = step.index;
+                match self.writer.submit(|reply| Command::Step(step, reply)).await {
+                    Ok(rx) => {
+                        ledger.submitted();
+                        Ok(rx
+                            .map(move |r| {
+                                let result = r.unwrap_or(Err(WriteError::Closed)).map(drop);
+                                ledger.answered(index, &result);
+                                result
+                            })
+                            .boxed())
+                    }
+                    Err(e) => {
+                        ledger.refuse(format!("step {index}: {e}"));
+                        Err(e)
+                    }
+                }
+            }
+            Msg::End(episode, end) => match conn.ledgers.remove(&episode) {
+                // Nothing of this episode was sent on this connection (a resume after all
+                // its steps were committed, or a repeated end): nothing to wait for.
+                None => self
+                    .writer
+                    .submit(|reply| Command::End(end, reply))
+                    .await
+                    .map(|rx| {
+                        rx.map(|r| r.unwrap_or(Err(WriteError::Closed)).map(drop))
+                            .boxed()
+                    }),
+                Some(ledger) => {
+                    let writer = self.writer.clone();
+                    Ok(async move {
+                        if let Some(reason) = ledger.settle().await {
+                            return Err(incomplete(episode, &reason));
+                        }
+                        match writer.submit(|reply| Command::End(end, reply)).await {
+                            Ok(rx) => rx.await.unwrap_or(Err(WriteError::Closed)).map(drop),
+                            Err(e) => Err(e),
+                        }
+                    }
+                    .boxed())
+                }
+            },
         };
         match submitted {
             Ok(answer) => {
@@ -347,36 +501,6 @@ impl Session {
             }
             Err(e) => Some(write_error(seq, e)),
         }
-    }
-
-    fn check_step(
-        &self,
-        index: u32,
-        state: &[f32],
-        action: u32,
-        cost: f32,
-    ) -> Result<(), (String, String)> {
-        if index as usize >= MAX_EPISODE_STEPS {
-            return Err((
-                "index".into(),
-                format!("index: at most {MAX_EPISODE_STEPS} steps per episode"),
-            ));
-        }
-        check_state(&self.spec, state).map_err(|m| ("state".into(), format!("state{m}")))?;
-        let n = self.spec.actions.len() as u32;
-        if action >= n {
-            return Err((
-                "action".into(),
-                format!(
-                    "action: must be an action index in [0, {}], got {action}",
-                    n - 1
-                ),
-            ));
-        }
-        if !cost.is_finite() {
-            return Err(("cost".into(), "cost: must be a finite number".into()));
-        }
-        Ok(())
     }
 
     async fn hello(
@@ -396,9 +520,7 @@ impl Session {
                 Some("protocol".into()),
             );
         }
-        let valid =
-            !name.is_empty() && name.chars().count() <= 64 && !name.chars().any(char::is_control);
-        if !valid {
+        if !valid_agent_name(&name) {
             return error_message(
                 None,
                 "invalid_message",
@@ -429,10 +551,41 @@ impl Session {
     }
 }
 
+/// What can be read of a frame that is not a valid agent message.
+struct Undecodable {
+    /// Its `seq`, if it has a readable one.
+    seq: Option<u64>,
+    /// `None` if it is surely not a step; `Some(None)` if it may be a step of any episode;
+    /// `Some(Some(id))` if it is a step of that episode.
+    episode: Option<Option<Uuid>>,
+}
+
+impl Undecodable {
+    fn read(text: &str) -> Self {
+        let Ok(serde_json::Value::Object(v)) = serde_json::from_str::<serde_json::Value>(text)
+        else {
+            return Self {
+                seq: None,
+                episode: Some(None),
+            };
+        };
+        let seq = v.get("seq").and_then(serde_json::Value::as_u64);
+        let episode = match v.get("type").and_then(serde_json::Value::as_str) {
+            Some("step") | None => Some(
+                v.get("episode")
+                    .and_then(serde_json::Value::as_str)
+                    .and_then(|e| Uuid::parse_str(e).ok()),
+            ),
+            Some(_) => None,
+        };
+        Self { seq, episode }
+    }
+}
+
 enum Msg {
-    Begin(String, Option<u64>),
-    Step(StepWrite),
-    End(EndWrite),
+    Begin(Uuid, Option<u64>),
+    Step(Uuid, StepWrite),
+    End(Uuid, EndWrite),
 }
 
 #[cfg(test)]

@@ -256,3 +256,137 @@ async fn a_new_policy_is_pushed_to_connected_agents() {
     let doc: Value = app.policy(&run.id, "", None).await.json().await.unwrap();
     assert_eq!(m["content_hash"], doc["content_hash"]);
 }
+
+/// Reads until the answer to `seq` (an ack of at least `seq`, or an error naming `seq`),
+/// returning every error seen on the way, the answer's included.
+async fn errors_until(s: &mut Socket, seq: u64) -> Vec<Value> {
+    let mut errors = Vec::new();
+    loop {
+        let m = recv(s).await;
+        match m["type"].as_str() {
+            Some("ack") if m["seq"].as_u64() >= Some(seq) => return errors,
+            Some("error") => {
+                let answered = m["seq"].as_u64() == Some(seq);
+                errors.push(m);
+                if answered {
+                    return errors;
+                }
+            }
+            Some("ack") | Some("policy") => {}
+            _ => panic!("expected an ack or an error, got {m}"),
+        }
+    }
+}
+
+fn end(seq: u64, episode: &str, e: &Value, steps: usize) -> Value {
+    json!({"type": "end", "seq": seq, "episode": episode, "final_state": e["states"][steps],
+           "terminal": false, "success": e["success"]})
+}
+
+#[tokio::test]
+async fn an_end_after_a_refused_step_is_refused_and_a_resend_completes_the_episode() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100}))
+        .await;
+    let e = episode(4, 3);
+    let id = e["id"].as_str().unwrap().to_string();
+    let mut s = connect(&app, &run.id, Some(&run.token), None)
+        .await
+        .unwrap();
+    hello(&mut s, "robot-4").await;
+
+    // Step 1 has a cost that is not finite as an f32; the agent streams on without waiting.
+    let mut bad = step(3, &id, 1, &e);
+    bad["cost"] = json!(1e39);
+    send(&mut s, json!({"type": "begin", "seq": 1, "episode": id})).await;
+    send(&mut s, step(2, &id, 0, &e)).await;
+    send(&mut s, bad).await;
+    send(&mut s, step(4, &id, 2, &e)).await;
+    send(&mut s, step(5, &id, 3, &e)).await;
+    send(&mut s, end(6, &id, &e, 4)).await;
+    let errors = errors_until(&mut s, 6).await;
+
+    let fields: Vec<(u64, &str)> = errors
+        .iter()
+        .map(|m| {
+            (
+                m["seq"].as_u64().unwrap(),
+                m["field"].as_str().unwrap_or(""),
+            )
+        })
+        .collect();
+    assert!(fields.contains(&(3, "cost")), "{errors:?}");
+    let refused_end = errors.last().unwrap();
+    assert_eq!(refused_end["seq"], 6, "{errors:?}");
+    assert_eq!(refused_end["error"], "episode_incomplete", "{refused_end}");
+    let detail = refused_end["detail"].as_str().unwrap();
+    assert!(
+        detail.contains(&id) && detail.contains("step 1"),
+        "the refusal names the episode and the step: {detail}"
+    );
+    assert_eq!(app.episode(&run.id, &id).await.status(), 404);
+    assert_eq!(app.run(&run.id).await["episodes"], 0, "nothing stored");
+
+    // Resending from the committed step count after a new begin completes it.
+    send(&mut s, json!({"type": "begin", "seq": 7, "episode": id})).await;
+    for (k, j) in (1..4).enumerate() {
+        send(&mut s, step(8 + k as u64, &id, j, &e)).await;
+    }
+    send(&mut s, end(11, &id, &e, 4)).await;
+    wait_ack(&mut s, 11).await;
+    let stored = json_of(app.episode(&run.id, &id).await, 200).await;
+    assert_eq!(f32_rows(&stored["states"]), f32_rows(&e["states"]));
+    assert_eq!(f32s(&stored["costs"]), f32s(&e["costs"]));
+    assert_eq!(app.run(&run.id).await["episodes"], 1);
+}
+
+#[tokio::test]
+async fn an_end_waits_for_its_steps_and_is_refused_if_the_store_refused_one() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100}))
+        .await;
+    let e = episode(3, 5);
+    let id = e["id"].as_str().unwrap().to_string();
+    let mut s = connect(&app, &run.id, Some(&run.token), None)
+        .await
+        .unwrap();
+    hello(&mut s, "robot-5").await;
+    send(&mut s, json!({"type": "begin", "seq": 1, "episode": id})).await;
+    send(&mut s, step(2, &id, 0, &e)).await;
+    wait_ack(&mut s, 2).await;
+
+    // A valid-looking step 0 with other content: only the store can refuse it (a conflict),
+    // and the end sent right behind it must not be assembled from the committed steps.
+    let mut other = step(3, &id, 0, &e);
+    other["action"] = json!((e["actions"][0].as_u64().unwrap() + 1) % 3);
+    send(&mut s, other).await;
+    send(&mut s, step(4, &id, 1, &e)).await;
+    send(&mut s, step(5, &id, 2, &e)).await;
+    send(&mut s, end(6, &id, &e, 3)).await;
+    let errors = errors_until(&mut s, 6).await;
+    assert_eq!(errors.len(), 2, "the conflict and the end: {errors:?}");
+    assert_eq!(
+        (errors[0]["seq"].as_u64(), errors[0]["error"].as_str()),
+        (Some(3), Some("conflict"))
+    );
+    assert_eq!(errors[1]["error"], "episode_incomplete", "{errors:?}");
+    assert_eq!(app.episode(&run.id, &id).await.status(), 404);
+
+    // An undecodable step of the episode also leaves it incomplete.
+    send(&mut s, json!({"type": "begin", "seq": 7, "episode": id})).await;
+    send(&mut s, json!({"type": "step", "seq": 8, "episode": id, "index": 3, "state": [1.0, 0.0], "action": 0, "cost": null})).await;
+    send(&mut s, end(9, &id, &e, 3)).await;
+    let errors = errors_until(&mut s, 9).await;
+    assert_eq!(
+        errors[0]["seq"], 8,
+        "the refusal carries the frame's seq: {errors:?}"
+    );
+    assert_eq!(
+        errors.last().unwrap()["error"],
+        "episode_incomplete",
+        "{errors:?}"
+    );
+    assert_eq!(app.episode(&run.id, &id).await.status(), 404);
+}
