@@ -86,24 +86,43 @@ impl AppState {
         }
     }
 
-    /// Requires the admin token.
-    pub fn admin(&self, headers: &HeaderMap) -> Result<(), ApiError> {
+    /// Requires the admin token: `401` without a token, with a malformed or an unknown one;
+    /// `403` for a known agent token (it has no right here).
+    pub async fn admin(&self, headers: &HeaderMap) -> Result<(), ApiError> {
         let d = auth::digest(auth::bearer(headers)?);
         if !auth::same_digest(&d, &self.admin_digest) {
-            return Err(ApiError::Unauthorized(
-                "this endpoint needs the admin token".into(),
-            ));
+            return Err(if db::runs::token_known(&self.readers, &d).await? {
+                ApiError::Forbidden(
+                    "this endpoint needs the admin token, not an agent token".into(),
+                )
+            } else {
+                ApiError::Unauthorized("this endpoint needs the admin token".into())
+            });
         }
         self.limiter.check(&d)
     }
 
     /// Requires read access: open by default, else the admin token.
-    pub fn reader(&self, headers: &HeaderMap) -> Result<(), ApiError> {
+    pub async fn reader(&self, headers: &HeaderMap) -> Result<(), ApiError> {
         if self.settings.open_reads {
             Ok(())
         } else {
-            self.admin(headers)
+            self.admin(headers).await
         }
+    }
+
+    /// Requires read access to one run (its summary and policies, which its agents read):
+    /// open by default, else the admin token or this run's agent token (`403` for another
+    /// run's agent token).
+    pub async fn run_reader(&self, headers: &HeaderMap, run_id: &str) -> Result<(), ApiError> {
+        if self.settings.open_reads {
+            return Ok(());
+        }
+        let d = auth::digest(auth::bearer(headers)?);
+        if auth::same_digest(&d, &self.admin_digest) {
+            return self.limiter.check(&d);
+        }
+        self.agent(headers, run_id).await.map(drop)
     }
 
     /// The run's spec; `404` for an unknown run.

@@ -148,10 +148,16 @@ impl ServerClient {
         format!("Bearer {}", self.token)
     }
 
-    /// `GET /api/runs/{id}`: the run and its spec.
+    /// `GET /api/runs/{id}`: the run and its spec (with the agent token, for private reads).
     pub async fn run_info(&self) -> Result<RunSummary, RequestError> {
         let url = format!("{}/api/runs/{}", self.base, self.run_id);
-        let response = self.http.get(url).send().await.map_err(unreachable)?;
+        let response = self
+            .http
+            .get(url)
+            .header(AUTHORIZATION, self.bearer())
+            .send()
+            .await
+            .map_err(unreachable)?;
         if !response.status().is_success() {
             return Err(classify(response).await);
         }
@@ -169,7 +175,8 @@ impl ServerClient {
             None => format!("{}/api/runs/{}/policy", self.base, self.run_id),
             Some(v) => format!("{}/api/runs/{}/policies/{v}", self.base, self.run_id),
         };
-        let mut request = self.http.get(url);
+        // The token is sent on reads too: a server with private reads accepts the run's agent token.
+        let mut request = self.http.get(url).header(AUTHORIZATION, self.bearer());
         if let Some(hash) = if_none_match {
             request = request.header(IF_NONE_MATCH, format!("\"{hash}\""));
         }
@@ -220,5 +227,70 @@ impl ServerClient {
             return Err(classify(response).await);
         }
         response.json().await.map_err(unreachable)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    use tokio::net::TcpListener;
+
+    /// A loopback stub that answers every request `404` and returns the request heads it saw.
+    async fn stub(requests: usize) -> (String, tokio::task::JoinHandle<Vec<String>>) {
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let base = format!("http://{}", listener.local_addr().unwrap());
+        let task = tokio::spawn(async move {
+            let mut heads = Vec::new();
+            while heads.len() < requests {
+                let (mut socket, _) = listener.accept().await.unwrap();
+                let mut buf = vec![0u8; 8192];
+                let mut head = String::new();
+                while !head.contains("\r\n\r\n") {
+                    let n = socket.read(&mut buf).await.unwrap();
+                    assert!(n > 0, "the request head ends");
+                    head.push_str(&String::from_utf8_lossy(&buf[..n]));
+                }
+                let body = r#"{"error":"not_found","detail":"stub"}"#;
+                let answer = format!(
+                    "HTTP/1.1 404 Not Found\r\ncontent-type: application/json\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}",
+                    body.len()
+                );
+                socket.write_all(answer.as_bytes()).await.unwrap();
+                heads.push(head.to_ascii_lowercase());
+            }
+            heads
+        });
+        (base, task)
+    }
+
+    #[tokio::test]
+    async fn policy_and_run_reads_carry_the_agent_token() {
+        let (base, seen) = stub(3).await;
+        let client = ServerClient::new(&base, "r1", "qbatch_agent_abc").unwrap();
+        assert!(matches!(
+            client.policy(None, Some("sha256:00")).await,
+            Ok(PolicyFetch::NoPolicy)
+        ));
+        assert!(matches!(
+            client.policy(Some(2), None).await,
+            Ok(PolicyFetch::NoPolicy)
+        ));
+        assert!(client.run_info().await.is_err());
+        let heads = tokio::time::timeout(Duration::from_secs(10), seen)
+            .await
+            .expect("three requests within 10 s")
+            .unwrap();
+        for (head, path) in heads.iter().zip([
+            "/api/runs/r1/policy",
+            "/api/runs/r1/policies/2",
+            "/api/runs/r1",
+        ]) {
+            assert!(head.starts_with(&format!("get {path} ")), "{head}");
+            assert!(
+                head.contains("authorization: bearer qbatch_agent_abc\r\n"),
+                "{head}"
+            );
+        }
     }
 }

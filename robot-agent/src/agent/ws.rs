@@ -7,8 +7,9 @@
 //! server's database, so a resume after a reconnect or a server restart is exact), then `end`.
 //! The server acknowledges cumulatively by sequence number after it committed; an episode is
 //! deleted from the outbox when its `end` is acknowledged, unless one of its messages was
-//! refused as invalid (then it moves to `rejected/`). A transient refusal (overload, full
-//! disk) ends the session, and the uplink reconnects after a backoff.
+//! refused as invalid (then it moves to `rejected/`, at that ack or when its `end` is
+//! refused). A transient refusal (overload, full disk) ends the session, and the uplink
+//! reconnects after a backoff.
 
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
@@ -256,9 +257,20 @@ where
                     if is_transient(&error) {
                         return Err(SessionError::Unavailable(format!("{error}: {detail}")));
                     }
-                    match in_flight.iter_mut().find(|f| f.first_seq <= s && s <= f.end_seq) {
-                        Some(f) => {
+                    match in_flight.iter().position(|f| f.first_seq <= s && s <= f.end_seq) {
+                        Some(i) => {
+                            let f = &mut in_flight[i];
                             f.refused.get_or_insert_with(|| format!("{error} ({}): {detail}", field.unwrap_or_default()));
+                            // A refused end is the episode's last answer: no ack of its seq follows.
+                            if s == f.end_seq {
+                                let done = in_flight.remove(i).expect("found above");
+                                sent.remove(&done.entry.id);
+                                let reason = done.refused.unwrap_or_default();
+                                tracing::error!(episode = %done.entry.id, %reason, "the server refused an episode; kept in rejected/");
+                                ctx.outbox.reject(&done.entry, &reason)?;
+                                ctx.stats.rejected();
+                                more = true;
+                            }
                         }
                         None => tracing::warn!(seq = s, %error, %detail, "refusal of an unknown message"),
                     }
@@ -510,6 +522,44 @@ mod tests {
         assert_eq!(
             (report.episodes_acknowledged, report.episodes_rejected),
             (1, 1)
+        );
+        cancel.cancel();
+        task.await.unwrap().unwrap();
+    }
+
+    #[tokio::test]
+    async fn a_refused_end_moves_the_episode_aside_without_waiting_for_an_ack() {
+        let h = harness(4);
+        let bad = episode(1);
+        h.ctx.outbox.put(&bad).unwrap();
+        let cancel = CancellationToken::new();
+        let ((mut from_agent, to_agent), task) = spawn_session(h.ctx.clone(), cancel.clone());
+        from_agent.next().await.unwrap();
+        to_agent
+            .unbounded_send(server_text(&welcome(vec![], None)))
+            .unwrap();
+        for _ in 0..3 {
+            from_agent.next().await.unwrap();
+        }
+        to_agent
+            .unbounded_send(server_text(&ServerMessage::Error {
+                seq: Some(3),
+                error: "episode_incomplete".into(),
+                detail: format!("episode {}: not stored, a step was refused", bad.id),
+                field: Some("episode".into()),
+            }))
+            .unwrap();
+        for _ in 0..100 {
+            if h.ctx.outbox.is_empty().unwrap() {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        assert!(h.ctx.outbox.is_empty().unwrap());
+        let report = h.ctx.stats.report("a", "r", false, 0);
+        assert_eq!(
+            (report.episodes_acknowledged, report.episodes_rejected),
+            (0, 1)
         );
         cancel.cancel();
         task.await.unwrap().unwrap();

@@ -90,7 +90,7 @@ pub async fn list(
     ApiPath(id): ApiPath<String>,
     ApiQuery(page): ApiQuery<Page>,
 ) -> Result<Json<EpisodeList>, ApiError> {
-    state.reader(&headers)?;
+    state.reader(&headers).await?;
     state.spec(&id).await?;
     let limit = page.limit.unwrap_or(50);
     if limit == 0 || limit > MAX_PAGE {
@@ -113,7 +113,7 @@ pub async fn show(
     headers: HeaderMap,
     ApiPath((id, episode_id)): ApiPath<(String, String)>,
 ) -> Result<Json<EpisodeDetail>, ApiError> {
-    state.reader(&headers)?;
+    state.reader(&headers).await?;
     state.spec(&id).await?;
     let episode_id = uuid::Uuid::parse_str(&episode_id)
         .map(|u| u.to_string())

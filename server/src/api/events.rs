@@ -27,7 +27,7 @@ pub async fn events(
     State(state): State<AppState>,
     headers: HeaderMap,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
-    state.reader(&headers)?;
+    state.reader(&headers).await?;
     let rx = state.hub.subscribe();
     let stream = futures::stream::unfold(rx, |mut rx| async move {
         loop {

@@ -24,7 +24,7 @@ pub async fn list(
     headers: HeaderMap,
     ApiPath(id): ApiPath<String>,
 ) -> Result<Json<MetricList>, ApiError> {
-    state.reader(&headers)?;
+    state.reader(&headers).await?;
     state.spec(&id).await?;
     let metrics = db::metrics::list(&state.readers, &id).await?;
     Ok(Json(MetricList {

@@ -33,7 +33,7 @@ pub async fn list(
     headers: HeaderMap,
     ApiPath(id): ApiPath<String>,
 ) -> Result<Json<PolicyList>, ApiError> {
-    state.reader(&headers)?;
+    state.run_reader(&headers, &id).await?;
     state.spec(&id).await?;
     Ok(Json(PolicyList {
         policies: db::policies::list(&state.readers, &id).await?,
@@ -58,7 +58,7 @@ pub async fn newest(
     ApiPath(id): ApiPath<String>,
     ApiQuery(which): ApiQuery<Which>,
 ) -> Result<Response, ApiError> {
-    state.reader(&headers)?;
+    state.run_reader(&headers, &id).await?;
     state.spec(&id).await?;
     // With nothing measured yet, the newest is the best guess.
     let version = if which.best.unwrap_or(false) {
@@ -82,7 +82,7 @@ pub async fn version(
     headers: HeaderMap,
     ApiPath((id, version)): ApiPath<(String, u64)>,
 ) -> Result<Response, ApiError> {
-    state.reader(&headers)?;
+    state.run_reader(&headers, &id).await?;
     state.spec(&id).await?;
     let policy = db::policies::get(&state.readers, &id, Some(version))
         .await?

@@ -100,7 +100,7 @@ pub async fn create(
     headers: HeaderMap,
     request: axum::extract::Request,
 ) -> Result<(StatusCode, Json<RunCreated>), ApiError> {
-    state.admin(&headers)?;
+    state.admin(&headers).await?;
     let ApiJson(req) =
         <ApiJson<CreateRun> as axum::extract::FromRequest<()>>::from_request(request, &()).await?;
     let spec = build_spec(&req)?;
@@ -148,7 +148,7 @@ pub async fn list(
     State(state): State<AppState>,
     headers: HeaderMap,
 ) -> Result<Json<RunList>, ApiError> {
-    state.reader(&headers)?;
+    state.reader(&headers).await?;
     let mut conn = state.readers.acquire().await.map_err(anyhow::Error::from)?;
     let mut runs = Vec::new();
     for id in db::runs::ids(&mut *conn).await? {
@@ -167,7 +167,7 @@ pub async fn show(
     headers: HeaderMap,
     ApiPath(id): ApiPath<String>,
 ) -> Result<Json<RunSummary>, ApiError> {
-    state.reader(&headers)?;
+    state.run_reader(&headers, &id).await?;
     state.spec(&id).await?;
     let mut conn = state.readers.acquire().await.map_err(anyhow::Error::from)?;
     db::runs::summary(&mut conn, &id)
@@ -192,7 +192,7 @@ pub async fn rotate_token(
     headers: HeaderMap,
     ApiPath(id): ApiPath<String>,
 ) -> Result<Json<TokenRotated>, ApiError> {
-    state.admin(&headers)?;
+    state.admin(&headers).await?;
     state.spec(&id).await?;
     let token = auth::generate("qbatch_agent_");
     let found = state

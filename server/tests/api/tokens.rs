@@ -14,11 +14,94 @@ async fn creating_a_run_needs_the_admin_token() {
         assert_error(r, 401, "unauthorized").await;
     }
     let run = app.new_run(&body).await;
+    // A known agent token has no right here: 403, not 401.
     let r = app
         .request(Method::POST, "/api/runs", Some(&run.token), Some(&body))
         .await;
-    assert_error(r, 401, "unauthorized").await;
+    assert_error(r, 403, "forbidden").await;
+    let path = format!("/api/runs/{}/token", run.id);
+    let r = app
+        .request(Method::POST, &path, Some(&run.token), None)
+        .await;
+    assert_error(r, 403, "forbidden").await;
     assert_eq!(app.list_runs().await["runs"].as_array().unwrap().len(), 1);
+}
+
+fn private_reads(s: &mut server::Settings) {
+    s.open_reads = false;
+}
+
+#[tokio::test]
+async fn under_private_reads_a_runs_agent_token_reads_its_policies_and_nothing_else() {
+    let app = TestApp::spawn_with(private_reads).await;
+    let a = app.new_run(&tiny_run()).await;
+    let b = app.new_run(&tiny_run()).await;
+    json_of(
+        app.upload(&a.id, &a.token, &[episode(6, 1), episode(6, 2)])
+            .await,
+        200,
+    )
+    .await;
+    let began = std::time::Instant::now();
+    let run = format!("/api/runs/{}", a.id);
+    loop {
+        let v = json_of(app.request(Method::GET, &run, Some(ADMIN), None).await, 200).await;
+        if v["policy_version"].as_u64() >= Some(1) {
+            break;
+        }
+        assert!(
+            began.elapsed() < std::time::Duration::from_secs(60),
+            "expected policy version 1 within 60 s; run is {v}"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(25)).await;
+    }
+
+    let unknown = format!("qbatch_agent_{}", "0".repeat(64));
+    for path in [
+        run.clone(),
+        format!("{run}/policy"),
+        format!("{run}/policies"),
+        format!("{run}/policies/1"),
+    ] {
+        for (token, who, expected) in [
+            (None, "no token", 401),
+            (Some(unknown.as_str()), "an unknown token", 401),
+            (Some(ADMIN), "the admin token", 200),
+            (Some(a.token.as_str()), "this run's agent", 200),
+            (Some(b.token.as_str()), "another run's agent", 403),
+        ] {
+            let r = app.request(Method::GET, &path, token, None).await;
+            assert_eq!(r.status().as_u16(), expected, "{path}, {who}");
+        }
+    }
+    // The agent's conditional fetch of the newest policy, as robot-agent sends it.
+    let doc = json_of(
+        app.request(Method::GET, &format!("{run}/policy"), Some(&a.token), None)
+            .await,
+        200,
+    )
+    .await;
+    let tag = format!("\"{}\"", doc["content_hash"].as_str().unwrap());
+    let r = app
+        .client
+        .get(format!("{}{run}/policy", app.base))
+        .bearer_auth(&a.token)
+        .header("if-none-match", &tag)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 304);
+    // The dashboard's reads stay the admin's: an agent token is known but has no right there.
+    for path in [
+        "/api/runs".to_string(),
+        format!("{run}/metrics"),
+        format!("{run}/episodes"),
+    ] {
+        let r = app.request(Method::GET, &path, Some(&a.token), None).await;
+        assert_error(r, 403, "forbidden").await;
+        let r = app.request(Method::GET, &path, Some(ADMIN), None).await;
+        assert_eq!(r.status().as_u16(), 200, "{path}, admin token");
+    }
 }
 
 #[tokio::test]
