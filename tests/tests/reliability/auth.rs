@@ -23,8 +23,8 @@ const IDENTITIES: [&str; 6] = [
 /// The expected status per identity for a route, or `None` for a route the matrix does not know.
 fn expected(method: &str, path: &str) -> Option<[u16; 6]> {
     const OPEN: [u16; 6] = [200; 6];
-    const ADMIN_ONLY_CREATE: [u16; 6] = [401, 401, 401, 201, 401, 401];
-    const ADMIN_ONLY: [u16; 6] = [401, 401, 401, 200, 401, 401];
+    const ADMIN_ONLY_CREATE: [u16; 6] = [401, 401, 401, 201, 403, 403];
+    const ADMIN_ONLY: [u16; 6] = [401, 401, 401, 200, 403, 403];
     const AGENT_ONLY: [u16; 6] = [401, 401, 401, 403, 200, 403];
     const AGENT_WS: [u16; 6] = [401, 401, 401, 403, 101, 403];
     Some(match (method, path) {
