@@ -36,10 +36,12 @@ pub fn rng(seed: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed)
 }
 
-/// The profile directory holding the normal server binary (built once per test binary).
+/// The profile directory holding the normal server and `robot-agent` binaries (built once
+/// per test binary). Always the same package set: building `server` alone would unify its
+/// dependencies' features differently and rebuild it each time the set changes.
 pub fn profile() -> &'static Path {
     static PROFILE: OnceLock<PathBuf> = OnceLock::new();
-    PROFILE.get_or_init(|| build_binaries(&["server"]))
+    PROFILE.get_or_init(|| build_binaries(&["server", "robot-agent"]))
 }
 
 /// The server binary built with `--features failpoints`, in its own target directory below the
@@ -601,10 +603,9 @@ pub fn as_f32(v: &Value) -> Value {
     }
 }
 
-/// The profile directory holding the normal server and `robot-agent` binaries (built once).
+/// The profile directory holding the `robot-agent` binary (the same as [`profile`]).
 pub fn agent_profile() -> &'static Path {
-    static PROFILE: OnceLock<PathBuf> = OnceLock::new();
-    PROFILE.get_or_init(|| build_binaries(&["server", "robot-agent"]))
+    profile()
 }
 
 /// A real `robot-agent run` process with its own data directory, restartable on the same
