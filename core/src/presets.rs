@@ -68,6 +68,11 @@ pub fn rotate() -> TaskSpec {
 /// Dribble the ball: state ⟨|θe|, sign(θe)·vx, vy, sign(θe)·ω, b⟩, actions ⟨vx, vy, ω⟩, 8-20-20-1, γ = 0.99.
 ///
 /// The paper prints ⟨1, 1, 3⟩ twice; the sixth action here is ⟨0, 1, 3⟩.
+///
+/// The output unit is linear with unclipped targets, not the paper's sigmoid: in A/B runs
+/// (15 iterations, seeds 1 and 2) it raised the greedy policy's mean success over the
+/// iterations from 12–22 % to 30–33 % and all but removed the iterations that never turn
+/// (`docs/deviations.md`).
 pub fn dribble() -> TaskSpec {
     TaskSpec {
         name: "dribble".into(),
@@ -86,7 +91,10 @@ pub fn dribble() -> TaskSpec {
             vec![1.0, 1.0, 3.0],
             vec![0.0, 1.0, 3.0],
         ],
-        network: network(20),
+        network: NetworkSpec {
+            output_activation: Activation::Linear,
+            ..network(20)
+        },
         gamma: 0.99,
         rule: UpdateRule::QBatch,
         loops: 10,
@@ -98,7 +106,7 @@ pub fn dribble() -> TaskSpec {
         }],
         exploration: Exploration::epsilon_greedy(0.1),
         fit_start: FitStart::Fresh,
-        target_range: Some(SIGMOID_TARGETS),
+        target_range: None,
         max_steps: 100,
         rprop: RpropConfig::default(),
     }

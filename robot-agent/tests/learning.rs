@@ -52,9 +52,10 @@ fn dribble_learns_to_turn_with_the_ball_within_six_iterations() {
     let reports = learn("dribble", 6, 50);
     let first = success(&reports[0]);
     let best = reports.iter().map(success).fold(0.0, f64::max);
+    // With the linear output unit (seed 1) the best of 6 iterations is 52 % against 2 %.
     assert!(
-        best >= first + 0.2,
-        "expected the best success to beat the first iteration's {first} by 0.2, got {best}: {:?}",
+        best >= first + 0.3,
+        "expected the best success to beat the first iteration's {first} by 0.3, got {best}: {:?}",
         reports.iter().map(success).collect::<Vec<_>>()
     );
     assert!(reports.iter().all(|r| !r.diverged), "no fit may diverge");
