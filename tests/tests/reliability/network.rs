@@ -147,7 +147,9 @@ async fn agents_behind_a_faulty_network_lose_nothing_and_resume_from_the_committ
     let api = server.api();
     let (run, token) = api.quiet_run().await;
     let mut config = FaultConfig::new(rng.random());
-    config.reset_probability = 0.8;
+    // Every connection is reset after its random time (or cut earlier), so the WebSocket
+    // agent reconnects many times while it streams.
+    config.reset_probability = 1.0;
     config.reset_after_ms = 50..1500;
     config.cut_probability = 0.5;
     config.cut_after_bytes = 1..80_000;
