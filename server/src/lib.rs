@@ -129,6 +129,11 @@ impl Application {
         self.state.trainer.clone()
     }
 
+    /// The writer, for benchmarks that read its group-commit totals ([`writer::Writer::stats`]).
+    pub fn writer(&self) -> writer::Writer {
+        self.state.writer.clone()
+    }
+
     /// The bundled SQLite version.
     pub fn sqlite_version(&self) -> &str {
         &self.state.sqlite_version

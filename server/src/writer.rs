@@ -14,6 +14,7 @@
 //! `writer_stall` holds each group for a while before the transaction, so the queue fills.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
 use qbatch_core::TaskSpec;
@@ -227,6 +228,67 @@ pub enum Command {
 #[derive(Clone)]
 pub struct Writer {
     tx: mpsc::Sender<Command>,
+    counters: Arc<Counters>,
+}
+
+/// Totals of the writer's committed groups since it started, for benchmarks and diagnostics
+/// (how much each `synchronous=FULL` commit carries).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct GroupStats {
+    /// Transactions committed.
+    pub commits: u64,
+    /// Commands in them.
+    pub commands: u64,
+    /// Uploaded episodes in them (stored or answered as duplicates).
+    pub episodes: u64,
+    /// Streamed steps in them.
+    pub steps: u64,
+}
+
+impl GroupStats {
+    /// What was committed between `earlier` and this reading.
+    pub fn since(&self, earlier: &GroupStats) -> GroupStats {
+        GroupStats {
+            commits: self.commits - earlier.commits,
+            commands: self.commands - earlier.commands,
+            episodes: self.episodes - earlier.episodes,
+            steps: self.steps - earlier.steps,
+        }
+    }
+}
+
+#[derive(Debug, Default)]
+struct Counters {
+    commits: AtomicU64,
+    commands: AtomicU64,
+    episodes: AtomicU64,
+    steps: AtomicU64,
+}
+
+impl Counters {
+    fn add(&self, group: &GroupStats) {
+        self.commits.fetch_add(group.commits, Ordering::Relaxed);
+        self.commands.fetch_add(group.commands, Ordering::Relaxed);
+        self.episodes.fetch_add(group.episodes, Ordering::Relaxed);
+        self.steps.fetch_add(group.steps, Ordering::Relaxed);
+    }
+}
+
+/// What one group carries, counted before it is applied.
+fn group_stats(group: &[Command]) -> GroupStats {
+    let mut g = GroupStats {
+        commits: 1,
+        commands: group.len() as u64,
+        ..GroupStats::default()
+    };
+    for cmd in group {
+        match cmd {
+            Command::StoreEpisodes(_, eps, _) => g.episodes += eps.len() as u64,
+            Command::Step(..) => g.steps += 1,
+            _ => {}
+        }
+    }
+    g
 }
 
 impl Writer {
@@ -256,8 +318,20 @@ impl Writer {
         faults: WriterFaults,
     ) -> (Self, tokio::task::JoinHandle<()>) {
         let (tx, rx) = mpsc::channel(queue.max(1));
-        let task = tokio::spawn(run(conn, rx, hub, stop, faults));
-        (Self { tx }, task)
+        let counters = Arc::new(Counters::default());
+        let task = tokio::spawn(run(conn, rx, hub, stop, faults, counters.clone()));
+        (Self { tx, counters }, task)
+    }
+
+    /// Totals of the groups committed so far.
+    pub fn stats(&self) -> GroupStats {
+        let c = &self.counters;
+        GroupStats {
+            commits: c.commits.load(Ordering::Relaxed),
+            commands: c.commands.load(Ordering::Relaxed),
+            episodes: c.episodes.load(Ordering::Relaxed),
+            steps: c.steps.load(Ordering::Relaxed),
+        }
     }
 
     /// Sends a command, refusing at once when the queue is full.
@@ -407,6 +481,7 @@ async fn run(
     hub: Hub,
     stop: CancellationToken,
     faults: WriterFaults,
+    counters: Arc<Counters>,
 ) {
     let early_ack = faults.ack_before_commit;
     if early_ack {
@@ -434,6 +509,7 @@ async fn run(
                 Err(_) => break,
             }
         }
+        let carried = group_stats(&group);
         let mut finishers: Vec<Finisher> = Vec::with_capacity(group.len());
         let mut effects = Vec::new();
         if let Err(e) = exec(&mut conn, "BEGIN IMMEDIATE").await {
@@ -468,6 +544,7 @@ async fn run(
         }
         match exec(&mut conn, "COMMIT").await {
             Ok(()) => {
+                counters.add(&carried);
                 for f in finishers {
                     f(None);
                 }
