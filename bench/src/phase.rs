@@ -1,17 +1,24 @@
 //! The phase workload: one learning phase (K loops of targets + E-epoch fit) end to end, as the
-//! trainer runs it, on episodes held in memory.
+//! trainer runs it.
 //!
-//! Reading the episodes from the server's SQLite store is the other half of the figure;
-//! it joins this workload once the store's schema exists (`--source` names where the episodes
-//! come from, and only `memory` exists so far).
+//! `--source memory` runs the phase on episodes held in memory. `--source sqlite` first writes
+//! the episodes into a temporary database through the server's own store (its migrations and
+//! `server::db` functions, WAL with `synchronous=FULL`), untimed, and then times the trainer's
+//! path: read the run's episodes with `server::db::episodes::load_for_training`, build a
+//! `FittedQ` and run the phase. The load is reported beside the phase.
 
+use std::path::Path;
 use std::time::Instant;
 
+use anyhow::Context;
 use clap::{Args, ValueEnum};
-use qbatch_core::{FitOptions, FittedQ};
+use qbatch_core::{Episode, FitOptions, FittedQ, Mlp, TaskSpec};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
+use server::db::{self, Store, episodes, runs};
+use server::ingest::NewEpisode;
+use sqlx::Connection;
 
 use crate::data;
 use crate::stats::{Summary, process_cpu_seconds};
@@ -50,6 +57,17 @@ pub struct PhaseArgs {
 pub enum Source {
     /// Episodes already in memory (no store).
     Memory,
+    /// Episodes read from a temporary SQLite store written through the server's `db` module.
+    Sqlite,
+}
+
+impl Source {
+    fn name(self) -> &'static str {
+        match self {
+            Source::Memory => "memory",
+            Source::Sqlite => "sqlite",
+        }
+    }
 }
 
 /// Runs the phase workload; one figure.
@@ -64,21 +82,38 @@ pub fn run(args: &PhaseArgs) -> anyhow::Result<Vec<Value>> {
         args.episodes as usize,
         args.seed,
     )?;
-    let mut learner = FittedQ::new(
-        &spec,
-        FitOptions {
-            threads: args.threads as usize,
-        },
-    );
+    let store = match args.source {
+        Source::Memory => None,
+        Source::Sqlite => Some(SqliteSource::create(&spec, &episodes, args.seed)?),
+    };
+    let threads = args.threads as usize;
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed + 1);
-    let start = learner.fresh_network(&mut rng);
+    let start = FittedQ::new(&spec, FitOptions { threads }).fresh_network(&mut rng);
     let mut samples = Vec::new();
+    let mut loads = Vec::new();
     let mut cpu = Vec::new();
     let mut last = None;
     for _ in 0..args.repeats {
         let cpu_began = process_cpu_seconds();
         let began = Instant::now();
-        let outcome = learner.run_phase(&episodes, &start, &mut rng, &|| false);
+        let loaded = match &store {
+            None => None,
+            Some(source) => {
+                let stored = source.load(&spec, episodes.len())?;
+                anyhow::ensure!(
+                    stored.len() == episodes.len()
+                        && stored
+                            .iter()
+                            .zip(&episodes)
+                            .all(|(a, b)| a.len() == b.len()),
+                    "the store returned other episodes than were written"
+                );
+                loads.push(began.elapsed().as_secs_f64());
+                Some(stored)
+            }
+        };
+        let phase_episodes = loaded.as_deref().unwrap_or(&episodes);
+        let outcome = run_phase(&spec, threads, phase_episodes, &start, &mut rng);
         samples.push(began.elapsed().as_secs_f64());
         if let (Some(a), Some(b)) = (cpu_began, process_cpu_seconds()) {
             cpu.push(b - a);
@@ -91,16 +126,109 @@ pub fn run(args: &PhaseArgs) -> anyhow::Result<Vec<Value>> {
     let loop_s: Vec<f64> = outcome.loops.iter().map(|l| l.seconds).collect();
     Ok(vec![json!({
         "bench": "phase",
-        "source": "memory",
+        "source": args.source.name(),
         "task": spec.name,
         "threads": args.threads,
         "loops": args.loops,
         "epochs": args.epochs,
+        "episodes": episodes.len(),
         "transitions": outcome.transitions,
         "patterns": outcome.patterns,
         "phase_s": phase_s.to_json(),
+        "load_s": Summary::of(&loads).map(|s| s.to_json()),
         "cpu_s": Summary::of(&cpu).map(|c| c.to_json()),
         "loop_s_last_phase": Summary::of(&loop_s).map(|s| s.to_json()),
         "final_fit_mse": outcome.loops.last().map(|l| l.fit_mse),
     })])
+}
+
+/// One phase as the trainer runs it: a new learner for the phase, then its K loops.
+fn run_phase(
+    spec: &TaskSpec,
+    threads: usize,
+    episodes: &[Episode],
+    start: &Mlp,
+    rng: &mut ChaCha8Rng,
+) -> qbatch_core::PhaseOutcome {
+    let mut learner = FittedQ::new(spec, FitOptions { threads });
+    learner.run_phase(episodes, start, rng, &|| false)
+}
+
+/// A temporary store holding one run's episodes, with the runtime to read it.
+struct SqliteSource {
+    runtime: tokio::runtime::Runtime,
+    store: Store,
+    run_id: String,
+    /// Keeps the database directory until the figures are taken.
+    _dir: tempfile::TempDir,
+}
+
+impl SqliteSource {
+    /// Creates the database (migrations included) and stores `episodes` under a new run, in
+    /// one transaction.
+    fn create(spec: &TaskSpec, episodes: &[Episode], seed: u64) -> anyhow::Result<Self> {
+        let dir = tempfile::tempdir().context("a temporary directory for the database")?;
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .context("the database runtime")?;
+        let run_id = uuid::Uuid::new_v4().to_string();
+        let store = runtime.block_on(write(
+            &dir.path().join("phase.sqlite"),
+            spec,
+            episodes,
+            seed,
+            &run_id,
+        ))?;
+        Ok(Self {
+            runtime,
+            store,
+            run_id,
+            _dir: dir,
+        })
+    }
+
+    /// The run's first `count` episodes, read the way the trainer reads them.
+    fn load(&self, spec: &TaskSpec, count: usize) -> anyhow::Result<Vec<Episode>> {
+        self.runtime.block_on(episodes::load_for_training(
+            &self.store.readers,
+            spec,
+            &self.run_id,
+            count as u64,
+        ))
+    }
+}
+
+async fn write(
+    path: &Path,
+    spec: &TaskSpec,
+    stored: &[Episode],
+    seed: u64,
+    run_id: &str,
+) -> anyhow::Result<Store> {
+    let mut store = db::open(path, None).await?;
+    let run = runs::NewRun {
+        id: run_id.to_string(),
+        name: "phase benchmark".into(),
+        spec: spec.clone(),
+        seed,
+        token_digest: [0; 32],
+    };
+    runs::insert(&mut store.writer, &run).await?;
+    let mut tx = store.writer.begin().await?;
+    for (index, episode) in stored.iter().enumerate() {
+        let mut digest = [0u8; 32];
+        digest[..8].copy_from_slice(&(index as u64).to_le_bytes());
+        let new = NewEpisode {
+            id: uuid::Uuid::new_v4().to_string(),
+            episode: episode.clone(),
+            policy_version: None,
+            success: None,
+            trace: None,
+            digest,
+        };
+        episodes::insert(&mut *tx, run_id, index as u64, &new).await?;
+    }
+    tx.commit().await?;
+    Ok(store)
 }
