@@ -49,6 +49,7 @@ pub struct LocalServer {
     stop: Option<oneshot::Sender<()>>,
     served: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
     trainer: server::trainer::Trainer,
+    writer: server::writer::Writer,
     target: Target,
     database: PathBuf,
     _dir: tempfile::TempDir,
@@ -76,6 +77,7 @@ impl LocalServer {
             .context("starting the server")?;
         let addr = app.local_addr();
         let trainer = app.trainer();
+        let writer = app.writer();
         let (stop, stopped) = oneshot::channel::<()>();
         let served = runtime.spawn(app.run_until(async {
             let _ = stopped.await;
@@ -85,6 +87,7 @@ impl LocalServer {
             stop: Some(stop),
             served: Some(served),
             trainer,
+            writer,
             target: Target::loopback(addr)?,
             database,
             _dir: dir,
@@ -104,6 +107,11 @@ impl LocalServer {
     /// The server's trainer, to run a phase as the background job would.
     pub fn trainer(&self) -> server::trainer::Trainer {
         self.trainer.clone()
+    }
+
+    /// The writer's group-commit totals so far.
+    pub fn writer_stats(&self) -> server::writer::GroupStats {
+        self.writer.stats()
     }
 
     /// Runs a future on the server's runtime (the trainer's steps belong there).

@@ -52,6 +52,9 @@ pub struct IngestArgs {
     /// Rows per commit of the raw SQLite inserts measured beside the sweep (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "1,10,100")]
     pub raw_rows_per_commit: Vec<u64>,
+    /// Beside each configuration, a raw insert at the batch size its group commit reached.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub matched_raw: bool,
     /// Timed repetitions of each stage of the breakdown.
     #[arg(long, default_value_t = 200)]
     pub breakdown_repeats: u32,
@@ -124,6 +127,7 @@ fn configuration(
     let mut rates = Vec::new();
     let mut cpu = Vec::new();
     let mut all = Tally::default();
+    let before = server.writer_stats();
     for _ in 0..args.repeats {
         let cpu_before = process_cpu_seconds();
         let (tally, seconds) = client.block_on(http::run(&target, &access, bank.clone(), &load))?;
@@ -139,9 +143,11 @@ fn configuration(
         "the run stores {transitions} transitions but {} were acknowledged",
         all.acked_transitions
     );
+    let stats = server.writer_stats().since(&before);
     server.stop()?;
+    let per_commit = stats.episodes as f64 / stats.commits.max(1) as f64;
     let throughput = Summary::of(&rates).context("no repeats")?;
-    let figure = json!({
+    let mut figure = json!({
         "bench": "ingest",
         "clients": clients,
         "episodes_per_request": episodes_per_request,
@@ -156,8 +162,21 @@ fn configuration(
         "errors": all.error_count(),
         "errors_by_cause": all.errors,
         "process_cpu_cores": Summary::of(&cpu).map(|c| c.to_json()),
+        "commits": stats.commits,
+        "episodes_per_commit": per_commit,
     });
-    Ok(vec![figure])
+    let mut out = vec![];
+    if args.matched_raw && episodes > 0 {
+        // The same rows, at the batch size the group commit reached, measured right after.
+        let batch = per_commit.round().max(1.0) as u64;
+        let r = raw(client, bank.shape, episodes.min(args.raw_rows), batch)?;
+        let raw_tps = r["transitions_per_s"].as_f64().unwrap_or(f64::NAN);
+        figure["raw_sqlite_same_batch_transitions_per_s"] = json!(raw_tps);
+        figure["ratio_to_raw_sqlite"] = json!(throughput.median / raw_tps);
+        out.push(r);
+    }
+    out.insert(0, figure);
+    Ok(out)
 }
 
 /// A raw SQLite insert of up to `rows` episode rows, `batch` per commit.

@@ -178,8 +178,13 @@ fn stream_once(
         stop,
     };
     let target = server.target().clone();
+    let before = server.writer_stats();
     let (tally, sending) = client.block_on(ws::run(&target, access, bank.clone(), &load))?;
-    Ok(figure(&tally, sending, args.agents, rate))
+    let stats = server.writer_stats().since(&before);
+    let mut f = figure(&tally, sending, args.agents, rate);
+    f["commits"] = json!(stats.commits);
+    f["commands_per_commit"] = json!(stats.commands as f64 / stats.commits.max(1) as f64);
+    Ok(f)
 }
 
 fn figure(tally: &Tally, sending: f64, agents: u32, rate: f64) -> Value {
@@ -284,7 +289,7 @@ fn while_training(
         "agents": args.agents,
         "steps_per_second_per_agent": args.steps_per_second,
         "stored_transitions": stored,
-        "loops": 10,
+        "loops": qbatch_core::presets::dribble().loops,
         "fit_threads": args.fit_threads,
         "phase_idle_s": idle_s,
         "phase_loaded_s": loaded_s,
