@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::activation::Activation;
 use crate::rprop::RpropConfig;
+use crate::scaling::InputScaling;
 use crate::targets::UpdateRule;
 
 /// Limits on the size of a spec, so a spec sent over the network cannot ask for unbounded work.
@@ -319,13 +320,52 @@ impl TaskSpec {
             return Err(err("target_range", "needs finite low < high"));
         }
         self.rprop.validate().map_err(|m| err("rprop", m))?;
-        Ok(())
+        self.check_input_scaling()
+    }
+
+    /// The inputs' scaling to [−1, 1] must be finite: finite bounds can still be so wide (or an
+    /// action feature's span so narrow) that the offset or the factor overflows an f32.
+    fn check_input_scaling(&self) -> Result<(), SpecError> {
+        let scaling = InputScaling::for_spec(self);
+        let bad = scaling
+            .offset
+            .iter()
+            .zip(&scaling.scale)
+            .position(|(o, s)| !(o.is_finite() && s.is_finite()));
+        match bad {
+            None => Ok(()),
+            Some(i) if i < self.state_dim() => Err(err(
+                format!("state_bounds[{i}]"),
+                "range too wide to scale to [-1, 1] in f32",
+            )),
+            Some(i) => Err(err(
+                format!("actions[0][{}]", i - self.state_dim()),
+                "this feature's range over the actions cannot be scaled to [-1, 1] in f32",
+            )),
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
+    use super::Bounds;
     use crate::presets;
+
+    #[test]
+    fn bounds_too_wide_to_scale_are_refused() {
+        let mut spec = presets::rotate();
+        spec.state_bounds[1] = Bounds {
+            low: 3.0e38,
+            high: 3.4e38,
+        };
+        assert_eq!(spec.validate().unwrap_err().field, "state_bounds[1]");
+        let mut spec = presets::rotate();
+        spec.state_bounds[0] = Bounds {
+            low: 0.0,
+            high: 1.0e-39,
+        };
+        assert_eq!(spec.validate().unwrap_err().field, "state_bounds[0]");
+    }
 
     #[test]
     fn built_in_presets_are_valid() {
