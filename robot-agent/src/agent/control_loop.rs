@@ -11,6 +11,7 @@
 use std::time::{Duration, Instant};
 
 use qbatch_core::GreedyPolicy;
+use qbatch_core::greedy::Explorer;
 use rand::Rng;
 use tokio::time::{Interval, MissedTickBehavior};
 use uuid::Uuid;
@@ -80,8 +81,8 @@ impl Pacer {
 pub struct Decider<'a, R: Rng> {
     /// The policy in use, if one has arrived (else actions are uniformly random).
     pub policy: Option<&'a mut GreedyPolicy>,
-    /// Probability of a random action per cycle (the run's exploration setting).
-    pub epsilon: f32,
+    /// How the policy explores (the run's exploration setting); made fresh for each episode.
+    pub explorer: Explorer,
     /// The exploration randomness.
     pub rng: &'a mut R,
 }
@@ -89,7 +90,7 @@ pub struct Decider<'a, R: Rng> {
 impl<R: Rng> Decider<'_, R> {
     fn decide(&mut self, state: &[f32], actions: usize) -> usize {
         match self.policy.as_deref_mut() {
-            Some(p) => p.decide_exploring(state, self.epsilon, self.rng),
+            Some(p) => self.explorer.decide(p, state, self.rng),
             None => self.rng.random_range(0..actions),
         }
     }
@@ -161,6 +162,7 @@ pub async fn run_episode<R: Rng>(
 mod tests {
     use super::*;
     use crate::robot::SimulatedRobot;
+    use qbatch_core::spec::Exploration;
     use rand::SeedableRng;
 
     #[tokio::test]
@@ -170,7 +172,7 @@ mod tests {
         let stats = AgentStats::default();
         let mut decider = Decider {
             policy: None,
-            epsilon: 0.0,
+            explorer: Explorer::new(Exploration::epsilon_greedy(0.0)),
             rng: &mut rng,
         };
         let e = run_episode(&mut robot, &mut decider, 5, &mut Pacer::unpaced(), &stats).await;
@@ -198,7 +200,7 @@ mod tests {
         let stats = AgentStats::default();
         let mut decider = Decider {
             policy: None,
-            epsilon: 0.0,
+            explorer: Explorer::new(Exploration::epsilon_greedy(0.0)),
             rng: &mut rng,
         };
         let mut pacer = Pacer::realtime(CONTROL_PERIOD);

@@ -8,6 +8,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
+use qbatch_core::greedy::Explorer;
 use qbatch_core::{GreedyPolicy, TaskSpec};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -290,7 +291,7 @@ async fn record(
         }
         let mut decider = Decider {
             policy: policy.as_mut(),
-            epsilon: spec.exploration.epsilon,
+            explorer: Explorer::new(spec.exploration),
             rng: &mut rng,
         };
         let start_seed = decider.rng.random::<u64>();
