@@ -728,7 +728,7 @@ async fn malformed_input_is_refused_with_the_envelope_and_writes_nothing() {
         path: runs_path.clone(),
         who: Who::Agent,
         body: Some((br#"{"task":"rotate"}"#.to_vec(), "application/json")),
-        status: 401,
+        status: 403,
         field: None,
     });
     cases.push(HttpCase {
