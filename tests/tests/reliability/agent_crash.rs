@@ -13,7 +13,6 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
 
 use rand::Rng;
-use serde_json::Value;
 
 use crate::support::{self, AgentProcess, Server, ServerOptions};
 
@@ -118,19 +117,13 @@ async fn an_agent_killed_ten_times_loses_and_duplicates_no_outbox_episode() {
         "recorded.log names an episode twice"
     );
     written.extend(seen.keys().cloned());
-    let stored_list = api.episode_ids(&run).await;
-    let stored: BTreeSet<String> = stored_list.iter().cloned().collect();
-    let duplicated = stored_list.len() - stored.len();
-    let lost: Vec<&String> = written.difference(&stored).collect();
-    let unknown: Vec<&String> = stored.difference(&written).collect();
-    let mut mismatches = Vec::new();
-    for (id, bytes) in &seen {
-        let uploaded: Value = serde_json::from_slice(bytes).expect("an outbox file is JSON");
-        let a = api.get(&format!("/api/runs/{run}/episodes/{id}")).await;
-        if a.status != 200 || !support::same_content(&uploaded, &a.body) {
-            mismatches.push(id.clone());
-        }
-    }
+    let support::Reconciliation {
+        stored,
+        duplicated,
+        lost,
+        unknown,
+        mismatches,
+    } = api.reconcile(&run, &written, &seen).await;
     let rows = support::rows(&server.db).await;
     println!(
         "agent crash: {KILLS} kills ({} by delay, {} right after an outbox write, {} with episodes pending), \

@@ -222,19 +222,13 @@ async fn agents_behind_a_faulty_network_lose_nothing_and_resume_from_the_committ
         assert_eq!(recorded.len(), 300, "each agent records 300 episodes");
         written.extend(recorded);
     }
-    let stored_list = api.episode_ids(&run).await;
-    let stored: BTreeSet<String> = stored_list.iter().cloned().collect();
-    let duplicated = stored_list.len() - stored.len();
-    let lost: Vec<&String> = written.difference(&stored).collect();
-    let unknown: Vec<&String> = stored.difference(&written).collect();
-    let mut mismatches = Vec::new();
-    for (id, bytes) in &seen {
-        let uploaded: Value = serde_json::from_slice(bytes).expect("an outbox file is JSON");
-        let a = api.get(&format!("/api/runs/{run}/episodes/{id}")).await;
-        if a.status != 200 || !support::same_content(&uploaded, &a.body) {
-            mismatches.push(id.clone());
-        }
-    }
+    let support::Reconciliation {
+        stored,
+        duplicated,
+        lost,
+        unknown,
+        mismatches,
+    } = api.reconcile(&run, &written, &seen).await;
     let rows = support::rows(&server.db).await;
     let r = resumes(&proxy.records());
     let ws_stats = agents[0].read_stats();

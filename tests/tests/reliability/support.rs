@@ -1,6 +1,7 @@
 //! What every reliability test shares: the seed, the real server process, a small API client,
 //! a WebSocket client, random episodes and a read-only look into the SQLite file.
 
+use std::collections::{BTreeMap, BTreeSet};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -223,6 +224,20 @@ impl Answer {
     }
 }
 
+/// What [`Api::reconcile`] found.
+pub struct Reconciliation {
+    /// The distinct stored episode ids.
+    pub stored: BTreeSet<String>,
+    /// Stored rows beyond one per id.
+    pub duplicated: usize,
+    /// Written but not stored.
+    pub lost: Vec<String>,
+    /// Stored but never written.
+    pub unknown: Vec<String>,
+    /// Seen uploads whose stored content differs (or cannot be read).
+    pub mismatches: Vec<String>,
+}
+
 /// A small API client.
 #[derive(Clone)]
 pub struct Api {
@@ -338,6 +353,36 @@ impl Api {
         let a = self.get(&format!("/api/runs/{run}")).await;
         assert_eq!(a.status, 200, "GET run: {}", a.body);
         a.body["episodes"].as_u64().expect("an episode count")
+    }
+
+    /// The run's stored episodes against what agents `written` (ids) and the outbox contents
+    /// `uploaded` (id → JSON bytes) that were seen: lost, duplicated, unknown and mismatched.
+    pub async fn reconcile(
+        &self,
+        run: &str,
+        written: &BTreeSet<String>,
+        uploaded: &BTreeMap<String, Vec<u8>>,
+    ) -> Reconciliation {
+        let stored_list = self.episode_ids(run).await;
+        let stored: BTreeSet<String> = stored_list.iter().cloned().collect();
+        let duplicated = stored_list.len() - stored.len();
+        let lost = written.difference(&stored).cloned().collect();
+        let unknown = stored.difference(written).cloned().collect();
+        let mut mismatches = Vec::new();
+        for (id, bytes) in uploaded {
+            let sent: Value = serde_json::from_slice(bytes).expect("an outbox file is JSON");
+            let a = self.get(&format!("/api/runs/{run}/episodes/{id}")).await;
+            if a.status != 200 || !same_content(&sent, &a.body) {
+                mismatches.push(id.clone());
+            }
+        }
+        Reconciliation {
+            stored,
+            duplicated,
+            lost,
+            unknown,
+            mismatches,
+        }
     }
 
     /// Every stored episode id of the run (pages through the listing).
