@@ -306,6 +306,19 @@ mod tests {
         _recorded: watch::Sender<u64>,
     }
 
+    impl Harness {
+        /// Whether the outbox empties within half a second.
+        async fn outbox_drains(&self) -> bool {
+            for _ in 0..100 {
+                if self.ctx.outbox.is_empty().unwrap() {
+                    return true;
+                }
+                tokio::time::sleep(Duration::from_millis(5)).await;
+            }
+            self.ctx.outbox.is_empty().unwrap()
+        }
+    }
+
     fn harness(window: usize) -> Harness {
         let dir = tempfile::tempdir().unwrap();
         let (outbox, _) = Outbox::open(dir.path()).unwrap();
@@ -428,13 +441,7 @@ mod tests {
         to_agent
             .unbounded_send(server_text(&ServerMessage::Ack { seq: 5 }))
             .unwrap();
-        for _ in 0..100 {
-            if h.ctx.outbox.is_empty().unwrap() {
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(5)).await;
-        }
-        assert!(h.ctx.outbox.is_empty().unwrap());
+        assert!(h.outbox_drains().await);
         assert_eq!(h.ctx.stats.counts().1, 1);
         cancel.cancel();
         assert!(task.await.unwrap().is_ok());
@@ -511,13 +518,7 @@ mod tests {
         to_agent
             .unbounded_send(server_text(&ServerMessage::Ack { seq: 6 }))
             .unwrap();
-        for _ in 0..100 {
-            if h.ctx.outbox.is_empty().unwrap() {
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(5)).await;
-        }
-        assert!(h.ctx.outbox.is_empty().unwrap());
+        assert!(h.outbox_drains().await);
         let report = h.ctx.stats.report("a", "r", false, 0);
         assert_eq!(
             (report.episodes_acknowledged, report.episodes_rejected),
@@ -549,13 +550,7 @@ mod tests {
                 field: Some("episode".into()),
             }))
             .unwrap();
-        for _ in 0..100 {
-            if h.ctx.outbox.is_empty().unwrap() {
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(5)).await;
-        }
-        assert!(h.ctx.outbox.is_empty().unwrap());
+        assert!(h.outbox_drains().await);
         let report = h.ctx.stats.report("a", "r", false, 0);
         assert_eq!(
             (report.episodes_acknowledged, report.episodes_rejected),
