@@ -119,23 +119,15 @@ impl GreedyPolicy {
         self.scale(state);
         self.values.argmin(&self.input)
     }
-
-    /// With probability `epsilon` a uniformly random action, else the greedy one.
-    pub fn decide_exploring(&mut self, state: &[f32], epsilon: f32, rng: &mut impl Rng) -> usize {
-        if epsilon > 0.0 && rng.random::<f32>() < epsilon {
-            rng.random_range(0..self.actions.len())
-        } else {
-            self.decide(state)
-        }
-    }
 }
 
 /// ε-greedy exploration whose random actions are held: when no random action is running,
 /// each cycle starts one with probability ε (drawn uniformly from the action set) and keeps
 /// it for [`Exploration::hold_cycles`] cycles; otherwise the greedy action is taken.
 ///
-/// With `hold_cycles = 1` this is [`GreedyPolicy::decide_exploring`], with the same random
-/// draws. Create one per episode (or call [`Explorer::restart`]) so no hold crosses episodes.
+/// With `hold_cycles = 1` this is plain ε-greedy: one draw per cycle, and a second for the
+/// random action. Create one per episode (or call [`Explorer::restart`]) so no hold crosses
+/// episodes.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Explorer {
     exploration: Exploration,
@@ -223,7 +215,12 @@ mod tests {
         let mut explorer = Explorer::new(Exploration::epsilon_greedy(0.3));
         for _ in 0..200 {
             let x = explorer.decide(&mut policy, &[1.0, 0.0], &mut a);
-            let y = policy.decide_exploring(&[1.0, 0.0], 0.3, &mut b);
+            // Plain ε-greedy, stated directly.
+            let y = if b.random::<f32>() < 0.3 {
+                b.random_range(0..policy.action_count())
+            } else {
+                policy.decide(&[1.0, 0.0])
+            };
             assert_eq!(x, y);
         }
     }
