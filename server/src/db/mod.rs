@@ -129,4 +129,63 @@ mod tests {
         assert!(store.sqlite_version.starts_with('3'));
         assert_eq!(integrity_check(&mut store.writer).await.unwrap(), "ok");
     }
+
+    #[tokio::test]
+    async fn open_steps_move_to_a_clustered_table_with_their_rows() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.sqlite");
+        let mut conn = options(&path)
+            .unwrap()
+            .create_if_missing(true)
+            .connect()
+            .await
+            .unwrap();
+        sqlx::raw_sql(include_str!("../../../migrations/20261213000001_init.sql"))
+            .execute(&mut conn)
+            .await
+            .unwrap();
+        sqlx::raw_sql(
+            "INSERT INTO runs (id, name, task, rule, spec, seed, agent_token_sha256, created_at)
+                 VALUES ('r', 'r', 'rotate', 'q-batch', '{}', 1, x'00', 'now');
+             INSERT INTO open_episodes (id, run_id, agent, created_at) VALUES ('e', 'r', 'a', 'now');
+             INSERT INTO open_steps VALUES ('e', 0, x'0000803f', 1, 0.5), ('e', 1, x'00000040', 2, 0.25);",
+        )
+        .execute(&mut conn)
+        .await
+        .unwrap();
+        sqlx::raw_sql(include_str!(
+            "../../../migrations/20261213000002_open_steps_without_rowid.sql"
+        ))
+        .execute(&mut conn)
+        .await
+        .unwrap();
+        let table: String =
+            sqlx::query_scalar("SELECT sql FROM sqlite_master WHERE name = 'open_steps'")
+                .fetch_one(&mut conn)
+                .await
+                .unwrap();
+        assert!(table.ends_with("WITHOUT ROWID"), "{table}");
+        let rows: Vec<(String, i64, Vec<u8>, i64, f64)> = sqlx::query_as(
+            "SELECT episode_id, step, state, action, cost FROM open_steps ORDER BY step",
+        )
+        .fetch_all(&mut conn)
+        .await
+        .unwrap();
+        assert_eq!(
+            rows,
+            [
+                ("e".into(), 0, vec![0, 0, 0x80, 0x3f], 1, 0.5),
+                ("e".into(), 1, vec![0, 0, 0, 0x40], 2, 0.25)
+            ]
+        );
+        sqlx::query("DELETE FROM open_episodes")
+            .execute(&mut conn)
+            .await
+            .unwrap();
+        let left: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM open_steps")
+            .fetch_one(&mut conn)
+            .await
+            .unwrap();
+        assert_eq!(left, 0, "deleting the episode still cascades to its steps");
+    }
 }
