@@ -19,6 +19,7 @@ use tokio::sync::mpsc;
 use tokio::time::Instant;
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::tungstenite::protocol::WebSocketConfig;
 use tokio_util::sync::CancellationToken;
 
 use super::episodes::EpisodeBank;
@@ -112,9 +113,14 @@ async fn connect(target: &Target, access: &RunAccess, i: usize) -> anyhow::Resul
             .parse()
             .context("the token header")?,
     );
-    let (mut socket, _) = tokio_tungstenite::connect_async_with_config(request, None, true)
-        .await
-        .with_context(|| format!("agent {i}: connecting the WebSocket"))?;
+    let (mut socket, _) = tokio_tungstenite::connect_async_with_config(
+        request,
+        // A robot's small read buffer, not tungstenite's 128 KiB zero-filled before every read.
+        Some(WebSocketConfig::default().read_buffer_size(4096)),
+        true,
+    )
+    .await
+    .with_context(|| format!("agent {i}: connecting the WebSocket"))?;
     let hello = format!(r#"{{"type":"hello","protocol":1,"agent":"load-{i}"}}"#);
     socket.send(Message::text(hello)).await?;
     let welcome = tokio::time::timeout(Duration::from_secs(10), socket.next())

@@ -151,7 +151,7 @@ impl Uplink {
         }
         let connecting = tokio::time::timeout(
             Duration::from_secs(10),
-            tokio_tungstenite::connect_async(request),
+            tokio_tungstenite::connect_async_with_config(request, Some(socket_config()), true),
         );
         let connected = tokio::select! {
             _ = cancel.cancelled() => return Ok(Connect::Session(Ok(()))),
@@ -280,4 +280,10 @@ pub fn spawn(uplink: Uplink) -> UplinkHandle {
 /// Shared outbox counters for the drain: how many episodes still wait.
 pub fn waiting(ctx: &SessionContext) -> u64 {
     ctx.outbox.len().map(|n| n as u64).unwrap_or(u64::MAX)
+}
+
+/// A small read buffer (the server's messages are a few hundred bytes, and tungstenite
+/// zero-fills its 128 KiB default before every read); no Nagle delay on the small steps.
+fn socket_config() -> tungstenite::protocol::WebSocketConfig {
+    tungstenite::protocol::WebSocketConfig::default().read_buffer_size(4096)
 }

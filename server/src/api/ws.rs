@@ -37,7 +37,7 @@ use crate::hub::ServerEvent;
 use crate::ingest::{check_state, check_step, valid_agent_name};
 use crate::state::AppState;
 use crate::wire::{AgentMessage, PolicyRef, ServerMessage, WS_PROTOCOL};
-use crate::writer::{Command, EndWrite, StepWrite, WriteError, Writer};
+use crate::writer::{Change, Command, EndWrite, StepWrite, WriteError, Writer};
 
 /// Commands a connection may have waiting for their commit before it stops reading.
 const MAX_IN_FLIGHT: usize = 1024;
@@ -66,6 +66,11 @@ pub fn origin_allowed(headers: &HeaderMap) -> bool {
         .or_else(|| origin.strip_prefix("https://"));
     authority.is_some_and(|a| a.eq_ignore_ascii_case(host))
 }
+
+/// Bytes read from a socket at a time. Agent messages are a few hundred bytes; tungstenite's
+/// default (128 KiB) is zero-filled before every read, which cost 15 % of the server's CPU with
+/// 200 streaming agents.
+const READ_BUFFER_BYTES: usize = 4096;
 
 /// Upgrade to the streaming protocol (the run's agent token, in the `Authorization` header).
 #[utoipa::path(get, path = "/api/runs/{id}/ws", tag = "episodes",
@@ -100,6 +105,7 @@ pub async fn upgrade(
     let limit = state.settings.limits.max_ws_message_bytes;
     let tracker = state.tracker.clone();
     Ok(ws
+        .read_buffer_size(READ_BUFFER_BYTES)
         .max_message_size(limit)
         .max_frame_size(limit)
         .on_upgrade(move |socket| {
@@ -435,12 +441,15 @@ impl Session {
             Msg::Begin(episode, policy_version) => {
                 conn.ledgers.insert(episode, Arc::default());
                 self.writer
-                    .submit(|reply| Command::Begin {
-                        run_id: self.run_id.clone(),
-                        agent: name,
-                        episode_id: episode.to_string(),
-                        policy_version,
-                        reply,
+                    .submit(|reply| {
+                        Change::Begin {
+                            run_id: self.run_id.clone(),
+                            agent: name,
+                            episode_id: episode.to_string(),
+                            policy_version,
+                            reply,
+                        }
+                        .into()
                     })
                     .await
                     .map(|rx| {
@@ -473,7 +482,7 @@ impl Session {
                 // its steps were committed, or a repeated end): nothing to wait for.
                 None => self
                     .writer
-                    .submit(|reply| Command::End(end, reply))
+                    .submit(|reply| Change::End(end, reply).into())
                     .await
                     .map(|rx| {
                         rx.map(|r| r.unwrap_or(Err(WriteError::Closed)).map(drop))
@@ -485,7 +494,7 @@ impl Session {
                         if let Some(reason) = ledger.settle().await {
                             return Err(incomplete(episode, &reason));
                         }
-                        match writer.submit(|reply| Command::End(end, reply)).await {
+                        match writer.submit(|reply| Change::End(end, reply).into()).await {
                             Ok(rx) => rx.await.unwrap_or(Err(WriteError::Closed)).map(drop),
                             Err(e) => Err(e),
                         }

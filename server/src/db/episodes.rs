@@ -284,32 +284,8 @@ pub async fn open_insert(
     Ok(())
 }
 
-/// Committed steps of an open episode.
-pub async fn open_step_count(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<u32> {
-    let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM open_steps WHERE episode_id = ?")
-        .bind(id)
-        .fetch_one(e)
-        .await?;
-    Ok(n as u32)
-}
-
 /// One committed step: state, action, cost.
 pub type StepRow = (Vec<f32>, u32, f32);
-
-/// The committed step `index` of an open episode.
-pub async fn open_step(
-    e: impl SqliteExecutor<'_>,
-    id: &str,
-    index: u32,
-) -> anyhow::Result<Option<StepRow>> {
-    let row =
-        sqlx::query("SELECT state, action, cost FROM open_steps WHERE episode_id = ? AND step = ?")
-            .bind(id)
-            .bind(i64::from(index))
-            .fetch_optional(e)
-            .await?;
-    row.map(|r| step_row(&r)).transpose()
-}
 
 fn step_row(r: &SqliteRow) -> anyhow::Result<StepRow> {
     Ok((
@@ -319,27 +295,34 @@ fn step_row(r: &SqliteRow) -> anyhow::Result<StepRow> {
     ))
 }
 
-/// Appends a step.
-pub async fn open_step_insert(
+/// A streamed step to append: episode, index, state, action, cost.
+pub type NewStep<'a> = (&'a str, u32, &'a [f32], u32, f32);
+
+/// Appends steps with one statement (at most [`STEPS_PER_INSERT`]).
+pub async fn open_steps_insert(
     e: impl SqliteExecutor<'_>,
-    id: &str,
-    index: u32,
-    state: &[f32],
-    action: u32,
-    cost: f32,
+    steps: &[NewStep<'_>],
 ) -> anyhow::Result<()> {
-    sqlx::query(
-        "INSERT INTO open_steps (episode_id, step, state, action, cost) VALUES (?, ?, ?, ?, ?)",
-    )
-    .bind(id)
-    .bind(i64::from(index))
-    .bind(pack_f32(state))
-    .bind(i64::from(action))
-    .bind(f64::from(cost))
-    .execute(e)
-    .await?;
+    anyhow::ensure!(
+        (1..=STEPS_PER_INSERT).contains(&steps.len()),
+        "{} steps in one insert",
+        steps.len()
+    );
+    let mut insert =
+        sqlx::QueryBuilder::new("INSERT INTO open_steps (episode_id, step, state, action, cost) ");
+    insert.push_values(steps, |mut row, &(id, index, state, action, cost)| {
+        row.push_bind(id)
+            .push_bind(i64::from(index))
+            .push_bind(pack_f32(state))
+            .push_bind(i64::from(action))
+            .push_bind(f64::from(cost));
+    });
+    insert.build().execute(e).await?;
     Ok(())
 }
+
+/// Most steps [`open_steps_insert`] takes (5 parameters each, far under SQLite's limit).
+pub const STEPS_PER_INSERT: usize = 200;
 
 /// Every committed step of an open episode, in order.
 pub async fn open_steps(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Vec<StepRow>> {
