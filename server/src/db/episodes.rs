@@ -384,7 +384,7 @@ mod tests {
     use qbatch_core::presets;
 
     #[tokio::test]
-    async fn twenty_thousand_transitions_load_in_well_under_100_ms() {
+    async fn twenty_thousand_transitions_load_back_in_storage_order() {
         let dir = tempfile::tempdir().unwrap();
         let mut store = crate::db::open(&dir.path().join("t.sqlite"), None)
             .await
@@ -419,20 +419,16 @@ mod tests {
             .await
             .unwrap();
 
-        load_for_training(&store.readers, &spec, "run", 286)
-            .await
-            .unwrap();
-        let began = std::time::Instant::now();
+        // How long this takes is measured by `qbatch-bench phase --source sqlite`.
         let loaded = load_for_training(&store.readers, &spec, "run", 286)
             .await
             .unwrap();
-        let took = began.elapsed();
-        println!("loaded 20,020 transitions in {took:?}");
         assert_eq!(loaded.iter().map(Episode::len).sum::<usize>(), 20_020);
         assert_eq!(loaded[5].actions()[0], 5 % 3);
-        assert!(
-            took < std::time::Duration::from_millis(100),
-            "took {took:?}"
+        assert_eq!(
+            loaded[285].states()[0],
+            (285.0f32).sin(),
+            "the last episode, first state"
         );
     }
 }
