@@ -3,8 +3,10 @@
 //! `seq`, `server::ingest::check_step` and `check_state`), and assembled into episodes by the
 //! writer's rules (`begin` opens, a step is appended at the committed count, resent if equal,
 //! refused if different or leaving a gap; `end` builds the episode with
-//! `Episode::from_flat` and `server::ingest::assemble`). The writer keeps those rules in SQL;
-//! here an in-memory store stands in for the database.
+//! `Episode::from_flat` and `server::ingest::assemble`), with the session's ledger: an `end`
+//! is refused while a step of its episode was refused on the connection since its last
+//! `begin` (frames that do not decode are skipped here, where the session also counts them as
+//! refused steps). An in-memory store stands in for the database.
 //!
 //! Properties:
 //! - A decoded message with finite numbers re-encodes to JSON that decodes to the same message.
@@ -15,7 +17,7 @@
 //!   finite numbers and the task's shape, and has the digest the HTTP upload of the same
 //!   content gets (so the same episode sent either way is recognised as the same).
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 
 use qbatch_core::spec::limits::MAX_EPISODE_STEPS;
 use qbatch_core::wire::{AgentMessage, EpisodeUpload, WS_PROTOCOL};
@@ -44,6 +46,8 @@ struct Connection<'a> {
     last_seq: u64,
     open: HashMap<Uuid, Open>,
     stored: HashMap<Uuid, NewEpisode>,
+    /// Episodes with a refused step since their last `begin` (the session's ledgers).
+    refused: HashSet<Uuid>,
     accepted: usize,
 }
 
@@ -102,6 +106,7 @@ impl<'a> Connection<'a> {
             last_seq: 0,
             open: HashMap::new(),
             stored: HashMap::new(),
+            refused: HashSet::new(),
             accepted: 0,
         }
     }
@@ -124,13 +129,14 @@ impl<'a> Connection<'a> {
             AgentMessage::Begin { seq, .. } => *seq,
             AgentMessage::Step {
                 seq,
+                episode,
                 index,
                 state,
                 action,
                 cost,
-                ..
             } => {
                 if ingest::check_step(self.spec, *index, state, *action, *cost).is_err() {
+                    self.refused.insert(*episode);
                     return;
                 }
                 assert!((*index as usize) < MAX_EPISODE_STEPS);
@@ -153,12 +159,28 @@ impl<'a> Connection<'a> {
             }
         };
         if seq <= self.last_seq {
+            if let AgentMessage::Step { episode, .. } = msg {
+                self.refused.insert(episode);
+            }
             return;
         }
         assert!(seq > self.last_seq);
         self.last_seq = seq;
+        match &msg {
+            AgentMessage::Begin { episode, .. } => {
+                self.refused.remove(episode);
+            }
+            AgentMessage::End { episode, .. } if self.refused.contains(episode) => return,
+            _ => {}
+        }
+        let step_of = match &msg {
+            AgentMessage::Step { episode, .. } => Some(*episode),
+            _ => None,
+        };
         if self.store(msg) {
             self.accepted += 1;
+        } else if let Some(episode) = step_of {
+            self.refused.insert(episode);
         }
     }
 

@@ -214,13 +214,28 @@ struct Connection {
     agent: Option<String>,
     /// The highest sequence number accepted.
     last_seq: u64,
-    /// The episodes with a `begin` or a `step` on this connection and no `end` yet.
+    /// The episodes with a `begin` or a `step` on this connection, since their last `begin`.
     ledgers: HashMap<Uuid, Arc<Ledger>>,
 }
+
+/// Ledgers kept before the ones that say nothing are dropped.
+const QUIET_LEDGERS_KEPT: usize = 64;
 
 impl Connection {
     fn ledger(&mut self, episode: Uuid) -> Arc<Ledger> {
         self.ledgers.entry(episode).or_default().clone()
+    }
+
+    /// The episode's ledger for an `end`, left in place. Once there are many, the ledgers with
+    /// nothing outstanding and nothing refused are dropped: they say what no ledger says.
+    fn ledger_for_end(&mut self, episode: Uuid) -> Option<Arc<Ledger>> {
+        if self.ledgers.len() > QUIET_LEDGERS_KEPT {
+            self.ledgers.retain(|id, l| {
+                let state = l.lock();
+                *id == episode || state.outstanding > 0 || state.refused.is_some()
+            });
+        }
+        self.ledgers.get(&episode).cloned()
     }
 }
 
@@ -477,9 +492,12 @@ impl Session {
                     }
                 }
             }
-            Msg::End(episode, end) => match conn.ledgers.remove(&episode) {
+            // The ledger stays after the end: a repeated end is refused like the first until
+            // a new begin, and does not assemble the committed prefix of an episode that
+            // misses a step.
+            Msg::End(episode, end) => match conn.ledger_for_end(episode) {
                 // Nothing of this episode was sent on this connection (a resume after all
-                // its steps were committed, or a repeated end): nothing to wait for.
+                // its steps were committed): nothing to wait for.
                 None => self
                     .writer
                     .submit(|reply| Change::End(end, reply).into())

@@ -328,13 +328,20 @@ async fn an_end_after_a_refused_step_is_refused_and_a_resend_completes_the_episo
     assert_eq!(app.episode(&run.id, &id).await.status(), 404);
     assert_eq!(app.run(&run.id).await["episodes"], 0, "nothing stored");
 
+    // Repeating the end does not assemble the committed prefix either.
+    send(&mut s, end(7, &id, &e, 4)).await;
+    let again = errors_until(&mut s, 7).await;
+    assert_eq!(again.len(), 1, "{again:?}");
+    assert_eq!(again[0]["error"], "episode_incomplete", "{again:?}");
+    assert_eq!(app.run(&run.id).await["episodes"], 0, "nothing stored");
+
     // Resending from the committed step count after a new begin completes it.
-    send(&mut s, json!({"type": "begin", "seq": 7, "episode": id})).await;
+    send(&mut s, json!({"type": "begin", "seq": 8, "episode": id})).await;
     for (k, j) in (1..4).enumerate() {
-        send(&mut s, step(8 + k as u64, &id, j, &e)).await;
+        send(&mut s, step(9 + k as u64, &id, j, &e)).await;
     }
-    send(&mut s, end(11, &id, &e, 4)).await;
-    wait_ack(&mut s, 11).await;
+    send(&mut s, end(12, &id, &e, 4)).await;
+    wait_ack(&mut s, 12).await;
     let stored = json_of(app.episode(&run.id, &id).await, 200).await;
     assert_eq!(f32_rows(&stored["states"]), f32_rows(&e["states"]));
     assert_eq!(f32s(&stored["costs"]), f32s(&e["costs"]));
