@@ -622,6 +622,27 @@ mod tests {
     use crate::hub::Hub;
     use futures::channel::mpsc;
 
+    #[test]
+    fn many_ledgers_keep_only_those_with_something_to_say() {
+        let mut conn = Connection::default();
+        let refused = Uuid::new_v4();
+        let outstanding = Uuid::new_v4();
+        conn.ledger(refused).refuse("step 3: a gap".into());
+        conn.ledger(outstanding).submitted();
+        for _ in 0..QUIET_LEDGERS_KEPT {
+            conn.ledger(Uuid::new_v4());
+        }
+        let ending = Uuid::new_v4();
+        conn.ledger(ending);
+        assert!(conn.ledger_for_end(ending).is_some());
+        assert_eq!(conn.ledgers.len(), 3, "the quiet ones are dropped");
+        assert!(
+            conn.ledger_for_end(refused)
+                .is_some_and(|l| l.lock().refused.is_some())
+        );
+        assert!(conn.ledgers.contains_key(&outstanding));
+    }
+
     fn frame(v: serde_json::Value) -> Result<Message, std::convert::Infallible> {
         Ok(Message::Text(v.to_string().into()))
     }
