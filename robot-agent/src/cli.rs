@@ -77,6 +77,10 @@ enum Command {
         /// '{"fit_start":"warm"}'.
         #[arg(long)]
         spec_patch: Option<String>,
+        /// Dribble only: evaluate (and keep) each iteration's policy on the 180° comparison
+        /// turn instead of random directions; the episodes it learns from are unchanged.
+        #[arg(long)]
+        eval_turn_180: bool,
     },
     /// Evaluates a controller; prints one JSON object.
     Eval {
@@ -167,6 +171,7 @@ pub fn main() -> anyhow::Result<()> {
             threads,
             save_policy,
             spec_patch,
+            eval_turn_180,
         } => {
             let config = ExperimentConfig {
                 task,
@@ -176,6 +181,7 @@ pub fn main() -> anyhow::Result<()> {
                 episodes_per_phase,
                 eval_episodes,
                 eval_seed,
+                eval_turn_180,
                 threads,
                 spec_patch: parse_patch(spec_patch.as_deref())?,
             };
@@ -213,17 +219,7 @@ pub fn main() -> anyhow::Result<()> {
             turn_180,
             spec_patch,
         } => {
-            let mut sim: Box<dyn tasks::Task> = if turn_180 {
-                anyhow::ensure!(
-                    task == "dribble",
-                    "--turn-180 applies only to --task dribble"
-                );
-                Box::new(tasks::dribble::Dribble::fixed_turn(std::f32::consts::PI))
-            } else {
-                tasks::by_name(&task).ok_or_else(|| {
-                    anyhow::anyhow!("unknown task {task:?}; known: {:?}", tasks::TASK_NAMES)
-                })?
-            };
+            let mut sim = tasks::for_evaluation(&task, turn_180)?;
             let seeds = start_seeds(seed, episodes);
             let evaluation = if controller == "hand-coded" {
                 evaluate_hand_coded(sim.as_mut(), &seeds)

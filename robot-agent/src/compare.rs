@@ -69,6 +69,7 @@ pub fn run(config: &CompareConfig) -> anyhow::Result<Vec<Row>> {
                         episodes_per_phase: Some(1),
                         eval_episodes: config.eval_episodes,
                         eval_seed: config.seed ^ 0xE7A1,
+                        eval_turn_180: false,
                         threads: 1,
                         spec_patch: None,
                     };

@@ -33,6 +33,8 @@ pub struct ExperimentConfig {
     pub eval_episodes: usize,
     /// Seed of the evaluation set (the same for every experiment that should be compared).
     pub eval_seed: u64,
+    /// Dribble only: the evaluation set is the 180° comparison turn, not random directions.
+    pub eval_turn_180: bool,
     /// Threads for the fits.
     pub threads: usize,
     /// A JSON merge patch (RFC 7396) applied to the task's spec, e.g.
@@ -153,6 +155,7 @@ pub fn run(
     let mut network = learner.fresh_network(&mut rng);
     let mut policy = GreedyPolicy::new(&spec, network.clone(), 0);
     let eval_seeds = start_seeds(config.eval_seed, config.eval_episodes);
+    let mut eval_task = tasks::for_evaluation(&config.task, config.eval_turn_180)?;
     let mut episodes: Vec<Episode> = Vec::new();
     let mut best: Option<BestPolicy> = None;
 
@@ -181,7 +184,7 @@ pub fn run(
 
         // ---- evaluation of the new greedy policy on the fixed starts -------------------
         let evaluation = (!eval_seeds.is_empty())
-            .then(|| evaluate_policy(task.as_mut(), &mut policy, &eval_seeds));
+            .then(|| evaluate_policy(eval_task.as_mut(), &mut policy, &eval_seeds));
         if let Some(e) = &evaluation {
             let better = best.as_ref().is_none_or(|b| {
                 (e.success_rate, -e.mean_cost_per_cycle)

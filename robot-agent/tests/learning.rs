@@ -18,6 +18,7 @@ fn learn(task: &str, iterations: u32, eval_episodes: usize) -> Vec<IterationRepo
         episodes_per_phase: None,
         eval_episodes,
         eval_seed: 1000,
+        eval_turn_180: false,
         threads: 1,
         spec_patch: None,
     };

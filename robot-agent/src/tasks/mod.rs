@@ -116,3 +116,46 @@ pub fn by_name(name: &str) -> Option<Box<dyn Task>> {
         _ => None,
     }
 }
+
+/// The task with this name as an evaluation runs it: its own starts, or with `turn_180`
+/// (dribble only) the 180° comparison turn in every episode.
+pub fn for_evaluation(name: &str, turn_180: bool) -> anyhow::Result<Box<dyn Task>> {
+    if turn_180 {
+        anyhow::ensure!(name == "dribble", "the 180° turn applies only to dribble");
+        return Ok(Box::new(dribble::Dribble::fixed_turn(std::f32::consts::PI)));
+    }
+    by_name(name).ok_or_else(|| anyhow::anyhow!("unknown task {name:?}; known: {TASK_NAMES:?}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_evaluation_turn_is_180_degrees_and_only_for_dribble() {
+        let mut turn = for_evaluation("dribble", true).unwrap();
+        for seed in 0..5 {
+            turn.reset(seed);
+            let heading_error = turn.trace_point().error;
+            assert!(
+                (heading_error - std::f32::consts::PI).abs() < 0.05,
+                "{heading_error}"
+            );
+        }
+        let mut own = for_evaluation("dribble", false).unwrap();
+        let errors: Vec<f32> = (0..5)
+            .map(|seed| {
+                own.reset(seed);
+                own.trace_point().error
+            })
+            .collect();
+        assert!(
+            errors
+                .iter()
+                .any(|e| (e - std::f32::consts::PI).abs() > 0.1),
+            "{errors:?}"
+        );
+        assert!(for_evaluation("pass", true).is_err());
+        assert!(for_evaluation("kick", false).is_err());
+    }
+}
