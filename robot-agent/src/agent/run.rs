@@ -93,12 +93,14 @@ fn check_robot_fits(robot: &dyn Robot, spec: &TaskSpec) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Appends the episode's id as one line with a single `write` (`writeln!` on a `File` writes
+/// the id and the newline separately, and a kill between the two ran two ids together).
 fn append_recorded_log(data_dir: &Path, id: uuid::Uuid) -> std::io::Result<()> {
     let mut f = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(data_dir.join("recorded.log"))?;
-    writeln!(f, "{id}")
+    f.write_all(format!("{id}\n").as_bytes())
 }
 
 /// Runs the agent until `shutdown`, `--episodes` or `--duration`; then sends the backlog (up
