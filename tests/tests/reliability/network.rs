@@ -143,14 +143,21 @@ fn resumes(records: &[(Vec<u8>, Vec<u8>)]) -> Resumes {
 async fn agents_behind_a_faulty_network_lose_nothing_and_resume_from_the_committed_step() {
     let seed = support::seed("network faults");
     let mut rng = support::rng(seed);
-    let server = Server::start(ServerOptions::default());
+    // The writer holds each group 20 ms before committing it, as a slower store would: the
+    // server acknowledges within about 2 ms otherwise, so a reset would rarely find steps of
+    // an episode still uncommitted, and the resume from the committed step would go untested.
+    let server = Server::start(ServerOptions {
+        failpoint: Some("writer-stall-ms=20".into()),
+        ..ServerOptions::default()
+    });
     let api = server.api();
     let (run, token) = api.quiet_run().await;
     let mut config = FaultConfig::new(rng.random());
     // Every connection is reset after its random time (or cut earlier), so the WebSocket
-    // agent reconnects many times while it streams.
+    // agent reconnects many times while it streams: an unhindered connection streams 300
+    // episodes (about 21,000 steps) in well under a second.
     config.reset_probability = 1.0;
-    config.reset_after_ms = 50..1500;
+    config.reset_after_ms = 20..400;
     config.cut_probability = 0.5;
     config.cut_after_bytes = 1..80_000;
     config.fragment_probability = 0.6;
@@ -159,9 +166,11 @@ async fn agents_behind_a_faulty_network_lose_nothing_and_resume_from_the_committ
         .await
         .expect("the fault proxy starts");
     let tmp = tempfile::tempdir().expect("a temporary directory");
-    let mut agents: Vec<AgentProcess> = [("net-ws", "ws"), ("net-http", "http")]
+    // The WebSocket agent records more episodes: each reconnect is a chance of a resume.
+    let plan = [("net-ws", "ws", "600"), ("net-http", "http", "300")];
+    let mut agents: Vec<AgentProcess> = plan
         .iter()
-        .map(|(name, transport)| {
+        .map(|(name, transport, episodes)| {
             let agent_seed = rng.random::<u32>().to_string();
             AgentProcess::new(
                 tmp.path(),
@@ -173,7 +182,7 @@ async fn agents_behind_a_faulty_network_lose_nothing_and_resume_from_the_committ
                     "--transport",
                     transport,
                     "--episodes",
-                    "300",
+                    episodes,
                     "--episodes-per-version",
                     "0",
                     "--drain-timeout",
@@ -217,9 +226,13 @@ async fn agents_behind_a_faulty_network_lose_nothing_and_resume_from_the_committ
     }
 
     let mut written = BTreeSet::new();
-    for a in &agents {
+    for (a, (name, _, episodes)) in agents.iter().zip(&plan) {
         let recorded = a.recorded_ids();
-        assert_eq!(recorded.len(), 300, "each agent records 300 episodes");
+        assert_eq!(
+            recorded.len().to_string(),
+            *episodes,
+            "{name} records its episodes"
+        );
         written.extend(recorded);
     }
     let support::Reconciliation {
