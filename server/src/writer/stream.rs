@@ -17,16 +17,17 @@ use crate::db::{episodes, runs};
 use crate::ingest;
 use crate::wire::EpisodeStatus;
 
-/// Most committed steps kept in memory (about 28 bytes each for a 5-dimensional state); past
-/// it the writer forgets every open episode (each is read again on its next message), so
+/// Most numbers kept in memory (4 bytes each; a step of a 5-dimensional state is 7): 16 MiB.
+/// Past it the writer forgets every open episode (each is read again on its next message), so
 /// abandoned streams cannot grow the writer's memory.
-const MAX_KEPT_STEPS: usize = 500_000;
+const MAX_KEPT_VALUES: usize = 4 << 20;
 
 /// The open episodes the writer has read or begun, with their committed steps.
 #[derive(Debug)]
 pub(super) struct OpenEpisodes {
     by_id: HashMap<String, Kept>,
-    steps: usize,
+    /// Numbers kept over all episodes.
+    values: usize,
     limit: usize,
 }
 
@@ -34,8 +35,8 @@ impl Default for OpenEpisodes {
     fn default() -> Self {
         Self {
             by_id: HashMap::new(),
-            steps: 0,
-            limit: MAX_KEPT_STEPS,
+            values: 0,
+            limit: MAX_KEPT_VALUES,
         }
     }
 }
@@ -71,6 +72,11 @@ impl Kept {
         self.actions.len() as u32
     }
 
+    /// The numbers it holds.
+    fn values(&self) -> usize {
+        self.states.len() + self.actions.len() + self.costs.len()
+    }
+
     fn push(&mut self, state: &[f32], action: u32, cost: f32) {
         self.states.extend_from_slice(state);
         self.actions.push(action);
@@ -91,34 +97,34 @@ impl OpenEpisodes {
     /// Forgets everything (after a transaction that was not committed).
     pub(super) fn forget_all(&mut self) {
         self.by_id.clear();
-        self.steps = 0;
+        self.values = 0;
     }
 
-    /// Forgets everything if more steps than the limit are kept (between groups only:
+    /// Forgets everything if more numbers than the limit are kept (between groups only:
     /// within one, what is kept includes rows of a batch not inserted yet).
     pub(super) fn trim(&mut self) {
-        if self.steps > self.limit {
+        if self.values > self.limit {
             self.forget_all();
         }
     }
 
     fn keep(&mut self, id: &str, kept: Kept) {
-        self.steps += kept.actions.len();
+        self.values += kept.values();
         if let Some(old) = self.by_id.insert(id.to_string(), kept) {
-            self.steps -= old.actions.len();
+            self.values -= old.values();
         }
     }
 
     fn push(&mut self, id: &str, s: &StepWrite) {
         if let Some(kept) = self.by_id.get_mut(id) {
             kept.push(&s.state, s.action, s.cost);
-            self.steps += 1;
+            self.values += s.state.len() + 2;
         }
     }
 
     fn take(&mut self, id: &str) -> Option<Kept> {
         let kept = self.by_id.remove(id)?;
-        self.steps -= kept.actions.len();
+        self.values -= kept.values();
         Some(kept)
     }
 }
@@ -619,9 +625,10 @@ mod tests {
     }
 
     #[test]
-    fn past_its_step_limit_the_writer_forgets_every_open_episode() {
+    fn past_its_limit_the_writer_forgets_every_open_episode() {
+        // Steps of a 2-dimensional state: 4 numbers each.
         let mut open = OpenEpisodes {
-            limit: 3,
+            limit: 12,
             ..OpenEpisodes::default()
         };
         let kept = |steps: u32| {
@@ -636,16 +643,16 @@ mod tests {
         open.keep("b", kept(2));
         open.trim();
         assert_eq!(
-            (open.by_id.len(), open.steps),
-            (2, 3),
+            (open.by_id.len(), open.values),
+            (2, 12),
             "replacing is not growth"
         );
         open.push("a", &step(1, 0.01));
         assert_eq!(open.take("b").map(|k| k.len()), Some(2));
-        assert_eq!(open.steps, 2);
+        assert_eq!(open.values, 8);
         open.keep("c", kept(2));
         open.trim();
         assert!(open.by_id.is_empty());
-        assert_eq!(open.steps, 0);
+        assert_eq!(open.values, 0);
     }
 }
