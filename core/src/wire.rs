@@ -34,4 +34,6 @@ pub use health::Health;
 pub use metrics::{MetricEntry, MetricList};
 pub use policies::{PolicyList, PolicySummary};
 pub use runs::{CreateRun, RunCreated, RunList, RunSummary, TrainerStatus};
-pub use ws::{AgentMessage, OpenEpisode, PolicyRef, ServerMessage, WS_PROTOCOL};
+pub use ws::{
+    AgentMessage, OpenEpisode, PolicyRef, ServerMessage, WS_PROTOCOL, WS_READ_BUFFER_BYTES,
+};

@@ -115,8 +115,8 @@ async fn connect(target: &Target, access: &RunAccess, i: usize) -> anyhow::Resul
     );
     let (mut socket, _) = tokio_tungstenite::connect_async_with_config(
         request,
-        // A robot's small read buffer, not tungstenite's 128 KiB zero-filled before every read.
-        Some(WebSocketConfig::default().read_buffer_size(4096)),
+        // A robot's small read buffer, not tungstenite's default.
+        Some(WebSocketConfig::default().read_buffer_size(qbatch_core::wire::WS_READ_BUFFER_BYTES)),
         true,
     )
     .await

@@ -6,6 +6,11 @@ use uuid::Uuid;
 /// The WebSocket protocol version both sides speak.
 pub const WS_PROTOCOL: u32 = 1;
 
+/// Bytes each side reads from its socket at a time. The protocol's messages are a few hundred
+/// bytes, and tungstenite zero-fills its read buffer (128 KiB by default) before every read:
+/// that default cost 15 % of the server's CPU with 200 streaming agents.
+pub const WS_READ_BUFFER_BYTES: usize = 4096;
+
 /// A message from an agent over the WebSocket (a JSON text frame, tagged by `type`).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]

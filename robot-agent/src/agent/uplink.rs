@@ -282,8 +282,9 @@ pub fn waiting(ctx: &SessionContext) -> u64 {
     ctx.outbox.len().map(|n| n as u64).unwrap_or(u64::MAX)
 }
 
-/// A small read buffer (the server's messages are a few hundred bytes, and tungstenite
-/// zero-fills its 128 KiB default before every read); no Nagle delay on the small steps.
+/// The protocol's small read buffer, not tungstenite's default (the connection also turns
+/// Nagle's delay off for the small steps).
 fn socket_config() -> tungstenite::protocol::WebSocketConfig {
-    tungstenite::protocol::WebSocketConfig::default().read_buffer_size(4096)
+    tungstenite::protocol::WebSocketConfig::default()
+        .read_buffer_size(qbatch_core::wire::WS_READ_BUFFER_BYTES)
 }

@@ -67,11 +67,6 @@ pub fn origin_allowed(headers: &HeaderMap) -> bool {
     authority.is_some_and(|a| a.eq_ignore_ascii_case(host))
 }
 
-/// Bytes read from a socket at a time. Agent messages are a few hundred bytes; tungstenite's
-/// default (128 KiB) is zero-filled before every read, which cost 15 % of the server's CPU with
-/// 200 streaming agents.
-const READ_BUFFER_BYTES: usize = 4096;
-
 /// Upgrade to the streaming protocol (the run's agent token, in the `Authorization` header).
 #[utoipa::path(get, path = "/api/runs/{id}/ws", tag = "episodes",
     params(("id" = String, Path, description = "run id")), security(("agent" = [])),
@@ -105,7 +100,7 @@ pub async fn upgrade(
     let limit = state.settings.limits.max_ws_message_bytes;
     let tracker = state.tracker.clone();
     Ok(ws
-        .read_buffer_size(READ_BUFFER_BYTES)
+        .read_buffer_size(crate::wire::WS_READ_BUFFER_BYTES)
         .max_message_size(limit)
         .max_frame_size(limit)
         .on_upgrade(move |socket| {

@@ -167,11 +167,12 @@ async fn agents_behind_a_faulty_network_lose_nothing_and_resume_from_the_committ
         .expect("the fault proxy starts");
     let tmp = tempfile::tempdir().expect("a temporary directory");
     // The WebSocket agent records more episodes: each reconnect is a chance of a resume.
-    let plan = [("net-ws", "ws", "600"), ("net-http", "http", "300")];
+    let plan = [("net-ws", "ws", 600usize), ("net-http", "http", 300)];
     let mut agents: Vec<AgentProcess> = plan
         .iter()
         .map(|(name, transport, episodes)| {
             let agent_seed = rng.random::<u32>().to_string();
+            let episodes = episodes.to_string();
             AgentProcess::new(
                 tmp.path(),
                 name,
@@ -182,7 +183,7 @@ async fn agents_behind_a_faulty_network_lose_nothing_and_resume_from_the_committ
                     "--transport",
                     transport,
                     "--episodes",
-                    episodes,
+                    &episodes,
                     "--episodes-per-version",
                     "0",
                     "--drain-timeout",
@@ -228,11 +229,7 @@ async fn agents_behind_a_faulty_network_lose_nothing_and_resume_from_the_committ
     let mut written = BTreeSet::new();
     for (a, (name, _, episodes)) in agents.iter().zip(&plan) {
         let recorded = a.recorded_ids();
-        assert_eq!(
-            recorded.len().to_string(),
-            *episodes,
-            "{name} records its episodes"
-        );
+        assert_eq!(recorded.len(), *episodes, "{name} records its episodes");
         written.extend(recorded);
     }
     let support::Reconciliation {
