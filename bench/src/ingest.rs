@@ -218,7 +218,7 @@ fn breakdown(bank: &EpisodeBank, n: usize, repeats: u32) -> anyhow::Result<Value
     let mut pack = Vec::new();
     for _ in 0..repeats.max(1) {
         let t = Instant::now();
-        let axum::Json(request) = axum::Json::<UploadRequest>::from_bytes(&bytes)
+        let request: UploadRequest = server::error::parse_json(&bytes)
             .map_err(|e| anyhow::anyhow!("the body does not parse: {e}"))?;
         parse.push(t.elapsed().as_secs_f64());
 

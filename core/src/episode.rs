@@ -1,5 +1,6 @@
 //! Stored episodes: a time-ordered trajectory of states, actions and costs.
 
+use crate::rows::Rows;
 use crate::spec::{TaskSpec, limits::MAX_EPISODE_STEPS};
 
 /// One episode: states `s_0 .. s_T` (flat, `T + 1` rows of `state_dim`), actions
@@ -38,22 +39,19 @@ impl Episode {
     /// every number finite, every action index in the action set.
     pub fn new(
         spec: &TaskSpec,
-        states: Vec<Vec<f32>>,
+        states: Rows,
         actions: Vec<u32>,
         costs: Vec<f32>,
         terminal: bool,
     ) -> Result<Self, EpisodeError> {
         let dim = spec.state_dim();
-        for (j, s) in states.iter().enumerate() {
-            if s.len() != dim {
-                return Err(err(
-                    format!("states[{j}]"),
-                    format!("must have the state size {dim}, got {}", s.len()),
-                ));
-            }
+        if let Some((j, width)) = states.first_row_not_of_width(dim) {
+            return Err(err(
+                format!("states[{j}]"),
+                format!("must have the state size {dim}, got {width}"),
+            ));
         }
-        let flat = states.into_iter().flatten().collect();
-        Self::from_flat(spec, flat, actions, costs, terminal)
+        Self::from_flat(spec, states.into_values(), actions, costs, terminal)
     }
 
     /// Like [`Episode::new`], with the states already flattened row by row.
@@ -182,7 +180,7 @@ mod tests {
         actions: Vec<u32>,
         costs: Vec<f32>,
     ) -> Result<Episode, EpisodeError> {
-        Episode::new(&presets::rotate(), states, actions, costs, false)
+        Episode::new(&presets::rotate(), states.into(), actions, costs, false)
     }
 
     #[test]

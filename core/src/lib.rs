@@ -7,7 +7,8 @@
 //! Layout:
 //! - [`spec`]: task specs (state bounds, actions, network, γ, rule, K, E, hints), validated once;
 //!   [`presets`]: the paper's three tasks as data.
-//! - [`episode`]: stored episodes, validated against a spec.
+//! - [`episode`]: stored episodes, validated against a spec; [`rows`]: their states as read
+//!   from JSON, flat.
 //! - [`mlp`], [`activation`]: the Q-network; [`kernel`]: the fast batched f32 passes;
 //!   [`linalg`]: the f64 faer reference they are checked against.
 //! - [`rprop`]: full-batch iRprop⁻; [`fit`]: one E-epoch fit.
@@ -30,6 +31,7 @@ pub mod linalg;
 pub mod mlp;
 pub mod policy;
 pub mod presets;
+pub mod rows;
 pub mod rprop;
 pub mod scaling;
 pub mod spec;
@@ -43,5 +45,6 @@ pub use fitted_q::{FitOptions, FittedQ, PhaseOutcome};
 pub use greedy::GreedyPolicy;
 pub use mlp::Mlp;
 pub use policy::{PolicyDocument, PolicyError};
+pub use rows::Rows;
 pub use spec::{SpecError, TaskSpec};
 pub use targets::UpdateRule;

@@ -10,11 +10,13 @@
 
 use std::time::Duration;
 
-use axum::extract::rejection::JsonRejection;
+use axum::body::Bytes;
+use axum::extract::rejection::{BytesRejection, JsonRejection};
 use axum::extract::{FromRequest, Request};
-use axum::http::{HeaderValue, StatusCode, header};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
+use serde::de::DeserializeOwned;
 
 /// An API error; each variant has one status code.
 #[derive(Debug, thiserror::Error)]
@@ -161,21 +163,68 @@ impl IntoResponse for ApiError {
 
 /// A JSON body extractor whose rejection is the [`ApiError`] envelope, so malformed JSON,
 /// a wrong content type or an oversized body get the same error shape as everything else.
+///
+/// The body is parsed with plain `serde_json` first. Only a body that fails is parsed again
+/// through `axum::Json`, whose path tracking names the offending field in the error but costs
+/// about a third of the parse time of an episode upload.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct ApiJson<T>(pub T);
 
 impl<S, T> FromRequest<S> for ApiJson<T>
 where
-    axum::Json<T>: FromRequest<S, Rejection = JsonRejection>,
+    T: DeserializeOwned,
     S: Send + Sync,
 {
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
-        match axum::Json::<T>::from_request(req, state).await {
-            Ok(axum::Json(value)) => Ok(Self(value)),
-            Err(rejection) => Err(from_json_rejection(rejection)),
+        if !has_json_content_type(req.headers()) {
+            return Err(ApiError::UnsupportedMediaType(
+                "expected Content-Type: application/json".into(),
+            ));
         }
+        let bytes = Bytes::from_request(req, state)
+            .await
+            .map_err(from_bytes_rejection)?;
+        parse_json(&bytes).map(Self)
+    }
+}
+
+/// Parses a JSON request body as [`ApiJson`] does: plain `serde_json`, and on failure again with
+/// path tracking for an error that names the field.
+pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
+    if let Ok(value) = serde_json::from_slice(bytes) {
+        return Ok(value);
+    }
+    axum::Json::<T>::from_bytes(bytes)
+        .map(|axum::Json(value)| value)
+        .map_err(from_json_rejection)
+}
+
+/// `application/json` or an `application/*+json` type, as `axum::Json` accepts.
+fn has_json_content_type(headers: &HeaderMap) -> bool {
+    let Some(value) = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+    else {
+        return false;
+    };
+    let essence = value.split(';').next().unwrap_or("").trim();
+    let Some((kind, subtype)) = essence.split_once('/') else {
+        return false;
+    };
+    kind.eq_ignore_ascii_case("application")
+        && (subtype.eq_ignore_ascii_case("json") || subtype.to_ascii_lowercase().ends_with("+json"))
+}
+
+fn from_bytes_rejection(rejection: BytesRejection) -> ApiError {
+    if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        return ApiError::TooLarge("the request body is over the size limit".into());
+    }
+    ApiError::Invalid {
+        code: "invalid_json",
+        field: None,
+        detail: rejection.body_text(),
     }
 }
 
@@ -186,27 +235,15 @@ impl<T: Serialize> IntoResponse for ApiJson<T> {
 }
 
 fn from_json_rejection(rejection: JsonRejection) -> ApiError {
-    let text = rejection.body_text();
-    if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
-        return ApiError::TooLarge("the request body is over the size limit".into());
-    }
-    match rejection {
-        JsonRejection::MissingJsonContentType(_) => {
-            ApiError::UnsupportedMediaType("expected Content-Type: application/json".into())
-        }
-        JsonRejection::JsonDataError(_) => {
-            let detail = strip_prefix(&text);
-            ApiError::Invalid {
-                code: "invalid_json",
-                field: serde_path(&detail),
-                detail,
-            }
-        }
-        _ => ApiError::Invalid {
-            code: "invalid_json",
-            field: None,
-            detail: strip_prefix(&text),
-        },
+    let detail = strip_prefix(&rejection.body_text());
+    let field = match rejection {
+        JsonRejection::JsonDataError(_) => serde_path(&detail),
+        _ => None,
+    };
+    ApiError::Invalid {
+        code: "invalid_json",
+        field,
+        detail,
     }
 }
 
@@ -244,6 +281,22 @@ mod tests {
             Some("episodes[0].actions[2]".into())
         );
         assert_eq!(serde_path("missing field `episodes` at line 1"), None);
+    }
+
+    #[test]
+    fn json_content_types_are_told_from_others() {
+        let with = |value: &str| {
+            let mut headers = HeaderMap::new();
+            headers.insert(header::CONTENT_TYPE, HeaderValue::from_str(value).unwrap());
+            has_json_content_type(&headers)
+        };
+        assert!(with("application/json"));
+        assert!(with("Application/JSON; charset=utf-8"));
+        assert!(with("application/problem+json"));
+        assert!(!with("text/json"));
+        assert!(!with("application/jsonp"));
+        assert!(!with("text/plain"));
+        assert!(!has_json_content_type(&HeaderMap::new()));
     }
 
     #[test]

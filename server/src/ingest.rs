@@ -232,7 +232,7 @@ mod tests {
     fn upload() -> EpisodeUpload {
         EpisodeUpload {
             id: Uuid::new_v4(),
-            states: vec![vec![1.0, 0.0], vec![0.9, 0.5], vec![0.8, 0.5]],
+            states: vec![vec![1.0, 0.0], vec![0.9, 0.5], vec![0.8, 0.5]].into(),
             actions: vec![1, 2],
             costs: vec![0.01, 0.01],
             terminal: false,

@@ -372,7 +372,7 @@ mod tests {
                         ]
                     })
                     .collect();
-                Episode::new(&spec, states, vec![1; 10], vec![0.01; 10], false).unwrap()
+                Episode::new(&spec, states.into(), vec![1; 10], vec![0.01; 10], false).unwrap()
             })
             .collect();
         let mut learner = FittedQ::new(&spec, FitOptions { threads: 1 });

@@ -3,6 +3,8 @@
 use serde::{Deserialize, Serialize};
 use uuid::Uuid;
 
+use crate::rows::Rows;
+
 /// One episode as uploaded: what the agent records (and keeps in its outbox) and the server
 /// validates and stores.
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
@@ -15,7 +17,8 @@ pub struct EpisodeUpload {
     )]
     pub id: Uuid,
     /// States `s_0 .. s_T`, each of the spec's state size.
-    pub states: Vec<Vec<f32>>,
+    #[cfg_attr(feature = "openapi", schema(value_type = Vec<Vec<f32>>))]
+    pub states: Rows,
     /// Action indices `a_0 .. a_{T-1}`.
     pub actions: Vec<u32>,
     /// Costs `c_1 .. c_T`.
@@ -145,7 +148,7 @@ mod tests {
     fn an_upload_serializes_every_field_and_reads_back_equal() {
         let upload = EpisodeUpload {
             id: Uuid::nil(),
-            states: vec![vec![0.0, 1.0], vec![0.5, 0.25]],
+            states: vec![vec![0.0, 1.0], vec![0.5, 0.25]].into(),
             actions: vec![1],
             costs: vec![0.01],
             terminal: false,

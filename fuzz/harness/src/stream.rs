@@ -308,7 +308,7 @@ impl<'a> Connection<'a> {
         }
         let upload = EpisodeUpload {
             id: new.id.parse().expect("the id is a UUID"),
-            states: (0..=e.len()).map(|j| e.state(j).to_vec()).collect(),
+            states: (0..=e.len()).map(|j| e.state(j)).collect(),
             actions: e.actions().to_vec(),
             costs: e.costs().to_vec(),
             terminal: e.terminal(),

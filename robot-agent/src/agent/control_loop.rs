@@ -10,8 +10,8 @@
 
 use std::time::{Duration, Instant};
 
-use qbatch_core::GreedyPolicy;
 use qbatch_core::greedy::Explorer;
+use qbatch_core::{GreedyPolicy, Rows};
 use rand::Rng;
 use tokio::time::{Interval, MissedTickBehavior};
 use uuid::Uuid;
@@ -115,7 +115,7 @@ pub async fn run_episode<R: Rng>(
     pacer.restart();
     let mut record = EpisodeUpload {
         id: Uuid::new_v4(),
-        states: Vec::with_capacity(max_steps + 1),
+        states: Rows::with_capacity(max_steps + 1, robot.spec().state_dim()),
         actions: Vec::with_capacity(max_steps),
         costs: Vec::with_capacity(max_steps),
         terminal: false,
@@ -139,7 +139,7 @@ pub async fn run_episode<R: Rng>(
             trace.push(row);
         }
         let transition = robot.act(action);
-        record.states.push(state);
+        record.states.push(&state);
         record.actions.push(action as u32);
         record.costs.push(transition.cost);
         if transition.terminal {
@@ -147,7 +147,7 @@ pub async fn run_episode<R: Rng>(
             break;
         }
     }
-    record.states.push(robot.observe());
+    record.states.push(&robot.observe());
     if let Some(row) = robot.trace_row() {
         trace.push(row);
     }

@@ -190,7 +190,7 @@ where
                         seq,
                         episode: episode.id,
                         index: index as u32,
-                        state: episode.states[index].clone(),
+                        state: episode.states.row(index).to_vec(),
                         action: episode.actions[index],
                         cost: episode.costs[index],
                     }))
@@ -201,7 +201,11 @@ where
                 sink.feed(encode(&AgentMessage::End {
                     seq,
                     episode: episode.id,
-                    final_state: episode.states.last().cloned().unwrap_or_default(),
+                    final_state: episode
+                        .states
+                        .last()
+                        .map(<[f32]>::to_vec)
+                        .unwrap_or_default(),
                     terminal: episode.terminal,
                     success: episode.success,
                     trace: episode.trace.clone(),
