@@ -1,6 +1,8 @@
 //! The `episodes` table (stored episodes) and the `open_episodes` / `open_steps` tables
 //! (episodes being streamed over the WebSocket).
 
+use std::collections::{HashMap, HashSet};
+
 use anyhow::{Context, anyhow};
 use qbatch_core::{Episode, TaskSpec};
 use sqlx::sqlite::SqliteRow;
@@ -41,6 +43,36 @@ pub async fn find(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option
     .transpose()
 }
 
+/// The stored episodes among `ids` (in any run), by id: one query for a whole upload.
+pub async fn find_many(
+    e: impl SqliteExecutor<'_>,
+    ids: &[&str],
+) -> anyhow::Result<HashMap<String, Known>> {
+    if ids.is_empty() {
+        return Ok(HashMap::new());
+    }
+    let mut query = sqlx::QueryBuilder::new(
+        "SELECT id, run_id, idx, digest, steps FROM episodes WHERE id IN (",
+    );
+    let mut list = query.separated(", ");
+    for id in ids {
+        list.push_bind(*id);
+    }
+    query.push(")");
+    let rows = query.build().fetch_all(e).await?;
+    rows.iter()
+        .map(|r| {
+            let known = Known {
+                run_id: r.try_get("run_id")?,
+                index: r.try_get::<i64, _>("idx")? as u64,
+                digest: r.try_get("digest")?,
+                steps: r.try_get::<i64, _>("steps")? as u64,
+            };
+            Ok((r.try_get("id")?, known))
+        })
+        .collect()
+}
+
 /// Stores a validated episode at `index` of the run.
 pub async fn insert(
     e: impl SqliteExecutor<'_>,
@@ -48,31 +80,57 @@ pub async fn insert(
     index: u64,
     ep: &NewEpisode,
 ) -> anyhow::Result<()> {
-    let trace = ep.trace.as_ref().map(serde_json::to_string).transpose()?;
-    let cost_sum: f64 = ep.episode.costs().iter().map(|&c| f64::from(c)).sum();
-    sqlx::query(&format!(
+    insert_many(e, run_id, index, &[ep]).await
+}
+
+/// Stores validated episodes at `first_index`, `first_index + 1`, ... of the run with one
+/// statement (at most [`EPISODES_PER_INSERT`]).
+pub async fn insert_many(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+    first_index: u64,
+    eps: &[&NewEpisode],
+) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        (1..=EPISODES_PER_INSERT).contains(&eps.len()),
+        "{} episodes in one insert",
+        eps.len()
+    );
+    let mut insert = sqlx::QueryBuilder::new(
         "INSERT INTO episodes (id, run_id, idx, digest, steps, state_dim, states, actions, costs,
-             terminal, policy_version, success, trace, cost_sum, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, {NOW})"
-    ))
-    .bind(&ep.id)
-    .bind(run_id)
-    .bind(index as i64)
-    .bind(&ep.digest[..])
-    .bind(ep.episode.len() as i64)
-    .bind(ep.episode.state_dim() as i64)
-    .bind(pack_f32(ep.episode.states()))
-    .bind(pack_u32(ep.episode.actions()))
-    .bind(pack_f32(ep.episode.costs()))
-    .bind(ep.episode.terminal())
-    .bind(ep.policy_version.map(|v| v as i64))
-    .bind(ep.success)
-    .bind(trace)
-    .bind(cost_sum)
-    .execute(e)
-    .await?;
+             terminal, policy_version, success, trace, cost_sum, created_at) ",
+    );
+    let traces = eps
+        .iter()
+        .map(|ep| ep.trace.as_ref().map(serde_json::to_string).transpose())
+        .collect::<Result<Vec<_>, _>>()?;
+    insert.push_values(
+        eps.iter().zip(traces).enumerate(),
+        |mut row, (k, (ep, trace))| {
+            let cost_sum: f64 = ep.episode.costs().iter().map(|&c| f64::from(c)).sum();
+            row.push_bind(ep.id.as_str())
+                .push_bind(run_id)
+                .push_bind((first_index + k as u64) as i64)
+                .push_bind(&ep.digest[..])
+                .push_bind(ep.episode.len() as i64)
+                .push_bind(ep.episode.state_dim() as i64)
+                .push_bind(pack_f32(ep.episode.states()))
+                .push_bind(pack_u32(ep.episode.actions()))
+                .push_bind(pack_f32(ep.episode.costs()))
+                .push_bind(ep.episode.terminal())
+                .push_bind(ep.policy_version.map(|v| v as i64))
+                .push_bind(ep.success)
+                .push_bind(trace)
+                .push_bind(cost_sum)
+                .push(NOW);
+        },
+    );
+    insert.build().execute(e).await?;
     Ok(())
 }
+
+/// Most episodes [`insert_many`] takes (14 parameters each, far under SQLite's limit).
+pub const EPISODES_PER_INSERT: usize = 64;
 
 fn summary(r: &SqliteRow) -> anyhow::Result<EpisodeSummary> {
     let steps = r.try_get::<i64, _>("steps")? as u64;
@@ -261,6 +319,21 @@ pub async fn open_find(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<O
         })
     })
     .transpose()
+}
+
+/// The ids among `ids` of episodes being streamed: one query for a whole upload.
+pub async fn open_ids(e: impl SqliteExecutor<'_>, ids: &[&str]) -> anyhow::Result<HashSet<String>> {
+    if ids.is_empty() {
+        return Ok(HashSet::new());
+    }
+    let mut query = sqlx::QueryBuilder::new("SELECT id FROM open_episodes WHERE id IN (");
+    let mut list = query.separated(", ");
+    for id in ids {
+        list.push_bind(*id);
+    }
+    query.push(")");
+    let rows = query.build().fetch_all(e).await?;
+    rows.iter().map(|r| Ok(r.try_get("id")?)).collect()
 }
 
 /// Opens an episode.

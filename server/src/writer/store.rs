@@ -37,6 +37,11 @@ pub(super) async fn check_version(
     let latest = policies::latest_version(&mut *conn, run_id)
         .await
         .map_err(db_err)?;
+    version_check(v, latest, field)
+}
+
+/// Refuses version `v` when the run's newest published version is `latest`.
+fn version_check(v: u64, latest: Option<u64>, field: &str) -> Result<(), WriteError> {
     if v == 0 || latest.is_none_or(|l| v > l) {
         return Err(WriteError::invalid(
             "invalid_episode",
@@ -51,17 +56,34 @@ pub(super) async fn check_version(
 }
 
 /// Stores uploaded episodes in order; answers each one's status (stored or duplicate).
+///
+/// The lookups are made once for the whole upload (which ids are stored, which are being
+/// streamed, the newest policy version) and the new episodes are inserted in multi-row
+/// statements: a statement costs about as much as an episode's row, so per-episode lookups
+/// would cost more than the inserts.
 pub(super) async fn store_episodes(
     conn: &mut SqliteConnection,
     run_id: &str,
     eps: Vec<NewEpisode>,
 ) -> Result<Vec<EpisodeStatus>, WriteError> {
-    let mut next = episode_count(conn, run_id).await?;
+    let first = episode_count(conn, run_id).await?;
+    let ids: Vec<&str> = eps.iter().map(|e| e.id.as_str()).collect();
+    let mut known = episodes::find_many(&mut *conn, &ids)
+        .await
+        .map_err(db_err)?;
+    let streamed = episodes::open_ids(&mut *conn, &ids).await.map_err(db_err)?;
+    let latest = if eps.iter().any(|e| e.policy_version.is_some()) {
+        policies::latest_version(&mut *conn, run_id)
+            .await
+            .map_err(db_err)?
+    } else {
+        None
+    };
     let mut statuses = Vec::with_capacity(eps.len());
-    let (mut stored, mut transitions) = (0u64, 0u64);
+    let mut new = Vec::with_capacity(eps.len());
     for (i, ep) in eps.iter().enumerate() {
         let field = format!("episodes[{i}].id");
-        if let Some(known) = episodes::find(&mut *conn, &ep.id).await.map_err(db_err)? {
+        if let Some(known) = known.get(&ep.id) {
             if known.run_id != run_id {
                 return Err(WriteError::conflict(
                     field.clone(),
@@ -84,11 +106,7 @@ pub(super) async fn store_episodes(
             });
             continue;
         }
-        if episodes::open_find(&mut *conn, &ep.id)
-            .await
-            .map_err(db_err)?
-            .is_some()
-        {
+        if streamed.contains(&ep.id) {
             return Err(WriteError::conflict(
                 field.clone(),
                 format!(
@@ -97,27 +115,36 @@ pub(super) async fn store_episodes(
                 ),
             ));
         }
-        check_version(
-            conn,
-            run_id,
-            ep.policy_version,
-            &format!("episodes[{i}].policy_version"),
-        )
-        .await?;
-        episodes::insert(&mut *conn, run_id, next, ep)
-            .await
-            .map_err(db_err)?;
+        if let Some(v) = ep.policy_version {
+            version_check(v, latest, &format!("episodes[{i}].policy_version"))?;
+        }
+        let index = first + new.len() as u64;
+        // A repeat of this id later in the same upload is a duplicate of this one.
+        known.insert(
+            ep.id.clone(),
+            episodes::Known {
+                run_id: run_id.to_string(),
+                index,
+                digest: ep.digest.to_vec(),
+                steps: ep.episode.len() as u64,
+            },
+        );
         statuses.push(EpisodeStatus {
             id: ep.id.clone(),
             status: "stored".into(),
-            index: next,
+            index,
         });
-        next += 1;
-        stored += 1;
-        transitions += ep.episode.len() as u64;
+        new.push(ep);
     }
-    if stored > 0 {
-        runs::add_counts(&mut *conn, run_id, stored, transitions)
+    for (k, chunk) in new.chunks(episodes::EPISODES_PER_INSERT).enumerate() {
+        let at = first + (k * episodes::EPISODES_PER_INSERT) as u64;
+        episodes::insert_many(&mut *conn, run_id, at, chunk)
+            .await
+            .map_err(db_err)?;
+    }
+    if !new.is_empty() {
+        let transitions = new.iter().map(|e| e.episode.len() as u64).sum();
+        runs::add_counts(&mut *conn, run_id, new.len() as u64, transitions)
             .await
             .map_err(db_err)?;
     }

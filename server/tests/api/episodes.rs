@@ -128,3 +128,42 @@ async fn an_episode_id_of_another_run_is_a_conflict() {
     .await;
     assert_error(app.upload(&b.id, &b.token, &[e]).await, 409, "conflict").await;
 }
+
+#[tokio::test]
+async fn a_large_upload_is_stored_in_order_and_a_repeated_id_in_it_is_a_duplicate() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 1000}))
+        .await;
+    // More episodes than one insert statement takes, with episode 7 sent again at the end.
+    let mut eps: Vec<_> = (0..150).map(|k| episode(2 + k % 4, k as u32)).collect();
+    eps.push(eps[7].clone());
+    let v = json_of(app.upload(&run.id, &run.token, &eps).await, 200).await;
+    assert_eq!(v["stored"], 150);
+    assert_eq!(v["duplicates"], 1);
+    assert_eq!(v["episodes"][150]["status"], "duplicate");
+    assert_eq!(v["episodes"][150]["index"], 7);
+    let summary = app.run(&run.id).await;
+    assert_eq!(summary["episodes"], 150);
+    let steps: usize = (0..150).map(|k| 2 + k % 4).sum();
+    assert_eq!(summary["transitions"], steps);
+    for k in [0, 63, 64, 127, 128, 149] {
+        let id = eps[k]["id"].as_str().unwrap();
+        let full = json_of(app.episode(&run.id, id).await, 200).await;
+        assert_eq!(full["index"], k, "episode {k}");
+        assert_eq!(f32_rows(&full["states"]), f32_rows(&eps[k]["states"]));
+    }
+
+    // The same id twice with different content in one upload is refused whole.
+    let fresh = episode(3, 500);
+    let mut changed = fresh.clone();
+    changed["costs"][0] = json!(0.5);
+    let v = assert_error(
+        app.upload(&run.id, &run.token, &[fresh, changed]).await,
+        409,
+        "conflict",
+    )
+    .await;
+    assert_eq!(v["field"], "episodes[1].id");
+    assert_eq!(app.run(&run.id).await["episodes"], 150);
+}
