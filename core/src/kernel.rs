@@ -545,42 +545,41 @@ fn forward_block<S: Simd, const C: usize>(
     }
 }
 
-/// The coefficients of the rational tanh, shared by the scalar and the vector versions
-/// (written as published, hence more digits than an f32 holds).
+/// The coefficients of the rational tanh, shared by the scalar and the vector versions:
+/// `tanh(x) ≈ x·P(x²)/Q(x²)` on `[−CLAMP, CLAMP]`, P of degree 4 and Q of degree 3 (with
+/// `Q(0) = 1`), a minimax fit of the absolute error computed for this kernel by
+/// `bench/scripts/fit_tanh.py`. Its error in f32 is at most 5e-7, against about 1e-7 for the
+/// degree-(13, 6) fit Eigen and XLA use, for two fewer operations per tanh (15 against 17): the
+/// tanh is half the arithmetic of the target computation and a fifth of a fit.
 #[allow(clippy::excessive_precision)]
 mod tanh_coefficients {
-    pub const CLAMP: f32 = 7.998_811_7;
-    pub const A1: f32 = 4.893_524_6e-3;
-    pub const A3: f32 = 6.372_619_3e-4;
-    pub const A5: f32 = 1.485_722_4e-5;
-    pub const A7: f32 = 5.122_297e-8;
-    pub const A9: f32 = -8.604_671_5e-11;
-    pub const A11: f32 = 2.000_188e-13;
-    pub const A13: f32 = -2.760_768_5e-16;
-    pub const B0: f32 = 4.893_525_2e-3;
-    pub const B2: f32 = 2.268_434_7e-3;
-    pub const B4: f32 = 1.185_347_1e-4;
-    pub const B6: f32 = 1.198_258_4e-6;
+    pub const CLAMP: f32 = 8.0;
+    pub const P0: f32 = 9.999_990_650_845_238_5e-1;
+    pub const P1: f32 = 1.269_978_527_888_138_7e-1;
+    pub const P2: f32 = 2.684_498_630_817_554_9e-3;
+    pub const P3: f32 = 7.083_472_854_188_447_9e-6;
+    pub const P4: f32 = -6.020_030_987_975_538_7e-9;
+    pub const Q1: f32 = 4.603_277_803_161_515_1e-1;
+    pub const Q2: f32 = 2.279_740_545_453_629_7e-2;
+    pub const Q3: f32 = 1.952_994_944_308_566_0e-4;
 }
 
-/// tanh as a rational function that vectorises (the libm call does not); accurate to a few
-/// f32 ulps over the whole line (the constants are the minimax fit used by Eigen and XLA).
-/// Plain multiplies and adds, not `mul_add`, which is a slow library call on baseline x86-64.
+/// tanh as a rational function that vectorises (the libm call does not); absolute error at most
+/// 5e-7 over the whole line. Plain multiplies and adds, not `mul_add`, which is a slow library
+/// call on baseline x86-64.
 #[inline(always)]
 pub fn fast_tanh(x: f32) -> f32 {
     use tanh_coefficients::*;
     let x = x.clamp(-CLAMP, CLAMP);
     let x2 = x * x;
-    let p = x2 * A13 + A11;
-    let p = x2 * p + A9;
-    let p = x2 * p + A7;
-    let p = x2 * p + A5;
-    let p = x2 * p + A3;
-    let p = x2 * p + A1;
+    let p = x2 * P4 + P3;
+    let p = x2 * p + P2;
+    let p = x2 * p + P1;
+    let p = x2 * p + P0;
     let p = x * p;
-    let q = x2 * B6 + B4;
-    let q = x2 * q + B2;
-    let q = x2 * q + B0;
+    let q = x2 * Q3 + Q2;
+    let q = x2 * q + Q1;
+    let q = x2 * q + 1.0;
     p / q
 }
 
@@ -595,7 +594,7 @@ mod tests {
             let x = i as f32 * 1e-3;
             worst = worst.max((fast_tanh(x) - x.tanh()).abs());
         }
-        assert!(worst < 2e-6, "worst error {worst}");
+        assert!(worst < 6e-7, "worst error {worst}");
     }
 
     #[test]

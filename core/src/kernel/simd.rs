@@ -382,22 +382,20 @@ mod x86 {
     }
 }
 
-/// Vector tanh: the same rational minimax fit as [`crate::kernel::fast_tanh`].
+/// Vector tanh: the same rational fit as [`crate::kernel::fast_tanh`].
 #[inline(always)]
 pub fn tanh<S: Simd>(s: S, x: S::V) -> S::V {
     use super::tanh_coefficients::*;
     let x = s.min(s.max(x, s.splat(-CLAMP)), s.splat(CLAMP));
     let x2 = s.mul(x, x);
-    let p = s.fma(x2, s.splat(A13), s.splat(A11));
-    let p = s.fma(x2, p, s.splat(A9));
-    let p = s.fma(x2, p, s.splat(A7));
-    let p = s.fma(x2, p, s.splat(A5));
-    let p = s.fma(x2, p, s.splat(A3));
-    let p = s.fma(x2, p, s.splat(A1));
+    let p = s.fma(x2, s.splat(P4), s.splat(P3));
+    let p = s.fma(x2, p, s.splat(P2));
+    let p = s.fma(x2, p, s.splat(P1));
+    let p = s.fma(x2, p, s.splat(P0));
     let p = s.mul(x, p);
-    let q = s.fma(x2, s.splat(B6), s.splat(B4));
-    let q = s.fma(x2, q, s.splat(B2));
-    let q = s.fma(x2, q, s.splat(B0));
+    let q = s.fma(x2, s.splat(Q3), s.splat(Q2));
+    let q = s.fma(x2, q, s.splat(Q1));
+    let q = s.fma(x2, q, s.splat(1.0));
     s.div(p, q)
 }
 
