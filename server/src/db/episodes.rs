@@ -80,37 +80,35 @@ pub async fn insert(
     index: u64,
     ep: &NewEpisode,
 ) -> anyhow::Result<()> {
-    insert_many(e, run_id, index, &[ep]).await
+    insert_many(e, &[(run_id, index, ep)]).await
 }
 
-/// Stores validated episodes at `first_index`, `first_index + 1`, ... of the run with one
-/// statement (at most [`EPISODES_PER_INSERT`]).
+/// Stores validated episodes, each with its run and index, with one statement (at most
+/// [`EPISODES_PER_INSERT`]).
 pub async fn insert_many(
     e: impl SqliteExecutor<'_>,
-    run_id: &str,
-    first_index: u64,
-    eps: &[&NewEpisode],
+    rows: &[(&str, u64, &NewEpisode)],
 ) -> anyhow::Result<()> {
     anyhow::ensure!(
-        (1..=EPISODES_PER_INSERT).contains(&eps.len()),
+        (1..=EPISODES_PER_INSERT).contains(&rows.len()),
         "{} episodes in one insert",
-        eps.len()
+        rows.len()
     );
     let mut insert = sqlx::QueryBuilder::new(
         "INSERT INTO episodes (id, run_id, idx, digest, steps, state_dim, states, actions, costs,
              terminal, policy_version, success, trace, cost_sum, created_at) ",
     );
-    let traces = eps
+    let traces = rows
         .iter()
-        .map(|ep| ep.trace.as_ref().map(serde_json::to_string).transpose())
+        .map(|(_, _, ep)| ep.trace.as_ref().map(serde_json::to_string).transpose())
         .collect::<Result<Vec<_>, _>>()?;
     insert.push_values(
-        eps.iter().zip(traces).enumerate(),
-        |mut row, (k, (ep, trace))| {
+        rows.iter().zip(traces),
+        |mut row, (&(run_id, index, ep), trace)| {
             let cost_sum: f64 = ep.episode.costs().iter().map(|&c| f64::from(c)).sum();
             row.push_bind(ep.id.as_str())
                 .push_bind(run_id)
-                .push_bind((first_index + k as u64) as i64)
+                .push_bind(index as i64)
                 .push_bind(&ep.digest[..])
                 .push_bind(ep.episode.len() as i64)
                 .push_bind(ep.episode.state_dim() as i64)

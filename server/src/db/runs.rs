@@ -1,5 +1,7 @@
 //! The `runs` table: specs, seeds, token digests, counts and the trainer's state.
 
+use std::collections::HashMap;
+
 use anyhow::Context;
 use qbatch_core::TaskSpec;
 use sqlx::sqlite::SqliteRow;
@@ -152,6 +154,31 @@ pub async fn set_trainer_state(
         .execute(e)
         .await?;
     Ok(())
+}
+
+/// The stored episode count of each of `ids` that is a run, by id: one query for a batch.
+pub async fn episode_counts(
+    e: impl SqliteExecutor<'_>,
+    ids: &[&str],
+) -> anyhow::Result<HashMap<String, u64>> {
+    if ids.is_empty() {
+        return Ok(HashMap::new());
+    }
+    let mut query = sqlx::QueryBuilder::new("SELECT id, episode_count FROM runs WHERE id IN (");
+    let mut list = query.separated(", ");
+    for id in ids {
+        list.push_bind(*id);
+    }
+    query.push(")");
+    let rows = query.build().fetch_all(e).await?;
+    rows.iter()
+        .map(|r| {
+            Ok((
+                r.try_get("id")?,
+                r.try_get::<i64, _>("episode_count")? as u64,
+            ))
+        })
+        .collect()
 }
 
 /// Adds stored episodes and transitions to the run's counts.

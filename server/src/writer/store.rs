@@ -1,6 +1,8 @@
 //! The writes that are not streaming: uploaded episodes and published iterations, and the
 //! lookups they share with the streamed ones.
 
+use std::collections::{HashMap, HashSet};
+
 use sqlx::SqliteConnection;
 
 use super::{Publication, WriteError};
@@ -55,100 +57,192 @@ fn version_check(v: u64, latest: Option<u64>, field: &str) -> Result<(), WriteEr
     Ok(())
 }
 
+/// One upload: the run and its validated episodes.
+pub(super) type Upload<'a> = (&'a str, &'a [NewEpisode]);
+
 /// Stores uploaded episodes in order; answers each one's status (stored or duplicate).
-///
-/// The lookups are made once for the whole upload (which ids are stored, which are being
-/// streamed, the newest policy version) and the new episodes are inserted in multi-row
-/// statements: a statement costs about as much as an episode's row, so per-episode lookups
-/// would cost more than the inserts.
 pub(super) async fn store_episodes(
     conn: &mut SqliteConnection,
     run_id: &str,
-    eps: Vec<NewEpisode>,
+    eps: &[NewEpisode],
 ) -> Result<Vec<EpisodeStatus>, WriteError> {
-    let first = episode_count(conn, run_id).await?;
-    let ids: Vec<&str> = eps.iter().map(|e| e.id.as_str()).collect();
-    let mut known = episodes::find_many(&mut *conn, &ids)
+    let mut answers = store_uploads(conn, &[(run_id, eps)]).await?;
+    answers
+        .pop()
+        .unwrap_or_else(|| Err(WriteError::Failed("an upload went unanswered".into())))
+}
+
+/// Stores several uploads, each all or none, with one set of lookups and multi-row inserts
+/// for all of them; answers each upload's statuses or its refusal. `Err` is a database failure,
+/// after which the caller must roll the whole batch back.
+///
+/// Everything is checked before anything is written: which ids are stored, which are being
+/// streamed, each run's count and newest policy version are read once for the batch, and each
+/// upload is checked in order against them (an accepted upload's episodes count for the ones
+/// after it). A statement costs about as much as an episode's row, so lookups per episode, or
+/// per upload when uploads are small, would cost more than the inserts.
+pub(super) async fn store_uploads(
+    conn: &mut SqliteConnection,
+    uploads: &[Upload<'_>],
+) -> Result<Vec<Result<Vec<EpisodeStatus>, WriteError>>, WriteError> {
+    let mut seen = look_up(conn, uploads).await?;
+    let mut answers = Vec::with_capacity(uploads.len());
+    let mut rows: Vec<(&str, u64, &NewEpisode)> = Vec::new();
+    for &(run_id, eps) in uploads {
+        match seen.plan(run_id, eps) {
+            Ok((statuses, new)) => {
+                rows.extend(new.into_iter().map(|(index, ep)| (run_id, index, ep)));
+                answers.push(Ok(statuses));
+            }
+            Err(e) => answers.push(Err(e)),
+        }
+    }
+    for chunk in rows.chunks(episodes::EPISODES_PER_INSERT) {
+        episodes::insert_many(&mut *conn, chunk)
+            .await
+            .map_err(db_err)?;
+    }
+    let mut added: HashMap<&str, (u64, u64)> = HashMap::new();
+    for &(run_id, _, ep) in &rows {
+        let count = added.entry(run_id).or_default();
+        count.0 += 1;
+        count.1 += ep.episode.len() as u64;
+    }
+    for (run_id, (stored, transitions)) in added {
+        runs::add_counts(&mut *conn, run_id, stored, transitions)
+            .await
+            .map_err(db_err)?;
+    }
+    Ok(answers)
+}
+
+/// An accepted upload: its statuses, and its new episodes with their indices.
+type Accepted<'e> = (Vec<EpisodeStatus>, Vec<(u64, &'e NewEpisode)>);
+
+/// What a batch of uploads is checked against.
+struct Seen {
+    /// Each run's next episode index; absent: no such run.
+    next: HashMap<String, u64>,
+    /// Stored episodes by id, including those accepted earlier in the batch.
+    known: HashMap<String, episodes::Known>,
+    /// Ids of episodes being streamed.
+    streamed: HashSet<String>,
+    /// Each run's newest policy version (read only for runs whose uploads name one).
+    latest: HashMap<String, Option<u64>>,
+}
+
+async fn look_up(conn: &mut SqliteConnection, uploads: &[Upload<'_>]) -> Result<Seen, WriteError> {
+    let mut run_ids: Vec<&str> = uploads.iter().map(|&(r, _)| r).collect();
+    run_ids.sort_unstable();
+    run_ids.dedup();
+    let ids: Vec<&str> = uploads
+        .iter()
+        .flat_map(|(_, eps)| eps.iter().map(|e| e.id.as_str()))
+        .collect();
+    let next = runs::episode_counts(&mut *conn, &run_ids)
+        .await
+        .map_err(db_err)?;
+    let known = episodes::find_many(&mut *conn, &ids)
         .await
         .map_err(db_err)?;
     let streamed = episodes::open_ids(&mut *conn, &ids).await.map_err(db_err)?;
-    let latest = if eps.iter().any(|e| e.policy_version.is_some()) {
-        policies::latest_version(&mut *conn, run_id)
-            .await
-            .map_err(db_err)?
-    } else {
-        None
-    };
-    let mut statuses = Vec::with_capacity(eps.len());
-    let mut new = Vec::with_capacity(eps.len());
-    for (i, ep) in eps.iter().enumerate() {
-        let field = format!("episodes[{i}].id");
-        if let Some(known) = known.get(&ep.id) {
-            if known.run_id != run_id {
-                return Err(WriteError::conflict(
-                    field.clone(),
-                    format!("{field}: episode {} is stored in another run", ep.id),
-                ));
+    let mut latest = HashMap::new();
+    for &(run_id, eps) in uploads {
+        if !latest.contains_key(run_id) && eps.iter().any(|e| e.policy_version.is_some()) {
+            let v = policies::latest_version(&mut *conn, run_id)
+                .await
+                .map_err(db_err)?;
+            latest.insert(run_id.to_string(), v);
+        }
+    }
+    Ok(Seen {
+        next,
+        known,
+        streamed,
+        latest,
+    })
+}
+
+impl Seen {
+    /// Checks one upload; when it is accepted, answers its statuses and its new episodes with
+    /// their indices, and counts them as stored for the uploads after it.
+    fn plan<'e>(
+        &mut self,
+        run_id: &str,
+        eps: &'e [NewEpisode],
+    ) -> Result<Accepted<'e>, WriteError> {
+        let first = *self.next.get(run_id).ok_or(WriteError::UnknownRun)?;
+        let mut statuses = Vec::with_capacity(eps.len());
+        let mut new: Vec<(u64, &NewEpisode)> = Vec::with_capacity(eps.len());
+        // Ids accepted earlier in this upload: a repeat is a duplicate of the first.
+        let mut accepted: HashMap<&str, (u64, &[u8; 32])> = HashMap::new();
+        for (i, ep) in eps.iter().enumerate() {
+            let field = format!("episodes[{i}].id");
+            let earlier = accepted
+                .get(ep.id.as_str())
+                .map(|&(index, digest)| (run_id, index, &digest[..]));
+            let stored = self
+                .known
+                .get(&ep.id)
+                .map(|k| (k.run_id.as_str(), k.index, k.digest.as_slice()));
+            if let Some((known_run, index, digest)) = earlier.or(stored) {
+                if known_run != run_id {
+                    return Err(WriteError::conflict(
+                        field.clone(),
+                        format!("{field}: episode {} is stored in another run", ep.id),
+                    ));
+                }
+                if digest != ep.digest {
+                    return Err(WriteError::conflict(
+                        field.clone(),
+                        format!(
+                            "{field}: episode {} is stored with different content",
+                            ep.id
+                        ),
+                    ));
+                }
+                statuses.push(EpisodeStatus {
+                    id: ep.id.clone(),
+                    status: "duplicate".into(),
+                    index,
+                });
+                continue;
             }
-            if known.digest != ep.digest {
+            if self.streamed.contains(&ep.id) {
                 return Err(WriteError::conflict(
                     field.clone(),
                     format!(
-                        "{field}: episode {} is stored with different content",
+                        "{field}: episode {} is being streamed over the WebSocket",
                         ep.id
                     ),
                 ));
             }
+            if let Some(v) = ep.policy_version {
+                let latest = self.latest.get(run_id).copied().flatten();
+                version_check(v, latest, &format!("episodes[{i}].policy_version"))?;
+            }
+            let index = first + new.len() as u64;
+            accepted.insert(ep.id.as_str(), (index, &ep.digest));
             statuses.push(EpisodeStatus {
                 id: ep.id.clone(),
-                status: "duplicate".into(),
-                index: known.index,
+                status: "stored".into(),
+                index,
             });
-            continue;
+            new.push((index, ep));
         }
-        if streamed.contains(&ep.id) {
-            return Err(WriteError::conflict(
-                field.clone(),
-                format!(
-                    "{field}: episode {} is being streamed over the WebSocket",
-                    ep.id
-                ),
-            ));
-        }
-        if let Some(v) = ep.policy_version {
-            version_check(v, latest, &format!("episodes[{i}].policy_version"))?;
-        }
-        let index = first + new.len() as u64;
-        // A repeat of this id later in the same upload is a duplicate of this one.
-        known.insert(
-            ep.id.clone(),
-            episodes::Known {
+        self.next
+            .insert(run_id.to_string(), first + new.len() as u64);
+        for &(index, ep) in &new {
+            let known = episodes::Known {
                 run_id: run_id.to_string(),
                 index,
                 digest: ep.digest.to_vec(),
                 steps: ep.episode.len() as u64,
-            },
-        );
-        statuses.push(EpisodeStatus {
-            id: ep.id.clone(),
-            status: "stored".into(),
-            index,
-        });
-        new.push(ep);
+            };
+            self.known.insert(ep.id.clone(), known);
+        }
+        Ok((statuses, new))
     }
-    for (k, chunk) in new.chunks(episodes::EPISODES_PER_INSERT).enumerate() {
-        let at = first + (k * episodes::EPISODES_PER_INSERT) as u64;
-        episodes::insert_many(&mut *conn, run_id, at, chunk)
-            .await
-            .map_err(db_err)?;
-    }
-    if !new.is_empty() {
-        let transitions = new.iter().map(|e| e.episode.len() as u64).sum();
-        runs::add_counts(&mut *conn, run_id, new.len() as u64, transitions)
-            .await
-            .map_err(db_err)?;
-    }
-    Ok(statuses)
 }
 
 /// Records an iteration and, if it has one, inserts its policy version.
@@ -205,4 +299,109 @@ pub(super) async fn publish(
         time,
         ..p.metric.clone()
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use qbatch_core::presets;
+    use tokio_util::sync::CancellationToken;
+
+    use super::*;
+    use crate::db::runs::NewRun;
+    use crate::hub::Hub;
+    use crate::ingest::validate_upload;
+    use crate::wire::EpisodeUpload;
+    use crate::writer::{Change, Command, Writer, WriterFaults};
+
+    fn episode(id: u128, cost: f32) -> NewEpisode {
+        let upload = EpisodeUpload {
+            id: uuid::Uuid::from_u128(id),
+            states: vec![vec![1.0, 0.0], vec![0.9, 0.5]].into(),
+            actions: vec![1],
+            costs: vec![cost],
+            terminal: false,
+            policy_version: None,
+            success: None,
+            trace: None,
+        };
+        validate_upload(&presets::rotate(), upload, "").unwrap()
+    }
+
+    #[tokio::test]
+    async fn uploads_queued_together_are_stored_in_one_batch_each_all_or_none() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = crate::db::open(&dir.path().join("t.sqlite"), None)
+            .await
+            .unwrap();
+        let stop = CancellationToken::new();
+        // Each group waits before its transaction, so everything queued meanwhile joins it.
+        let faults = WriterFaults {
+            stall: Some(std::time::Duration::from_millis(300)),
+            ..WriterFaults::default()
+        };
+        let (w, task) =
+            Writer::start_with_faults(store.writer, 64, Hub::new(), stop.clone(), faults);
+        w.create_run(NewRun {
+            id: "run".into(),
+            name: "r".into(),
+            spec: presets::rotate(),
+            seed: 1,
+            token_digest: [0; 32],
+        })
+        .await
+        .unwrap();
+        let uploads = [
+            ("run", vec![episode(1, 0.01), episode(2, 0.01)]),
+            // A repeat of an episode accepted just before, in the same batch: a duplicate.
+            ("run", vec![episode(3, 0.01), episode(1, 0.01)]),
+            // Episode 2 with other content: the whole upload is refused, episode 4 too.
+            ("run", vec![episode(4, 0.01), episode(2, 0.5)]),
+            ("nowhere", vec![episode(5, 0.01)]),
+            ("run", vec![episode(6, 0.01), episode(6, 0.01)]),
+        ];
+        let mut pending = Vec::new();
+        for (run, eps) in uploads {
+            let queued = w
+                .submit(|r| Command::Change(Change::StoreEpisodes(run.into(), eps, r)))
+                .await
+                .unwrap();
+            pending.push(queued);
+        }
+        let mut answers = Vec::new();
+        for p in pending {
+            answers.push(p.await.unwrap());
+        }
+        let statuses = |k: usize| -> Vec<(String, u64)> {
+            let a: &Vec<EpisodeStatus> = answers[k].as_ref().unwrap();
+            a.iter().map(|s| (s.status.clone(), s.index)).collect()
+        };
+        let stored = |i| ("stored".to_string(), i);
+        let duplicate = |i| ("duplicate".to_string(), i);
+        assert_eq!(statuses(0), vec![stored(0), stored(1)]);
+        assert_eq!(statuses(1), vec![stored(2), duplicate(0)]);
+        assert!(matches!(answers[2], Err(WriteError::Conflict { .. })));
+        assert!(matches!(answers[3], Err(WriteError::UnknownRun)));
+        assert_eq!(statuses(4), vec![stored(3), duplicate(3)]);
+        stop.cancel();
+        task.await.unwrap();
+
+        let store = crate::db::open(&dir.path().join("t.sqlite"), None)
+            .await
+            .unwrap();
+        let mut conn = store.readers.acquire().await.unwrap();
+        assert_eq!(episode_count(&mut conn, "run").await.unwrap(), 4);
+        let ids: Vec<String> = (1..=6)
+            .map(|k| uuid::Uuid::from_u128(k).to_string())
+            .collect();
+        let ids: Vec<&str> = ids.iter().map(String::as_str).collect();
+        let found = episodes::find_many(&mut *conn, &ids).await.unwrap();
+        let mut indices: Vec<(u64, &str)> =
+            found.iter().map(|(id, k)| (k.index, id.as_str())).collect();
+        indices.sort();
+        assert_eq!(
+            indices,
+            vec![(0, ids[0]), (1, ids[1]), (2, ids[2]), (3, ids[5])],
+            "episodes 4 and 5 were not stored"
+        );
+    }
 }

@@ -8,12 +8,13 @@ use sqlx::SqliteConnection;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
-use super::store::{publish, store_episodes};
+use super::store::{Upload, publish, store_episodes, store_uploads};
 use super::stream::{OpenEpisodes, StepRequest, append_steps, begin, end_episode};
 use super::{Change, Command, Counters, MAX_GROUP, Reply, WriteError, WriterFaults, group_stats};
 use crate::db::{self, runs};
 use crate::hub::{Hub, ServerEvent};
-use crate::wire::{MetricEvent, PolicyEvent};
+use crate::ingest::NewEpisode;
+use crate::wire::{EpisodeStatus, MetricEvent, PolicyEvent};
 
 /// Something to do once the transaction is committed.
 enum Effect {
@@ -91,6 +92,7 @@ pub(super) async fn run(
         // refused the same way, and the failed commit below is reported as a full store.
         let mut full = false;
         let mut steps = Vec::new();
+        let mut uploads = Vec::new();
         for cmd in group {
             if full {
                 fail(cmd, WriteError::StorageFull);
@@ -101,11 +103,25 @@ pub(super) async fn run(
                     steps.push((step, reply));
                     continue;
                 }
+                Command::Change(Change::StoreEpisodes(run_id, eps, reply)) => {
+                    uploads.push((run_id, eps, reply));
+                    continue;
+                }
                 Command::Change(change) => change,
             };
             full = apply_steps(&mut conn, &mut open, &mut steps, &mut finishers).await;
+            full = full
+                || apply_uploads(
+                    &mut conn,
+                    &mut open,
+                    &mut uploads,
+                    &mut finishers,
+                    &mut effects,
+                )
+                .await;
             if full {
                 fail_change(change, WriteError::StorageFull);
+                fail_uploads(&mut uploads, WriteError::StorageFull);
                 continue;
             }
             let (fin, err, fx) = apply(&mut conn, &mut open, change).await;
@@ -116,7 +132,20 @@ pub(super) async fn run(
                 Some(_) => {}
             }
         }
-        full |= apply_steps(&mut conn, &mut open, &mut steps, &mut finishers).await;
+        if !full {
+            full = apply_steps(&mut conn, &mut open, &mut steps, &mut finishers).await;
+        }
+        if !full {
+            full = apply_uploads(
+                &mut conn,
+                &mut open,
+                &mut uploads,
+                &mut finishers,
+                &mut effects,
+            )
+            .await;
+        }
+        fail_uploads(&mut uploads, WriteError::StorageFull);
         if early_ack {
             for f in finishers.drain(..) {
                 f(None);
@@ -196,6 +225,74 @@ async fn apply_steps(
     full
 }
 
+/// An upload waiting in the group: its run, its episodes and who waits for the answer.
+type PendingUpload = (String, Vec<NewEpisode>, Reply<Vec<EpisodeStatus>>);
+
+fn fail_uploads(uploads: &mut Vec<PendingUpload>, e: WriteError) {
+    for (_, _, reply) in uploads.drain(..) {
+        let _ = reply.send(Err(e.clone()));
+    }
+}
+
+/// Applies the uploads collected so far (emptying `uploads`) in one savepoint with one set of
+/// lookups and multi-row inserts ([`store_uploads`]), and queues their answers; whether the store
+/// is full. When the batch fails in the database it is rolled back and each upload is applied
+/// on its own, so one upload's failure is never another's.
+async fn apply_uploads(
+    conn: &mut SqliteConnection,
+    open: &mut OpenEpisodes,
+    uploads: &mut Vec<PendingUpload>,
+    finishers: &mut Vec<Finisher>,
+    effects: &mut Vec<Effect>,
+) -> bool {
+    let pending = std::mem::take(uploads);
+    if pending.is_empty() {
+        return false;
+    }
+    if pending.len() > 1 && exec(conn, "SAVEPOINT uploads").await.is_ok() {
+        let batch: Vec<Upload<'_>> = pending
+            .iter()
+            .map(|(run_id, eps, _)| (run_id.as_str(), eps.as_slice()))
+            .collect();
+        let answers = store_uploads(conn, &batch).await;
+        let released = match &answers {
+            Ok(_) => exec(conn, "RELEASE uploads").await.is_ok(),
+            Err(_) => false,
+        };
+        if let (Ok(answers), true) = (answers, released) {
+            for ((run_id, _, reply), answer) in pending.into_iter().zip(answers) {
+                if answer
+                    .as_ref()
+                    .is_ok_and(|s| s.iter().any(|e| e.status == "stored"))
+                {
+                    effects.push(Effect::RunChanged(run_id.clone()));
+                    effects.push(Effect::WakeTrainer(run_id));
+                }
+                finishers.push(finisher(reply, answer));
+            }
+            return false;
+        }
+        if exec(conn, "ROLLBACK TO uploads").await.is_ok() {
+            let _ = exec(conn, "RELEASE uploads").await;
+        }
+    }
+    let mut full = false;
+    for (run_id, eps, reply) in pending {
+        if full {
+            let _ = reply.send(Err(WriteError::StorageFull));
+            continue;
+        }
+        let (fin, err, fx) = apply(conn, open, Change::StoreEpisodes(run_id, eps, reply)).await;
+        finishers.push(fin);
+        match err {
+            None => effects.extend(fx),
+            Some(WriteError::StorageFull) => full = true,
+            Some(_) => {}
+        }
+    }
+    full
+}
+
 /// Runs one change in a savepoint, rolled back if it fails; returns its answer to come, its
 /// error if it failed, and what to do after the commit.
 async fn apply(
@@ -219,7 +316,7 @@ async fn apply(
             (res.as_ref().err().cloned(), finisher(r, res))
         }
         Change::StoreEpisodes(run_id, eps, r) => {
-            let res = store_episodes(conn, &run_id, eps).await;
+            let res = store_episodes(conn, &run_id, &eps).await;
             if res
                 .as_ref()
                 .is_ok_and(|s| s.iter().any(|e| e.status == "stored"))
