@@ -89,7 +89,8 @@ export class Api {
     this.adminToken = adminToken;
   }
 
-  async request(method, url, { token, body } = {}) {
+  /** `token` defaults to the admin token, which reads need when the server's reads are private. */
+  async request(method, url, { token = this.adminToken, body } = {}) {
     const headers = { Accept: 'application/json' };
     if (token) headers.Authorization = `Bearer ${token}`;
     if (body !== undefined) headers['Content-Type'] = 'application/json';

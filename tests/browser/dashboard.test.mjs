@@ -3,8 +3,9 @@
 //   QBATCH_URL=http://127.0.0.1:PORT QBATCH_ADMIN_TOKEN=... node tests/browser/dashboard.test.mjs
 //
 // Usually started by `cargo test -p qbatch-e2e --test dashboard`, which starts the server with a
-// fresh database. The test creates two runs through the API, stores episodes until each has a
-// few iterations, and checks in headless Chromium that the overview lists the runs, that the run
+// fresh database and private reads. The test creates two runs through the API, stores episodes
+// until each has a few iterations, and checks in headless Chromium that a tab without the admin
+// token is asked for it and then shows the runs, that the overview lists the runs, that the run
 // page's learning curve has exactly one point per stored iteration with the stored values, that
 // a newly stored iteration appears without a reload, that the compare view shows both runs, and
 // that an episode opens. Screenshots of every page go to QBATCH_ARTIFACTS
@@ -47,9 +48,14 @@ let runA;
 let runB;
 const pageErrors = [];
 
-/** A new tab that records uncaught errors and failed API calls of the page. */
+/**
+ * A new tab that records uncaught errors and failed API calls of the page. The server's reads
+ * are private: the tab starts with the admin token in its session storage, as if it had been
+ * entered in the dashboard's token form (tested on its own below).
+ */
 async function newPage(viewport = { width: 1280, height: 900 }) {
   const page = await context.newPage();
+  await page.addInitScript((token) => sessionStorage.setItem('qbatch-admin-token', token), ADMIN);
   await page.setViewportSize(viewport);
   page.on('pageerror', (err) => pageErrors.push(`${page.url()}: ${err.message}`));
   page.on('console', (msg) => {
@@ -108,6 +114,25 @@ before(async () => {
 after(async () => {
   await context?.close();
   if (userDataDir) await rm(userDataDir, { recursive: true, force: true });
+});
+
+test('without the token the dashboard asks for it, then shows the runs and goes live', async () => {
+  // Not a `newPage`: the refused reads are expected here, and the tab has no token yet.
+  const page = await context.newPage();
+  await page.goto(`${BASE}/#/`);
+  await page.waitForSelector('#view[data-ready="true"]', { timeout: UI_TIMEOUT });
+  const form = page.locator('form.token-form');
+  await form.waitFor({ timeout: UI_TIMEOUT });
+  await page.waitForSelector('#live[data-state="locked"]', { timeout: UI_TIMEOUT });
+  assert.equal(await page.locator(`tr[data-run-id="${runA.id}"]`).count(), 0);
+  await shot(page, 'token-form');
+  await form.locator('input[name="token"]').fill(ADMIN);
+  await form.locator('button[type="submit"]').click();
+  await page.locator(`tr[data-run-id="${runA.id}"]`).waitFor({ timeout: UI_TIMEOUT });
+  await page.waitForSelector('#live[data-state="live"]', { timeout: UI_TIMEOUT });
+  assert.equal(await page.evaluate(() => sessionStorage.getItem('qbatch-admin-token')), ADMIN);
+  assert.equal(await page.locator('form.token-form').count(), 0);
+  await page.close();
 });
 
 test('the overview lists every run with its counts and a sparkline', async () => {

@@ -1,9 +1,9 @@
 //! The dashboard in headless Chromium against the real server binary.
 //!
 //! Builds `qbatch-server` (a no-op when it is up to date), starts it on a free loopback port with
-//! a fresh SQLite file and the repository's `web/`, then runs `node tests/browser/dashboard.test.mjs`,
-//! which creates runs through the API and checks the pages (see that file). Screenshots land in
-//! `<target dir>/browser-artifacts/`.
+//! a fresh SQLite file, private reads and the repository's `web/`, then runs
+//! `node tests/browser/dashboard.test.mjs`, which creates runs through the API and checks the
+//! pages (see that file). Screenshots land in `<target dir>/browser-artifacts/`.
 //!
 //! Needs Debian's Chromium and the npm packages of `tests/browser`: `scripts/setup-browser-tests`
 //! installs both. Without them this test fails, unless `QBATCH_SKIP_BROWSER_TESTS=1` is set.
@@ -211,6 +211,8 @@ fn dashboard_pages_show_the_stored_runs_in_a_real_browser() {
             .arg(root.join("web"))
             .arg("--admin-token")
             .arg(&admin_token)
+            // Reads need the admin token, so every page is also a test of the dashboard's token.
+            .arg("--private-reads")
             .stdout(Stdio::from(
                 server_log.try_clone().expect("a second handle on the log"),
             ))
@@ -237,14 +239,19 @@ fn dashboard_pages_show_the_stored_runs_in_a_real_browser() {
         );
         sleep(Duration::from_millis(50));
     };
-    while http_status(addr, "/api/runs") != Some(200) {
+    while http_status(addr, "/healthz") != Some(200) {
         assert!(
             Instant::now() < deadline,
-            "qbatch-server did not answer GET /api/runs on {addr} within {SERVER_START:?}; its log:\n{}",
+            "qbatch-server did not answer GET /healthz on {addr} within {SERVER_START:?}; its log:\n{}",
             server_log()
         );
         sleep(Duration::from_millis(100));
     }
+    assert_eq!(
+        http_status(addr, "/api/runs"),
+        Some(401),
+        "reads are private: the run list needs the admin token"
+    );
     assert_eq!(
         http_status(addr, "/"),
         Some(200),

@@ -1,6 +1,8 @@
 // Reads from the server's JSON API (docs/protocol.md). Every function returns parsed JSON or
 // throws an ApiError whose message says which URL failed and why.
 
+import { authHeaders } from './token.js';
+
 /** A failed request: the URL, the HTTP status (0 when the server was unreachable) and the message. */
 export class ApiError extends Error {
   constructor(url, status, message) {
@@ -13,7 +15,7 @@ export class ApiError extends Error {
 async function getJson(url) {
   let response;
   try {
-    response = await fetch(url, { headers: { Accept: 'application/json' } });
+    response = await fetch(url, { headers: { Accept: 'application/json', ...authHeaders() } });
   } catch (err) {
     throw new ApiError(url, 0, `server unreachable (${err.message})`);
   }
@@ -21,8 +23,8 @@ async function getJson(url) {
     let message = `HTTP ${response.status}`;
     try {
       const body = await response.json();
-      // The server's error envelope: {"error": {"code", "message"}}; tolerate a plain string too.
-      const detail = body?.error?.message ?? body?.error ?? body?.message;
+      // The server's error envelope: {"error": "<code>", "detail": "<what is wrong>"}.
+      const detail = body?.detail ?? body?.error;
       if (detail) message += ` ${detail}`;
     } catch {
       // Not JSON: the status line says enough.

@@ -8,6 +8,7 @@
 
 import { h, replace } from './dom.js';
 import { connect } from './live.js';
+import { setToken } from './token.js';
 import * as compare from './views/compare.js';
 import * as episode from './views/episode.js';
 import * as overview from './views/overview.js';
@@ -59,11 +60,34 @@ async function route() {
     replace(root, page);
   } catch (err) {
     if (current !== generation) return;
+    if (err.status === 401 || err.status === 403) {
+      replace(root, tokenForm(err));
+      root.dataset.ready = 'true';
+      return;
+    }
     console.error(err);
     replace(root, h('h1', {}, 'Could not load this page'), h('p', { class: 'error' }, err.message),
       h('p', {}, h('a', { href: '#/' }, 'Back to the runs.')));
   }
   root.dataset.ready = 'true';
+}
+
+/** The page a refused read shows: this server's reads need the admin token. */
+function tokenForm(err) {
+  const input = h('input', { type: 'password', name: 'token', autocomplete: 'off', required: true });
+  const submit = (event) => {
+    event.preventDefault();
+    setToken(input.value.trim());
+    connect();
+    route();
+  };
+  return h('div', { class: 'page' },
+    h('h1', {}, 'This server needs a token'),
+    h('p', {}, 'Its reads are private (', h('code', {}, '--private-reads'), '). The admin token is kept for this tab only.'),
+    h('p', { class: 'muted' }, err.message),
+    h('form', { class: 'token-form', onsubmit: submit },
+      h('label', {}, 'Admin token ', input),
+      h('button', { type: 'submit' }, 'Use this token')));
 }
 
 window.addEventListener('hashchange', route);
