@@ -12,6 +12,9 @@ pub struct Target {
     pub addr: SocketAddr,
 }
 
+/// Tries of [`Target::create_run`] while the server answers 503.
+pub const CREATE_RUN_ATTEMPTS: u32 = 30;
+
 impl Target {
     /// Parses `http://host:port` (or `host:port`) and refuses any address that is not loopback:
     /// the load generator never sends traffic off this machine.
@@ -56,7 +59,8 @@ impl Target {
     }
 
     /// Creates a run (admin token) from a built-in task with spec overrides; returns its id and
-    /// agent token.
+    /// agent token. A `503` (the write queue still full of an earlier load) is retried, at most
+    /// [`CREATE_RUN_ATTEMPTS`] times in all.
     pub async fn create_run(
         &self,
         admin_token: &str,
@@ -67,16 +71,33 @@ impl Target {
         if let (Some(b), Value::Object(o)) = (body.as_object_mut(), overrides) {
             b.extend(o);
         }
-        let answer = reqwest::Client::new()
-            .post(format!("{}/api/runs", self.base_url()))
-            .bearer_auth(admin_token)
-            .json(&body)
-            .send()
-            .await
-            .context("POST /api/runs")?;
-        let status = answer.status();
-        let text = answer.text().await.context("reading the run answer")?;
-        ensure!(status.as_u16() == 201, "creating a run: {status}: {text}");
+        // A server still draining an earlier load answers 503 with Retry-After: wait and retry,
+        // a bounded number of times, as an agent would.
+        let client = reqwest::Client::new();
+        let mut attempts = 0;
+        let text = loop {
+            let answer = client
+                .post(format!("{}/api/runs", self.base_url()))
+                .bearer_auth(admin_token)
+                .json(&body)
+                .send()
+                .await
+                .context("POST /api/runs")?;
+            let status = answer.status();
+            let retry_after = answer
+                .headers()
+                .get(reqwest::header::RETRY_AFTER)
+                .and_then(|v| v.to_str().ok()?.parse::<u64>().ok());
+            let text = answer.text().await.context("reading the run answer")?;
+            attempts += 1;
+            if status.as_u16() == 503 && attempts < CREATE_RUN_ATTEMPTS {
+                let wait = retry_after.unwrap_or(1).clamp(1, 5);
+                tokio::time::sleep(std::time::Duration::from_secs(wait)).await;
+                continue;
+            }
+            ensure!(status.as_u16() == 201, "creating a run: {status}: {text}");
+            break text;
+        };
         let v: Value = serde_json::from_str(&text).context("the run answer is not JSON")?;
         let field = |name: &str| {
             v[name]
