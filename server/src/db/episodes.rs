@@ -8,8 +8,8 @@ use qbatch_core::{Episode, TaskSpec};
 use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, SqliteConnection, SqliteExecutor};
 
-use super::NOW;
 use super::codec::{pack_f32, pack_u32, unpack_f32, unpack_u32};
+use super::{NOW, in_list};
 use crate::ingest::NewEpisode;
 use crate::wire::{EpisodeDetail, EpisodeSummary, OpenEpisode};
 
@@ -51,14 +51,10 @@ pub async fn find_many(
     if ids.is_empty() {
         return Ok(HashMap::new());
     }
-    let mut query = sqlx::QueryBuilder::new(
-        "SELECT id, run_id, idx, digest, steps FROM episodes WHERE id IN (",
+    let mut query = in_list(
+        "SELECT id, run_id, idx, digest, steps FROM episodes WHERE id",
+        ids,
     );
-    let mut list = query.separated(", ");
-    for id in ids {
-        list.push_bind(*id);
-    }
-    query.push(")");
     let rows = query.build().fetch_all(e).await?;
     rows.iter()
         .map(|r| {
@@ -324,12 +320,7 @@ pub async fn open_ids(e: impl SqliteExecutor<'_>, ids: &[&str]) -> anyhow::Resul
     if ids.is_empty() {
         return Ok(HashSet::new());
     }
-    let mut query = sqlx::QueryBuilder::new("SELECT id FROM open_episodes WHERE id IN (");
-    let mut list = query.separated(", ");
-    for id in ids {
-        list.push_bind(*id);
-    }
-    query.push(")");
+    let mut query = in_list("SELECT id FROM open_episodes WHERE id", ids);
     let rows = query.build().fetch_all(e).await?;
     rows.iter().map(|r| Ok(r.try_get("id")?)).collect()
 }

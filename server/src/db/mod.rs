@@ -29,6 +29,18 @@ pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
 /// SQL for "now" as RFC 3339 with milliseconds, UTC.
 pub const NOW: &str = "strftime('%Y-%m-%dT%H:%M:%fZ', 'now')";
 
+/// `select` followed by ` IN (?, ?, ...)` with `ids` bound: the lookups made once for a batch.
+pub(crate) fn in_list<'a>(select: &str, ids: &[&'a str]) -> sqlx::QueryBuilder<'a, sqlx::Sqlite> {
+    let mut query = sqlx::QueryBuilder::new(select);
+    query.push(" IN (");
+    let mut list = query.separated(", ");
+    for id in ids {
+        list.push_bind(*id);
+    }
+    query.push(")");
+    query
+}
+
 /// The opened store.
 pub struct Store {
     /// The single write connection; the writer task takes it.

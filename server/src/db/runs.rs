@@ -7,7 +7,7 @@ use qbatch_core::TaskSpec;
 use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, SqliteConnection, SqliteExecutor};
 
-use super::NOW;
+use super::{NOW, in_list};
 use crate::wire::{RunSummary, TrainerStatus};
 
 /// A run to insert.
@@ -164,12 +164,7 @@ pub async fn episode_counts(
     if ids.is_empty() {
         return Ok(HashMap::new());
     }
-    let mut query = sqlx::QueryBuilder::new("SELECT id, episode_count FROM runs WHERE id IN (");
-    let mut list = query.separated(", ");
-    for id in ids {
-        list.push_bind(*id);
-    }
-    query.push(")");
+    let mut query = in_list("SELECT id, episode_count FROM runs WHERE id", ids);
     let rows = query.build().fetch_all(e).await?;
     rows.iter()
         .map(|r| {

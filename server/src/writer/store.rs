@@ -304,14 +304,12 @@ pub(super) async fn publish(
 #[cfg(test)]
 mod tests {
     use qbatch_core::presets;
-    use tokio_util::sync::CancellationToken;
 
     use super::*;
-    use crate::db::runs::NewRun;
-    use crate::hub::Hub;
     use crate::ingest::validate_upload;
     use crate::wire::EpisodeUpload;
-    use crate::writer::{Change, Command, Writer, WriterFaults};
+    use crate::writer::test_support::stalled_writer_with_run;
+    use crate::writer::{Change, Command};
 
     fn episode(id: u128, cost: f32) -> NewEpisode {
         let upload = EpisodeUpload {
@@ -330,26 +328,7 @@ mod tests {
     #[tokio::test]
     async fn uploads_queued_together_are_stored_in_one_batch_each_all_or_none() {
         let dir = tempfile::tempdir().unwrap();
-        let store = crate::db::open(&dir.path().join("t.sqlite"), None)
-            .await
-            .unwrap();
-        let stop = CancellationToken::new();
-        // Each group waits before its transaction, so everything queued meanwhile joins it.
-        let faults = WriterFaults {
-            stall: Some(std::time::Duration::from_millis(300)),
-            ..WriterFaults::default()
-        };
-        let (w, task) =
-            Writer::start_with_faults(store.writer, 64, Hub::new(), stop.clone(), faults);
-        w.create_run(NewRun {
-            id: "run".into(),
-            name: "r".into(),
-            spec: presets::rotate(),
-            seed: 1,
-            token_digest: [0; 32],
-        })
-        .await
-        .unwrap();
+        let (w, stop, task) = stalled_writer_with_run(&dir.path().join("t.sqlite")).await;
         let uploads = [
             ("run", vec![episode(1, 0.01), episode(2, 0.01)]),
             // A repeat of an episode accepted just before, in the same batch: a duplicate.

@@ -451,7 +451,8 @@ mod tests {
     use super::*;
     use crate::db::runs::NewRun;
     use crate::hub::Hub;
-    use crate::writer::{Command, Writer, WriterFaults};
+    use crate::writer::test_support::stalled_writer_with_run;
+    use crate::writer::{Command, Writer};
 
     fn step(index: u32, cost: f32) -> StepWrite {
         StepWrite {
@@ -567,26 +568,7 @@ mod tests {
     #[tokio::test]
     async fn steps_queued_together_are_checked_against_each_other_in_one_batch() {
         let dir = tempfile::tempdir().unwrap();
-        let store = crate::db::open(&dir.path().join("t.sqlite"), None)
-            .await
-            .unwrap();
-        let stop = CancellationToken::new();
-        // Each group waits before its transaction, so everything queued meanwhile joins it.
-        let faults = WriterFaults {
-            stall: Some(std::time::Duration::from_millis(300)),
-            ..WriterFaults::default()
-        };
-        let (w, task) =
-            Writer::start_with_faults(store.writer, 64, Hub::new(), stop.clone(), faults);
-        w.create_run(NewRun {
-            id: "run".into(),
-            name: "r".into(),
-            spec: presets::rotate(),
-            seed: 1,
-            token_digest: [0; 32],
-        })
-        .await
-        .unwrap();
+        let (w, stop, task) = stalled_writer_with_run(&dir.path().join("t.sqlite")).await;
         w.begin("run".into(), "a".into(), "ep".into(), None)
             .await
             .unwrap();

@@ -109,16 +109,14 @@ pub(super) async fn run(
                 }
                 Command::Change(change) => change,
             };
-            full = apply_steps(&mut conn, &mut open, &mut steps, &mut finishers).await;
-            full = full
-                || apply_uploads(
-                    &mut conn,
-                    &mut open,
-                    &mut uploads,
-                    &mut finishers,
-                    &mut effects,
-                )
-                .await;
+            full = flush(
+                &mut conn,
+                &mut open,
+                (&mut steps, &mut uploads),
+                &mut finishers,
+                &mut effects,
+            )
+            .await;
             if full {
                 fail_change(change, WriteError::StorageFull);
                 fail_uploads(&mut uploads, WriteError::StorageFull);
@@ -126,20 +124,13 @@ pub(super) async fn run(
             }
             let (fin, err, fx) = apply(&mut conn, &mut open, change).await;
             finishers.push(fin);
-            match err {
-                None => effects.extend(fx),
-                Some(WriteError::StorageFull) => full = true,
-                Some(_) => {}
-            }
+            full = settle(err, fx, &mut effects);
         }
         if !full {
-            full = apply_steps(&mut conn, &mut open, &mut steps, &mut finishers).await;
-        }
-        if !full {
-            full = apply_uploads(
+            full = flush(
                 &mut conn,
                 &mut open,
-                &mut uploads,
+                (&mut steps, &mut uploads),
                 &mut finishers,
                 &mut effects,
             )
@@ -225,6 +216,30 @@ async fn apply_steps(
     full
 }
 
+/// Keeps a change's after-commit effects if it succeeded; whether it found the store full.
+fn settle(err: Option<WriteError>, fx: Vec<Effect>, effects: &mut Vec<Effect>) -> bool {
+    match err {
+        None => {
+            effects.extend(fx);
+            false
+        }
+        Some(WriteError::StorageFull) => true,
+        Some(_) => false,
+    }
+}
+
+/// Applies the streamed steps and then the uploads collected so far; whether the store is full.
+async fn flush(
+    conn: &mut SqliteConnection,
+    open: &mut OpenEpisodes,
+    (steps, uploads): (&mut Vec<StepRequest>, &mut Vec<PendingUpload>),
+    finishers: &mut Vec<Finisher>,
+    effects: &mut Vec<Effect>,
+) -> bool {
+    apply_steps(conn, open, steps, finishers).await
+        || apply_uploads(conn, open, uploads, finishers, effects).await
+}
+
 /// An upload waiting in the group: its run, its episodes and who waits for the answer.
 type PendingUpload = (String, Vec<NewEpisode>, Reply<Vec<EpisodeStatus>>);
 
@@ -284,11 +299,7 @@ async fn apply_uploads(
         }
         let (fin, err, fx) = apply(conn, open, Change::StoreEpisodes(run_id, eps, reply)).await;
         finishers.push(fin);
-        match err {
-            None => effects.extend(fx),
-            Some(WriteError::StorageFull) => full = true,
-            Some(_) => {}
-        }
+        full = settle(err, fx, effects);
     }
     full
 }
