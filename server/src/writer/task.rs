@@ -274,6 +274,15 @@ async fn apply_uploads(
             Ok(_) => exec(conn, "RELEASE uploads").await.is_ok(),
             Err(_) => false,
         };
+        // SQLITE_FULL rolls the whole transaction back: nothing more may run in this group,
+        // since a new savepoint would open a new transaction without the group's earlier
+        // changes, and the commit would then acknowledge them.
+        if let Err(WriteError::StorageFull) = answers {
+            for (_, _, reply) in pending {
+                let _ = reply.send(Err(WriteError::StorageFull));
+            }
+            return true;
+        }
         if let (Ok(answers), true) = (answers, released) {
             for ((run_id, _, reply), answer) in pending.into_iter().zip(answers) {
                 if answer
@@ -287,8 +296,18 @@ async fn apply_uploads(
             }
             return false;
         }
-        if exec(conn, "ROLLBACK TO uploads").await.is_ok() {
-            let _ = exec(conn, "RELEASE uploads").await;
+        let rolled_back = match exec(conn, "ROLLBACK TO uploads").await {
+            Ok(()) => exec(conn, "RELEASE uploads").await.is_ok(),
+            Err(_) => false,
+        };
+        if !rolled_back {
+            // The transaction is gone: refuse the uploads and the rest of the group, as for a
+            // full store (the commit then fails and answers everyone with an error).
+            tracing::error!("the upload batch could not be rolled back; refusing the group");
+            for (_, _, reply) in pending {
+                let _ = reply.send(Err(WriteError::StorageFull));
+            }
+            return true;
         }
     }
     let mut full = false;
