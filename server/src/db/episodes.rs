@@ -9,7 +9,7 @@ use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, SqliteConnection, SqliteExecutor};
 
 use super::codec::{pack_f32, pack_u32, unpack_f32, unpack_u32};
-use super::{NOW, in_list};
+use super::{NOW, fetch_in};
 use crate::ingest::NewEpisode;
 use crate::wire::{EpisodeDetail, EpisodeSummary, OpenEpisode};
 
@@ -32,15 +32,7 @@ pub async fn find(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option
         .bind(id)
         .fetch_optional(e)
         .await?;
-    row.map(|r| {
-        Ok(Known {
-            run_id: r.try_get("run_id")?,
-            index: r.try_get::<i64, _>("idx")? as u64,
-            digest: r.try_get("digest")?,
-            steps: r.try_get::<i64, _>("steps")? as u64,
-        })
-    })
-    .transpose()
+    row.as_ref().map(known).transpose()
 }
 
 /// The stored episodes among `ids` (in any run), by id: one query for a whole upload.
@@ -48,25 +40,20 @@ pub async fn find_many(
     e: impl SqliteExecutor<'_>,
     ids: &[&str],
 ) -> anyhow::Result<HashMap<String, Known>> {
-    if ids.is_empty() {
-        return Ok(HashMap::new());
-    }
-    let mut query = in_list(
-        "SELECT id, run_id, idx, digest, steps FROM episodes WHERE id",
-        ids,
-    );
-    let rows = query.build().fetch_all(e).await?;
+    let select = "SELECT id, run_id, idx, digest, steps FROM episodes WHERE id";
+    let rows = fetch_in(e, select, ids).await?;
     rows.iter()
-        .map(|r| {
-            let known = Known {
-                run_id: r.try_get("run_id")?,
-                index: r.try_get::<i64, _>("idx")? as u64,
-                digest: r.try_get("digest")?,
-                steps: r.try_get::<i64, _>("steps")? as u64,
-            };
-            Ok((r.try_get("id")?, known))
-        })
+        .map(|r| Ok((r.try_get("id")?, known(r)?)))
         .collect()
+}
+
+fn known(r: &SqliteRow) -> anyhow::Result<Known> {
+    Ok(Known {
+        run_id: r.try_get("run_id")?,
+        index: r.try_get::<i64, _>("idx")? as u64,
+        digest: r.try_get("digest")?,
+        steps: r.try_get::<i64, _>("steps")? as u64,
+    })
 }
 
 /// Stores a validated episode at `index` of the run.
@@ -317,11 +304,7 @@ pub async fn open_find(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<O
 
 /// The ids among `ids` of episodes being streamed: one query for a whole upload.
 pub async fn open_ids(e: impl SqliteExecutor<'_>, ids: &[&str]) -> anyhow::Result<HashSet<String>> {
-    if ids.is_empty() {
-        return Ok(HashSet::new());
-    }
-    let mut query = in_list("SELECT id FROM open_episodes WHERE id", ids);
-    let rows = query.build().fetch_all(e).await?;
+    let rows = fetch_in(e, "SELECT id FROM open_episodes WHERE id", ids).await?;
     rows.iter().map(|r| Ok(r.try_get("id")?)).collect()
 }
 

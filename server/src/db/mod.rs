@@ -29,8 +29,16 @@ pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
 /// SQL for "now" as RFC 3339 with milliseconds, UTC.
 pub const NOW: &str = "strftime('%Y-%m-%dT%H:%M:%fZ', 'now')";
 
-/// `select` followed by ` IN (?, ?, ...)` with `ids` bound: the lookups made once for a batch.
-pub(crate) fn in_list<'a>(select: &str, ids: &[&'a str]) -> sqlx::QueryBuilder<'a, sqlx::Sqlite> {
+/// The rows of `select` followed by ` IN (?, ?, ...)` with `ids` bound (no query for no ids):
+/// the lookups made once for a batch.
+pub(crate) async fn fetch_in(
+    e: impl sqlx::SqliteExecutor<'_>,
+    select: &str,
+    ids: &[&str],
+) -> anyhow::Result<Vec<sqlx::sqlite::SqliteRow>> {
+    if ids.is_empty() {
+        return Ok(Vec::new());
+    }
     let mut query = sqlx::QueryBuilder::new(select);
     query.push(" IN (");
     let mut list = query.separated(", ");
@@ -38,7 +46,7 @@ pub(crate) fn in_list<'a>(select: &str, ids: &[&'a str]) -> sqlx::QueryBuilder<'
         list.push_bind(*id);
     }
     query.push(")");
-    query
+    Ok(query.build().fetch_all(e).await?)
 }
 
 /// The opened store.

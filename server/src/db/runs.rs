@@ -7,7 +7,7 @@ use qbatch_core::TaskSpec;
 use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, SqliteConnection, SqliteExecutor};
 
-use super::{NOW, in_list};
+use super::{NOW, fetch_in};
 use crate::wire::{RunSummary, TrainerStatus};
 
 /// A run to insert.
@@ -161,11 +161,7 @@ pub async fn episode_counts(
     e: impl SqliteExecutor<'_>,
     ids: &[&str],
 ) -> anyhow::Result<HashMap<String, u64>> {
-    if ids.is_empty() {
-        return Ok(HashMap::new());
-    }
-    let mut query = in_list("SELECT id, episode_count FROM runs WHERE id", ids);
-    let rows = query.build().fetch_all(e).await?;
+    let rows = fetch_in(e, "SELECT id, episode_count FROM runs WHERE id", ids).await?;
     rows.iter()
         .map(|r| {
             Ok((

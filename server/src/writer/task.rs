@@ -240,6 +240,21 @@ async fn flush(
         || apply_uploads(conn, open, uploads, finishers, effects).await
 }
 
+/// After an upload that stored something: the run changed and its trainer has new episodes.
+fn upload_effects(
+    run_id: String,
+    answer: &Result<Vec<EpisodeStatus>, WriteError>,
+    effects: &mut Vec<Effect>,
+) {
+    if answer
+        .as_ref()
+        .is_ok_and(|s| s.iter().any(|e| e.status == "stored"))
+    {
+        effects.push(Effect::RunChanged(run_id.clone()));
+        effects.push(Effect::WakeTrainer(run_id));
+    }
+}
+
 /// An upload waiting in the group: its run, its episodes and who waits for the answer.
 type PendingUpload = (String, Vec<NewEpisode>, Reply<Vec<EpisodeStatus>>);
 
@@ -260,7 +275,7 @@ async fn apply_uploads(
     finishers: &mut Vec<Finisher>,
     effects: &mut Vec<Effect>,
 ) -> bool {
-    let pending = std::mem::take(uploads);
+    let mut pending = std::mem::take(uploads);
     if pending.is_empty() {
         return false;
     }
@@ -278,20 +293,12 @@ async fn apply_uploads(
         // since a new savepoint would open a new transaction without the group's earlier
         // changes, and the commit would then acknowledge them.
         if let Err(WriteError::StorageFull) = answers {
-            for (_, _, reply) in pending {
-                let _ = reply.send(Err(WriteError::StorageFull));
-            }
+            fail_uploads(&mut pending, WriteError::StorageFull);
             return true;
         }
         if let (Ok(answers), true) = (answers, released) {
             for ((run_id, _, reply), answer) in pending.into_iter().zip(answers) {
-                if answer
-                    .as_ref()
-                    .is_ok_and(|s| s.iter().any(|e| e.status == "stored"))
-                {
-                    effects.push(Effect::RunChanged(run_id.clone()));
-                    effects.push(Effect::WakeTrainer(run_id));
-                }
+                upload_effects(run_id, &answer, effects);
                 finishers.push(finisher(reply, answer));
             }
             return false;
@@ -304,9 +311,7 @@ async fn apply_uploads(
             // The transaction is gone: refuse the uploads and the rest of the group, as for a
             // full store (the commit then fails and answers everyone with an error).
             tracing::error!("the upload batch could not be rolled back; refusing the group");
-            for (_, _, reply) in pending {
-                let _ = reply.send(Err(WriteError::StorageFull));
-            }
+            fail_uploads(&mut pending, WriteError::StorageFull);
             return true;
         }
     }
@@ -347,13 +352,7 @@ async fn apply(
         }
         Change::StoreEpisodes(run_id, eps, r) => {
             let res = store_episodes(conn, &run_id, &eps).await;
-            if res
-                .as_ref()
-                .is_ok_and(|s| s.iter().any(|e| e.status == "stored"))
-            {
-                fx.push(Effect::RunChanged(run_id.clone()));
-                fx.push(Effect::WakeTrainer(run_id));
-            }
+            upload_effects(run_id, &res, &mut fx);
             (res.as_ref().err().cloned(), finisher(r, res))
         }
         Change::Begin {
