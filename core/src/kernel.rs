@@ -11,6 +11,7 @@
 //!
 //! [`crate::linalg`] holds the f64 reference this kernel is tested against.
 
+mod aligned;
 mod layers;
 mod pool;
 pub mod simd;
@@ -18,6 +19,7 @@ mod values;
 
 use std::ops::Range;
 
+use aligned::AlignedBuf;
 pub(crate) use layers::{activate as layer_activate, dense_tile as layer_dense_tile};
 use pool::{Disjoint, Pool};
 pub use simd::Isa;
@@ -34,9 +36,9 @@ pub const BLOCK: usize = 64;
 pub struct PackedPatterns {
     dim: usize,
     len: usize,
-    inputs: Vec<f32>,
-    targets: Vec<f32>,
-    mask: Vec<f32>,
+    inputs: AlignedBuf,
+    targets: AlignedBuf,
+    mask: AlignedBuf,
 }
 
 impl PackedPatterns {
@@ -45,9 +47,9 @@ impl PackedPatterns {
         let len = targets.len();
         assert_eq!(inputs.len(), len * dim, "inputs must be len × dim");
         let blocks = len.div_ceil(BLOCK);
-        let mut packed = vec![0.0; blocks * BLOCK * dim];
-        let mut t = vec![0.0; blocks * BLOCK];
-        let mut mask = vec![0.0; blocks * BLOCK];
+        let mut packed = AlignedBuf::zeroed(blocks * BLOCK * dim);
+        let mut t = AlignedBuf::zeroed(blocks * BLOCK);
+        let mut mask = AlignedBuf::zeroed(blocks * BLOCK);
         for p in 0..len {
             let (block, lane) = (p / BLOCK, p % BLOCK);
             let base = block * BLOCK * dim;
@@ -110,12 +112,12 @@ struct Net {
 #[derive(Clone, Debug)]
 struct Workspace {
     /// `outputs[l]` holds layer l's activations, unit-major (`units × BLOCK`).
-    outputs: Vec<Vec<f32>>,
+    outputs: Vec<AlignedBuf>,
     /// Back-propagated deltas for the current and the previous layer.
-    delta: Vec<f32>,
-    delta_prev: Vec<f32>,
+    delta: AlignedBuf,
+    delta_prev: AlignedBuf,
     /// `lanes[p·LANES + k]`: lane k's share of parameter p's gradient.
-    lanes: Vec<f32>,
+    lanes: AlignedBuf,
     /// This thread's gradient (the lanes summed) and Σ(y − t)² after a training pass.
     grad: Vec<f32>,
     sse: f64,
@@ -128,10 +130,13 @@ impl Workspace {
     fn new(sizes: &[usize]) -> Self {
         let widest = sizes.iter().copied().max().unwrap_or(1);
         Self {
-            outputs: sizes[1..].iter().map(|&n| vec![0.0; n * BLOCK]).collect(),
-            delta: vec![0.0; widest * BLOCK],
-            delta_prev: vec![0.0; widest * BLOCK],
-            lanes: vec![0.0; param_count(sizes) * MAX_LANES],
+            outputs: sizes[1..]
+                .iter()
+                .map(|&n| AlignedBuf::zeroed(n * BLOCK))
+                .collect(),
+            delta: AlignedBuf::zeroed(widest * BLOCK),
+            delta_prev: AlignedBuf::zeroed(widest * BLOCK),
+            lanes: AlignedBuf::zeroed(param_count(sizes) * MAX_LANES),
             grad: vec![0.0; param_count(sizes)],
             sse: 0.0,
         }
@@ -529,7 +534,7 @@ fn forward_block<S: Simd, const C: usize>(
     net: &Net,
     params: &[f32],
     inputs: &[f32],
-    outputs: &mut [Vec<f32>],
+    outputs: &mut [AlignedBuf],
 ) {
     for l in 0..net.shapes.len() {
         let (before, rest) = outputs.split_at_mut(l);

@@ -16,24 +16,73 @@ use super::simd::{Simd, sigmoid, tanh};
 use crate::activation::Activation;
 use crate::mlp::LayerShape;
 
-/// The activation applied to a vector of pre-activations.
-#[inline(always)]
-pub fn activate<S: Simd>(s: S, act: Activation, z: S::V) -> S::V {
-    match act {
-        Activation::Tanh => tanh(s, z),
-        Activation::Sigmoid => sigmoid(s, z),
-        Activation::Linear => z,
+/// An activation function as a type: the tile loops are compiled once per function, with no
+/// branch on the activation per vector.
+pub trait Unit {
+    /// The activation of a vector of pre-activations.
+    fn activate<S: Simd>(s: S, z: S::V) -> S::V;
+    /// The activation's derivative, from the unit's output `y`.
+    fn derivative<S: Simd>(s: S, y: S::V) -> S::V;
+}
+
+/// `tanh`, with derivative `1 − y²`.
+pub struct TanhUnit;
+/// The logistic sigmoid, with derivative `y·(1 − y)`.
+pub struct SigmoidUnit;
+/// The identity, with derivative 1.
+pub struct LinearUnit;
+
+impl Unit for TanhUnit {
+    #[inline(always)]
+    fn activate<S: Simd>(s: S, z: S::V) -> S::V {
+        tanh(s, z)
+    }
+    #[inline(always)]
+    fn derivative<S: Simd>(s: S, y: S::V) -> S::V {
+        s.fnma(y, y, s.splat(1.0))
     }
 }
 
-/// The activation's derivative, from the unit's output `y`.
+impl Unit for SigmoidUnit {
+    #[inline(always)]
+    fn activate<S: Simd>(s: S, z: S::V) -> S::V {
+        sigmoid(s, z)
+    }
+    #[inline(always)]
+    fn derivative<S: Simd>(s: S, y: S::V) -> S::V {
+        s.fnma(y, y, y)
+    }
+}
+
+impl Unit for LinearUnit {
+    #[inline(always)]
+    fn activate<S: Simd>(_: S, z: S::V) -> S::V {
+        z
+    }
+    #[inline(always)]
+    fn derivative<S: Simd>(s: S, _: S::V) -> S::V {
+        s.splat(1.0)
+    }
+}
+
+/// The activation applied to a vector of pre-activations, chosen at run time (for loops that
+/// apply it once per vector of outputs, not per multiply-add).
 #[inline(always)]
-pub fn derivative<S: Simd>(s: S, act: Activation, y: S::V) -> S::V {
-    let one = s.splat(1.0);
+pub fn activate<S: Simd>(s: S, act: Activation, z: S::V) -> S::V {
     match act {
-        Activation::Tanh => s.sub(one, s.mul(y, y)),
-        Activation::Sigmoid => s.mul(y, s.sub(one, y)),
-        Activation::Linear => one,
+        Activation::Tanh => TanhUnit::activate(s, z),
+        Activation::Sigmoid => SigmoidUnit::activate(s, z),
+        Activation::Linear => LinearUnit::activate(s, z),
+    }
+}
+
+/// The activation's derivative from the unit's output `y`, chosen at run time.
+#[inline(always)]
+fn derivative<S: Simd>(s: S, act: Activation, y: S::V) -> S::V {
+    match act {
+        Activation::Tanh => TanhUnit::derivative(s, y),
+        Activation::Sigmoid => SigmoidUnit::derivative(s, y),
+        Activation::Linear => LinearUnit::derivative(s, y),
     }
 }
 
@@ -47,15 +96,30 @@ pub fn forward<S: Simd, const C: usize>(
     input: &[f32],
     output: &mut [f32],
 ) {
+    match act {
+        Activation::Tanh => forward_with::<S, C, TanhUnit>(s, params, shape, input, output),
+        Activation::Sigmoid => forward_with::<S, C, SigmoidUnit>(s, params, shape, input, output),
+        Activation::Linear => forward_with::<S, C, LinearUnit>(s, params, shape, input, output),
+    }
+}
+
+#[inline(always)]
+fn forward_with<S: Simd, const C: usize, A: Unit>(
+    s: S,
+    params: &[f32],
+    shape: &LayerShape,
+    input: &[f32],
+    output: &mut [f32],
+) {
     let mut col = 0;
     while col < BLOCK {
         let mut j = 0;
         while j + 4 <= shape.outputs {
-            forward_tile::<S, C, 4>(s, params, shape, act, j, col, input, output);
+            forward_tile::<S, C, 4, A>(s, params, shape, j, col, input, output);
             j += 4;
         }
         while j < shape.outputs {
-            forward_tile::<S, C, 1>(s, params, shape, act, j, col, input, output);
+            forward_tile::<S, C, 1, A>(s, params, shape, j, col, input, output);
             j += 1;
         }
         col += C * S::LANES;
@@ -63,13 +127,11 @@ pub fn forward<S: Simd, const C: usize>(
 }
 
 /// Units `j0 .. j0 + JG`, patterns `col .. col + C·LANES` of one block.
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn forward_tile<S: Simd, const C: usize, const JG: usize>(
+fn forward_tile<S: Simd, const C: usize, const JG: usize, A: Unit>(
     s: S,
     params: &[f32],
     shape: &LayerShape,
-    act: Activation,
     j0: usize,
     col: usize,
     input: &[f32],
@@ -100,10 +162,12 @@ fn forward_tile<S: Simd, const C: usize, const JG: usize>(
             }
         }
     }
+    let out_ptr = output.as_mut_ptr();
     for (g, row) in acc.iter().enumerate() {
-        let out = &mut output[(j0 + g) * BLOCK + col..];
         for (c, &z) in row.iter().enumerate() {
-            s.store(&mut out[c * S::LANES..], activate(s, act, z));
+            let k = (j0 + g) * BLOCK + col + c * S::LANES;
+            // SAFETY: k + LANES ≤ (j0+JG)·BLOCK ≤ output.len().
+            unsafe { s.store_ptr(out_ptr.add(k), A::activate(s, z)) };
         }
     }
 }
@@ -199,10 +263,12 @@ fn gradient_tile<S: Simd, const JG: usize, const IG: usize>(
     // The extents of every unchecked access below, checked once.
     assert!(delta.len() >= (j0 + JG) * BLOCK && input.len() >= (i0 + IG) * BLOCK);
     assert!(i0 + IG <= n && lanes.len() >= at(JG - 1, IG - 1) + S::LANES);
+    let lanes_ptr = lanes.as_mut_ptr();
     let mut acc = [[s.splat(0.0); IG]; JG];
     for (g, row) in acc.iter_mut().enumerate() {
         for (h, v) in row.iter_mut().enumerate() {
-            *v = s.load(&lanes[at(g, h)..]);
+            // SAFETY: at(g, h) ≤ at(JG−1, IG−1) and that vector lies within `lanes`.
+            *v = unsafe { s.load_ptr(lanes_ptr.add(at(g, h))) };
         }
     }
     let (d_ptr, x_ptr) = (delta.as_ptr(), input.as_ptr());
@@ -227,7 +293,8 @@ fn gradient_tile<S: Simd, const JG: usize, const IG: usize>(
     }
     for (g, row) in acc.iter().enumerate() {
         for (h, &v) in row.iter().enumerate() {
-            s.store(&mut lanes[at(g, h)..], v);
+            // SAFETY: as for the loads above.
+            unsafe { s.store_ptr(lanes_ptr.add(at(g, h)), v) };
         }
     }
 }
@@ -243,19 +310,35 @@ pub fn back_propagate<S: Simd, const C: usize>(
     input: &[f32],
     delta_prev: &mut [f32],
 ) {
+    let args = (params, shape, delta, input, delta_prev);
+    match input_act {
+        Activation::Tanh => back_propagate_with::<S, C, TanhUnit>(s, args),
+        Activation::Sigmoid => back_propagate_with::<S, C, SigmoidUnit>(s, args),
+        Activation::Linear => back_propagate_with::<S, C, LinearUnit>(s, args),
+    }
+}
+
+/// The parameters, the layer, its deltas, its input and the previous layer's deltas.
+type BackArgs<'a> = (
+    &'a [f32],
+    &'a LayerShape,
+    &'a [f32],
+    &'a [f32],
+    &'a mut [f32],
+);
+
+#[inline(always)]
+fn back_propagate_with<S: Simd, const C: usize, A: Unit>(s: S, args: BackArgs<'_>) {
+    let (params, shape, delta, input, delta_prev) = args;
     let mut col = 0;
     while col < BLOCK {
         let mut i = 0;
         while i + 4 <= shape.inputs {
-            back_tile::<S, C, 4>(
-                s, params, shape, input_act, i, col, delta, input, delta_prev,
-            );
+            back_tile::<S, C, 4, A>(s, params, shape, i, col, delta, input, delta_prev);
             i += 4;
         }
         while i < shape.inputs {
-            back_tile::<S, C, 1>(
-                s, params, shape, input_act, i, col, delta, input, delta_prev,
-            );
+            back_tile::<S, C, 1, A>(s, params, shape, i, col, delta, input, delta_prev);
             i += 1;
         }
         col += C * S::LANES;
@@ -264,11 +347,10 @@ pub fn back_propagate<S: Simd, const C: usize>(
 
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn back_tile<S: Simd, const C: usize, const IG: usize>(
+fn back_tile<S: Simd, const C: usize, const IG: usize, A: Unit>(
     s: S,
     params: &[f32],
     shape: &LayerShape,
-    input_act: Activation,
     i0: usize,
     col: usize,
     delta: &[f32],
@@ -280,6 +362,7 @@ fn back_tile<S: Simd, const C: usize, const IG: usize>(
     // The extents of every unchecked access below, checked once.
     assert!(col + C * S::LANES <= BLOCK && delta.len() >= shape.outputs * BLOCK);
     assert!(i0 + IG <= n && w.len() >= shape.outputs * n);
+    assert!(input.len() >= n * BLOCK && delta_prev.len() >= n * BLOCK);
     let mut acc = [[s.splat(0.0); C]; IG];
     let (d_ptr, w_ptr) = (delta.as_ptr(), w.as_ptr());
     for j in 0..shape.outputs {
@@ -296,12 +379,15 @@ fn back_tile<S: Simd, const C: usize, const IG: usize>(
             }
         }
     }
+    let (x_ptr, out_ptr) = (input.as_ptr(), delta_prev.as_mut_ptr());
     for (h, row) in acc.iter().enumerate() {
-        let at = (i0 + h) * BLOCK + col;
         for (c, &v) in row.iter().enumerate() {
-            let k = at + c * S::LANES;
-            let x = s.load(&input[k..]);
-            s.store(&mut delta_prev[k..], s.mul(v, derivative(s, input_act, x)));
+            let k = (i0 + h) * BLOCK + col + c * S::LANES;
+            // SAFETY: k + LANES ≤ (i0+IG)·BLOCK ≤ n·BLOCK ≤ both lengths (checked above).
+            unsafe {
+                let x = s.load_ptr(x_ptr.add(k));
+                s.store_ptr(out_ptr.add(k), s.mul(v, A::derivative(s, x)));
+            }
         }
     }
 }
