@@ -109,7 +109,10 @@ struct Net {
 
 /// Per-thread buffers: the activations of every layer for one block, the deltas, and the
 /// per-lane gradient accumulators. Allocated once per kernel, so an epoch allocates nothing.
+/// Aligned to two cache lines, so the threads' workspaces (kept side by side, and written per
+/// block) never share a line or a prefetched pair.
 #[derive(Clone, Debug)]
+#[repr(align(128))]
 struct Workspace {
     /// `outputs[l]` holds layer l's activations, unit-major (`units × BLOCK`).
     outputs: Vec<AlignedBuf>,
@@ -399,7 +402,7 @@ fn run_blocks(
         if isa == Isa::Avx512
             && let Some(s) = Avx512::new()
         {
-            // SAFETY: the token proves the CPU has AVX-512F (which implies AVX2 and FMA).
+            // SAFETY: the token proves the CPU has AVX-512F and DQ (which imply AVX2 and FMA).
             return unsafe { run_avx512(s, net, params, patterns, range, ws, pass) };
         }
         if matches!(isa, Isa::Avx512 | Isa::Avx2)
@@ -414,7 +417,7 @@ fn run_blocks(
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
+#[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
 fn run_avx512(
     s: simd::Avx512,
     net: &Net,

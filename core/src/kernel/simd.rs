@@ -10,7 +10,7 @@
 /// The instruction set a kernel call runs with.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Isa {
-    /// AVX-512F: 16 f32 lanes, 32 registers.
+    /// AVX-512F and DQ: 16 f32 lanes, 32 registers.
     Avx512,
     /// AVX2 with FMA: 8 f32 lanes, 16 registers.
     Avx2,
@@ -23,7 +23,9 @@ impl Isa {
     pub fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx512f") {
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512dq")
+            {
                 return Isa::Avx512;
             }
             if std::arch::is_x86_feature_detected!("avx2")
@@ -100,6 +102,10 @@ pub trait Simd: Copy + Send + Sync {
     fn min(self, a: Self::V, b: Self::V) -> Self::V;
     /// Lane-wise maximum.
     fn max(self, a: Self::V, b: Self::V) -> Self::V;
+    /// `x` with its magnitude limited to `limit` (≥ 0) and its sign kept.
+    fn clamp_magnitude(self, x: Self::V, limit: f32) -> Self::V {
+        self.min(self.max(x, self.splat(-limit)), self.splat(limit))
+    }
     /// `a / b`, to about one f32 ulp (hardware estimate plus a Newton step where available).
     fn div(self, a: Self::V, b: Self::V) -> Self::V;
     /// The sum of the lanes.
@@ -312,19 +318,21 @@ mod x86 {
         }
     }
 
-    /// AVX-512F, 16 lanes. Construct only through [`Avx512::new`].
+    /// AVX-512F and DQ, 16 lanes. Construct only through [`Avx512::new`].
     #[derive(Clone, Copy, Debug)]
     pub struct Avx512(());
 
     impl Avx512 {
-        /// The token, when the CPU has AVX-512F.
+        /// The token, when the CPU has AVX-512F and AVX-512DQ.
         pub fn new() -> Option<Self> {
-            is_x86_feature_detected!("avx512f").then_some(Avx512(()))
+            (is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512dq"))
+                .then_some(Avx512(()))
         }
     }
 
     // SAFETY (every `unsafe` block below): an `Avx512` value exists only after `Avx512::new`
-    // saw AVX-512F on this CPU; loads and stores go through slices whose length is checked.
+    // saw AVX-512F and DQ on this CPU; loads and stores go through slices whose length is
+    // checked.
     impl Simd for Avx512 {
         const LANES: usize = 16;
         type V = __m512;
@@ -381,6 +389,11 @@ mod x86 {
             unsafe { _mm512_max_ps(a, b) }
         }
         #[inline(always)]
+        fn clamp_magnitude(self, x: __m512, limit: f32) -> __m512 {
+            // VRANGEPS, imm 0b00_10: the smaller magnitude of the two, with the sign of `x`.
+            unsafe { _mm512_range_ps::<0b0010>(x, _mm512_set1_ps(limit)) }
+        }
+        #[inline(always)]
         fn div(self, a: __m512, b: __m512) -> __m512 {
             // 14-bit estimate, one Newton step: about 28 bits, so rounding-level accuracy.
             unsafe {
@@ -404,7 +417,7 @@ mod x86 {
 #[inline(always)]
 pub fn tanh<S: Simd>(s: S, x: S::V) -> S::V {
     use super::tanh_coefficients::*;
-    let x = s.min(s.max(x, s.splat(-CLAMP)), s.splat(CLAMP));
+    let x = s.clamp_magnitude(x, CLAMP);
     let x2 = s.mul(x, x);
     let p = s.fma(x2, s.splat(P4), s.splat(P3));
     let p = s.fma(x2, p, s.splat(P2));
@@ -423,4 +436,60 @@ pub fn tanh<S: Simd>(s: S, x: S::V) -> S::V {
 pub fn sigmoid<S: Simd>(s: S, x: S::V) -> S::V {
     let half = s.splat(0.5);
     s.fma(half, tanh(s, s.mul(half, x)), half)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernel::fast_tanh;
+
+    /// The vector tanh of every instruction set against `f64::tanh`, inside and beyond the clamp,
+    /// of both signs: within the rational fit's bound, as the scalar [`fast_tanh`] is.
+    fn check<S: Simd>(s: S) {
+        let mut x = vec![0.0f32; 4096];
+        for (i, v) in x.iter_mut().enumerate() {
+            *v = (i as f32 - 2048.0) * 0.01;
+        }
+        let mut y = vec![0.0f32; S::LANES];
+        for chunk in x.chunks_exact(S::LANES) {
+            s.store(&mut y, tanh(s, s.load(chunk)));
+            for (&xi, &yi) in chunk.iter().zip(&y) {
+                let exact = f64::from(xi).tanh();
+                assert!((f64::from(yi) - exact).abs() <= 6e-7, "tanh({xi}) = {yi}");
+                assert!((f64::from(fast_tanh(xi)) - exact).abs() <= 6e-7);
+                assert!(
+                    yi.abs() <= 1.0 && (yi >= 0.0) == (xi >= 0.0),
+                    "tanh({xi}) = {yi}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn vector_tanh_is_within_the_fits_bound_on_every_instruction_set() {
+        check(Portable);
+        #[cfg(target_arch = "x86_64")]
+        {
+            if let Some(s) = Avx2::new() {
+                // SAFETY: the token proves the CPU has AVX2 and FMA.
+                unsafe { check_avx2(s) };
+            }
+            if let Some(s) = Avx512::new() {
+                // SAFETY: the token proves the CPU has AVX-512F and DQ.
+                unsafe { check_avx512(s) };
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn check_avx2(s: Avx2) {
+        check(s);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
+    fn check_avx512(s: Avx512) {
+        check(s);
+    }
 }
