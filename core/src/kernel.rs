@@ -31,6 +31,12 @@ use crate::mlp::{LayerShape, layer_shapes, param_count};
 /// Patterns per block: the SIMD lanes of the inner loops.
 pub const BLOCK: usize = 64;
 
+/// Blocks per chunk of a training pass: the forward and backward passes run block by block and
+/// keep every block's activations and deltas, then the weight gradients are accumulated over
+/// the whole chunk, so each gradient accumulator is loaded and stored once per chunk instead of
+/// once per block, and is not evicted from L1 by the activations in between.
+const CHUNK: usize = 4;
+
 /// A pattern set packed for the kernel: inputs feature-major per block, padded to whole blocks.
 #[derive(Clone, Debug)]
 pub struct PackedPatterns {
@@ -94,8 +100,13 @@ impl PackedPatterns {
     }
 
     fn block_inputs(&self, block: usize) -> &[f32] {
+        self.chunk_inputs(block, 1)
+    }
+
+    /// The inputs of `blocks` consecutive blocks from `first`, block after block.
+    fn chunk_inputs(&self, first: usize, blocks: usize) -> &[f32] {
         let size = BLOCK * self.dim;
-        &self.inputs[block * size..(block + 1) * size]
+        &self.inputs[first * size..(first + blocks) * size]
     }
 }
 
@@ -107,18 +118,18 @@ struct Net {
     params: usize,
 }
 
-/// Per-thread buffers: the activations of every layer for one block, the deltas, and the
+/// Per-thread buffers: the activations and deltas of every layer for one chunk of blocks, and the
 /// per-lane gradient accumulators. Allocated once per kernel, so an epoch allocates nothing.
 /// Aligned to two cache lines, so the threads' workspaces (kept side by side, and written per
 /// block) never share a line or a prefetched pair.
 #[derive(Clone, Debug)]
 #[repr(align(128))]
 struct Workspace {
-    /// `outputs[l]` holds layer l's activations, unit-major (`units × BLOCK`).
+    /// `outputs[l]` holds layer l's activations for a chunk: block after block, each unit-major
+    /// (`units × BLOCK`), like the packed inputs.
     outputs: Vec<AlignedBuf>,
-    /// Back-propagated deltas for the current and the previous layer.
-    delta: AlignedBuf,
-    delta_prev: AlignedBuf,
+    /// `deltas[l]`: the error terms of layer l's units, laid out as `outputs[l]`.
+    deltas: Vec<AlignedBuf>,
     /// `lanes[p·LANES + k]`: lane k's share of parameter p's gradient.
     lanes: AlignedBuf,
     /// This thread's gradient (the lanes summed) and Σ(y − t)² after a training pass.
@@ -131,14 +142,10 @@ const MAX_LANES: usize = 16;
 
 impl Workspace {
     fn new(sizes: &[usize]) -> Self {
-        let widest = sizes.iter().copied().max().unwrap_or(1);
+        let chunk = |&n: &usize| AlignedBuf::zeroed(CHUNK * n * BLOCK);
         Self {
-            outputs: sizes[1..]
-                .iter()
-                .map(|&n| AlignedBuf::zeroed(n * BLOCK))
-                .collect(),
-            delta: AlignedBuf::zeroed(widest * BLOCK),
-            delta_prev: AlignedBuf::zeroed(widest * BLOCK),
+            outputs: sizes[1..].iter().map(chunk).collect(),
+            deltas: sizes[1..].iter().map(chunk).collect(),
             lanes: AlignedBuf::zeroed(param_count(sizes) * MAX_LANES),
             grad: vec![0.0; param_count(sizes)],
             sse: 0.0,
@@ -471,23 +478,11 @@ fn run_generic<S: Simd, const C: usize, const JG: usize>(
             let n = BLOCK.min(out.len() - start);
             let values: &[f32] = match output {
                 Output::Forward => {
-                    forward_block::<S, C>(s, net, params, inputs, &mut ws.outputs);
+                    forward_block::<S, C>(s, net, params, inputs, &mut ws.outputs, 0);
                     &ws.outputs[last]
                 }
                 Output::MinOverActions(state_dim, terms) => {
-                    let mut scratch = std::mem::take(&mut ws.delta_prev);
-                    values::min_over_actions::<S, C>(
-                        s,
-                        net,
-                        params,
-                        state_dim,
-                        inputs,
-                        terms,
-                        ws,
-                        &mut scratch,
-                    );
-                    ws.delta_prev = scratch;
-                    &ws.delta_prev
+                    values::min_over_actions::<S, C>(s, net, params, state_dim, inputs, terms, ws)
                 }
             };
             out[start..start + n].copy_from_slice(&values[..n]);
@@ -497,40 +492,65 @@ fn run_generic<S: Simd, const C: usize, const JG: usize>(
     let lanes = &mut ws.lanes[..net.params * S::LANES];
     lanes.fill(0.0);
     let mut sse = 0.0f64;
-    for block in range {
-        let inputs = patterns.block_inputs(block);
-        forward_block::<S, C>(s, net, params, inputs, &mut ws.outputs);
-        let at = block * BLOCK..(block + 1) * BLOCK;
-        sse += layers::output_error(
-            s,
-            net.activations[last],
-            &ws.outputs[last],
-            &patterns.targets[at.clone()],
-            &patterns.mask[at],
-            &mut ws.delta,
-        ) as f64;
-        for l in (0..layers).rev() {
-            let shape = &net.shapes[l];
-            let input: &[f32] = if l == 0 { inputs } else { &ws.outputs[l - 1] };
-            layers::accumulate_gradient::<S, JG>(s, shape, &ws.delta, input, lanes);
-            if l > 0 {
+    let mut start = range.start;
+    while start < range.end {
+        let blocks = CHUNK.min(range.end - start);
+        for k in 0..blocks {
+            let block = start + k;
+            let inputs = patterns.block_inputs(block);
+            forward_block::<S, C>(s, net, params, inputs, &mut ws.outputs, k);
+            let at = block * BLOCK..(block + 1) * BLOCK;
+            let units = net.shapes[last].outputs;
+            sse += layers::output_error(
+                s,
+                net.activations[last],
+                block_of(&ws.outputs[last], units, k),
+                &patterns.targets[at.clone()],
+                &patterns.mask[at],
+                block_of_mut(&mut ws.deltas[last], units, k),
+            ) as f64;
+            for l in (1..layers).rev() {
+                let shape = &net.shapes[l];
+                let (below, from_l) = ws.deltas.split_at_mut(l);
                 layers::back_propagate::<S, C>(
                     s,
                     params,
                     shape,
                     net.activations[l - 1],
-                    &ws.delta,
-                    input,
-                    &mut ws.delta_prev,
+                    block_of(&from_l[0], shape.outputs, k),
+                    block_of(&ws.outputs[l - 1], shape.inputs, k),
+                    block_of_mut(&mut below[l - 1], shape.inputs, k),
                 );
-                std::mem::swap(&mut ws.delta, &mut ws.delta_prev);
             }
         }
+        for l in 0..layers {
+            let shape = &net.shapes[l];
+            let input: &[f32] = if l == 0 {
+                patterns.chunk_inputs(start, blocks)
+            } else {
+                &ws.outputs[l - 1][..blocks * shape.inputs * BLOCK]
+            };
+            let delta = &ws.deltas[l][..blocks * shape.outputs * BLOCK];
+            layers::accumulate_gradient::<S, JG>(s, shape, blocks, delta, input, lanes);
+        }
+        start += blocks;
     }
     sse
 }
 
-/// Every layer's forward pass for one block, into the workspace.
+/// Block `k` of a chunk buffer of `units` rows per block.
+#[inline(always)]
+fn block_of(buf: &[f32], units: usize, k: usize) -> &[f32] {
+    &buf[k * units * BLOCK..(k + 1) * units * BLOCK]
+}
+
+/// Block `k` of a chunk buffer of `units` rows per block, to write.
+#[inline(always)]
+fn block_of_mut(buf: &mut [f32], units: usize, k: usize) -> &mut [f32] {
+    &mut buf[k * units * BLOCK..(k + 1) * units * BLOCK]
+}
+
+/// Every layer's forward pass for one block, into block `k` of the workspace's chunk.
 #[inline(always)]
 fn forward_block<S: Simd, const C: usize>(
     s: S,
@@ -538,18 +558,17 @@ fn forward_block<S: Simd, const C: usize>(
     params: &[f32],
     inputs: &[f32],
     outputs: &mut [AlignedBuf],
+    k: usize,
 ) {
-    for l in 0..net.shapes.len() {
+    for (l, shape) in net.shapes.iter().enumerate() {
         let (before, rest) = outputs.split_at_mut(l);
-        let input: &[f32] = if l == 0 { inputs } else { &before[l - 1] };
-        layers::forward::<S, C>(
-            s,
-            params,
-            &net.shapes[l],
-            net.activations[l],
-            input,
-            &mut rest[0],
-        );
+        let input: &[f32] = if l == 0 {
+            inputs
+        } else {
+            block_of(&before[l - 1], shape.inputs, k)
+        };
+        let output = block_of_mut(&mut rest[0], shape.outputs, k);
+        layers::forward::<S, C>(s, params, shape, net.activations[l], input, output);
     }
 }
 

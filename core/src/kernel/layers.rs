@@ -195,41 +195,66 @@ pub fn output_error<S: Simd>(
     s.reduce_sum(sse)
 }
 
-/// Adds this block's weight and bias gradients of one layer to the per-lane accumulators
-/// `lanes` (parameter `p` owns `lanes[p·LANES .. (p+1)·LANES]`).
+/// Adds the weight and bias gradients of one layer over `blocks` consecutive blocks to the
+/// per-lane accumulators `lanes` (parameter `p` owns `lanes[p·LANES .. (p+1)·LANES]`). `delta`
+/// and `input` hold the blocks one after the other, each unit-major (`units × BLOCK`).
 #[inline(always)]
 pub fn accumulate_gradient<S: Simd, const JG: usize>(
     s: S,
     shape: &LayerShape,
+    blocks: usize,
     delta: &[f32],
     input: &[f32],
     lanes: &mut [f32],
 ) {
+    let rows = ChunkShape {
+        blocks,
+        outputs: shape.outputs,
+        inputs: shape.inputs,
+    };
+    // The extents of every unchecked access in the tiles, checked once.
+    assert!(delta.len() >= blocks * rows.outputs * BLOCK);
+    assert!(input.len() >= blocks * rows.inputs * BLOCK);
+    assert!(lanes.len() >= (shape.biases + shape.outputs) * S::LANES);
     let mut j = 0;
     while j + JG <= shape.outputs {
-        gradient_rows::<S, JG>(s, shape, j, delta, input, lanes);
+        gradient_rows::<S, JG>(s, shape, rows, j, delta, input, lanes);
         j += JG;
     }
     while j < shape.outputs {
-        gradient_rows::<S, 1>(s, shape, j, delta, input, lanes);
+        gradient_rows::<S, 1>(s, shape, rows, j, delta, input, lanes);
         j += 1;
     }
+    let d_ptr = delta.as_ptr();
     for j in 0..shape.outputs {
         let at = (shape.biases + j) * S::LANES;
         let mut acc = s.load(&lanes[at..]);
-        let mut col = 0;
-        while col < BLOCK {
-            acc = s.add(acc, s.load(&delta[j * BLOCK + col..]));
-            col += S::LANES;
+        for block in 0..blocks {
+            let row = (block * rows.outputs + j) * BLOCK;
+            let mut col = 0;
+            while col < BLOCK {
+                // SAFETY: row + BLOCK ≤ blocks·outputs·BLOCK ≤ delta.len() (checked above).
+                acc = s.add(acc, unsafe { s.load_ptr(d_ptr.add(row + col)) });
+                col += S::LANES;
+            }
         }
         s.store(&mut lanes[at..], acc);
     }
+}
+
+/// The shape of a chunk's delta and input buffers.
+#[derive(Clone, Copy)]
+struct ChunkShape {
+    blocks: usize,
+    outputs: usize,
+    inputs: usize,
 }
 
 #[inline(always)]
 fn gradient_rows<S: Simd, const JG: usize>(
     s: S,
     shape: &LayerShape,
+    rows: ChunkShape,
     j0: usize,
     delta: &[f32],
     input: &[f32],
@@ -237,21 +262,23 @@ fn gradient_rows<S: Simd, const JG: usize>(
 ) {
     let mut i = 0;
     while i + 4 <= shape.inputs {
-        gradient_tile::<S, JG, 4>(s, shape, j0, i, delta, input, lanes);
+        gradient_tile::<S, JG, 4>(s, shape, rows, j0, i, delta, input, lanes);
         i += 4;
     }
     while i < shape.inputs {
-        gradient_tile::<S, JG, 1>(s, shape, j0, i, delta, input, lanes);
+        gradient_tile::<S, JG, 1>(s, shape, rows, j0, i, delta, input, lanes);
         i += 1;
     }
 }
 
-/// Weights `(j0 .. j0+JG) × (i0 .. i0+IG)`: the accumulators stay in registers for the whole
-/// block, so each is loaded and stored once per block.
+/// Weights `(j0 .. j0+JG) × (i0 .. i0+IG)`: the accumulators stay in registers over all the
+/// chunk's blocks, so each is loaded and stored once per chunk. The caller checked the extents.
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn gradient_tile<S: Simd, const JG: usize, const IG: usize>(
     s: S,
     shape: &LayerShape,
+    rows: ChunkShape,
     j0: usize,
     i0: usize,
     delta: &[f32],
@@ -260,36 +287,38 @@ fn gradient_tile<S: Simd, const JG: usize, const IG: usize>(
 ) {
     let n = shape.inputs;
     let at = |g: usize, h: usize| (shape.weights + (j0 + g) * n + i0 + h) * S::LANES;
-    // The extents of every unchecked access below, checked once.
-    assert!(delta.len() >= (j0 + JG) * BLOCK && input.len() >= (i0 + IG) * BLOCK);
-    assert!(i0 + IG <= n && lanes.len() >= at(JG - 1, IG - 1) + S::LANES);
+    debug_assert!(j0 + JG <= rows.outputs && i0 + IG <= n);
     let lanes_ptr = lanes.as_mut_ptr();
     let mut acc = [[s.splat(0.0); IG]; JG];
     for (g, row) in acc.iter_mut().enumerate() {
         for (h, v) in row.iter_mut().enumerate() {
-            // SAFETY: at(g, h) ≤ at(JG−1, IG−1) and that vector lies within `lanes`.
+            // SAFETY: at(g, h) + LANES ≤ (weights + outputs·n)·LANES = biases·LANES ≤ lanes.len().
             *v = unsafe { s.load_ptr(lanes_ptr.add(at(g, h))) };
         }
     }
     let (d_ptr, x_ptr) = (delta.as_ptr(), input.as_ptr());
-    let mut col = 0;
-    while col < BLOCK {
-        let mut d = [s.splat(0.0); JG];
-        for (g, v) in d.iter_mut().enumerate() {
-            // SAFETY: (j0+g)·BLOCK + col + LANES ≤ (j0+JG)·BLOCK ≤ delta.len().
-            *v = unsafe { s.load_ptr(d_ptr.add((j0 + g) * BLOCK + col)) };
-        }
-        let mut x = [s.splat(0.0); IG];
-        for (h, v) in x.iter_mut().enumerate() {
-            // SAFETY: (i0+h)·BLOCK + col + LANES ≤ (i0+IG)·BLOCK ≤ input.len().
-            *v = unsafe { s.load_ptr(x_ptr.add((i0 + h) * BLOCK + col)) };
-        }
-        for g in 0..JG {
-            for h in 0..IG {
-                acc[g][h] = s.fma(d[g], x[h], acc[g][h]);
+    for block in 0..rows.blocks {
+        let d_row = (block * rows.outputs + j0) * BLOCK;
+        let x_row = (block * rows.inputs + i0) * BLOCK;
+        let mut col = 0;
+        while col < BLOCK {
+            let mut d = [s.splat(0.0); JG];
+            for (g, v) in d.iter_mut().enumerate() {
+                // SAFETY: d_row + (g+1)·BLOCK ≤ blocks·outputs·BLOCK ≤ delta.len().
+                *v = unsafe { s.load_ptr(d_ptr.add(d_row + g * BLOCK + col)) };
             }
+            let mut x = [s.splat(0.0); IG];
+            for (h, v) in x.iter_mut().enumerate() {
+                // SAFETY: x_row + (h+1)·BLOCK ≤ blocks·inputs·BLOCK ≤ input.len().
+                *v = unsafe { s.load_ptr(x_ptr.add(x_row + h * BLOCK + col)) };
+            }
+            for g in 0..JG {
+                for h in 0..IG {
+                    acc[g][h] = s.fma(d[g], x[h], acc[g][h]);
+                }
+            }
+            col += S::LANES;
         }
-        col += S::LANES;
     }
     for (g, row) in acc.iter().enumerate() {
         for (h, &v) in row.iter().enumerate() {

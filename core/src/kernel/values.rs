@@ -9,27 +9,28 @@ use super::layers::{activate, forward};
 use super::simd::Simd;
 use super::{Net, Workspace};
 
-/// Writes `min_a` of the network output over the actions to `out` (one value per block lane).
+/// Returns `min_a` of the network output over the actions (one value per block lane), kept in
+/// the workspace.
 ///
 /// `states` is the block's state inputs (`state_dim × BLOCK`); `action_terms[a·h + j]` is
 /// `b_j + Σ_f w_j,(state_dim+f) · action_a[f]` for the first layer's `h` units.
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
-pub fn min_over_actions<S: Simd, const C: usize>(
+pub fn min_over_actions<'w, S: Simd, const C: usize>(
     s: S,
     net: &Net,
     params: &[f32],
     state_dim: usize,
     states: &[f32],
     action_terms: &[f32],
-    ws: &mut Workspace,
-    out: &mut [f32],
-) {
+    ws: &'w mut Workspace,
+) -> &'w [f32] {
     let first = &net.shapes[0];
     let (units, stride) = (first.outputs, first.inputs);
     let w = &params[first.weights..first.biases];
-    // The state product W_s·s, kept in the delta buffer (unused in a forward pass).
-    let product = &mut ws.delta;
+    // The state product W_s·s and the running minimum, kept in the first layer's delta buffer
+    // (unused in a forward pass; it holds a chunk of blocks, so at least units + 1 rows).
+    let (product, out) = ws.deltas[0].split_at_mut(units * BLOCK);
+    let out = &mut out[..BLOCK];
     // The extents of the unchecked loads below, checked once.
     assert!(states.len() >= state_dim * BLOCK && state_dim <= stride);
     assert!(C * S::LANES <= BLOCK && BLOCK.is_multiple_of(C * S::LANES));
@@ -94,4 +95,5 @@ pub fn min_over_actions<S: Simd, const C: usize>(
             col += S::LANES;
         }
     }
+    out
 }
