@@ -6,7 +6,8 @@
 //! registers while it streams the inputs, so every loaded input vector feeds `JG` fused
 //! multiply-adds, and the activation is applied before the tile is stored. Weight gradients
 //! are accumulated per lane (one vector per parameter, reduced once per epoch), which avoids a
-//! horizontal sum per parameter per block.
+//! horizontal sum per parameter per block, over a chunk of blocks at a time, so a gradient tile
+//! loads and stores its accumulators once per chunk.
 //!
 //! No closures here (`array::from_fn` and friends): a closure is a function of its own without
 //! the caller's `#[target_feature]`s, so the intrinsics inside it would not be inlined.
