@@ -6,10 +6,10 @@
 //! a whole block with the pattern index in the vector lanes ([`layers`] has the register-tiled
 //! loops, with the activation fused into the product). The loops are compiled for AVX-512 and
 //! for AVX2 + FMA and chosen at run time ([`simd`]). A training pass runs forward and
-//! back-propagation block by block over a chunk (`CHUNK`) of blocks, whose activations and deltas stay in
-//! a per-thread workspace (on cache lines, `aligned`), then adds the chunk's weight gradients
-//! with the accumulators held in registers; nothing is allocated per epoch. Threads split the
-//! blocks and sum their gradients at the end.
+//! back-propagation block by block over a chunk (`CHUNK`) of blocks, whose activations and
+//! deltas stay in a per-thread workspace (on cache lines, `aligned`), then adds the chunk's
+//! weight gradients with the accumulators held in registers; nothing is allocated per epoch.
+//! Threads split the blocks and sum their gradients at the end.
 //!
 //! [`crate::linalg`] holds the f64 reference this kernel is tested against.
 
