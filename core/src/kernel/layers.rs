@@ -40,7 +40,7 @@ impl Unit for TanhUnit {
     }
     #[inline(always)]
     fn derivative<S: Simd>(s: S, y: S::V) -> S::V {
-        s.fnma(y, y, s.splat(1.0))
+        s.sub(s.splat(1.0), s.mul(y, y))
     }
 }
 
@@ -51,7 +51,7 @@ impl Unit for SigmoidUnit {
     }
     #[inline(always)]
     fn derivative<S: Simd>(s: S, y: S::V) -> S::V {
-        s.fnma(y, y, y)
+        s.mul(y, s.sub(s.splat(1.0), y))
     }
 }
 

@@ -96,8 +96,6 @@ pub trait Simd: Copy + Send + Sync {
     fn mul(self, a: Self::V, b: Self::V) -> Self::V;
     /// `a · b + c`, fused where the hardware has it.
     fn fma(self, a: Self::V, b: Self::V, c: Self::V) -> Self::V;
-    /// `c − a · b`, fused where the hardware has it.
-    fn fnma(self, a: Self::V, b: Self::V, c: Self::V) -> Self::V;
     /// Lane-wise minimum.
     fn min(self, a: Self::V, b: Self::V) -> Self::V;
     /// Lane-wise maximum.
@@ -170,14 +168,6 @@ impl Simd for Portable {
         let mut r = c;
         for k in 0..8 {
             r[k] += a[k] * b[k];
-        }
-        r
-    }
-    #[inline(always)]
-    fn fnma(self, a: Self::V, b: Self::V, c: Self::V) -> Self::V {
-        let mut r = c;
-        for k in 0..8 {
-            r[k] -= a[k] * b[k];
         }
         r
     }
@@ -278,10 +268,6 @@ mod x86 {
             unsafe { _mm256_fmadd_ps(a, b, c) }
         }
         #[inline(always)]
-        fn fnma(self, a: __m256, b: __m256, c: __m256) -> __m256 {
-            unsafe { _mm256_fnmadd_ps(a, b, c) }
-        }
-        #[inline(always)]
         fn min(self, a: __m256, b: __m256) -> __m256 {
             unsafe { _mm256_min_ps(a, b) }
         }
@@ -375,10 +361,6 @@ mod x86 {
         #[inline(always)]
         fn fma(self, a: __m512, b: __m512, c: __m512) -> __m512 {
             unsafe { _mm512_fmadd_ps(a, b, c) }
-        }
-        #[inline(always)]
-        fn fnma(self, a: __m512, b: __m512, c: __m512) -> __m512 {
-            unsafe { _mm512_fnmadd_ps(a, b, c) }
         }
         #[inline(always)]
         fn min(self, a: __m512, b: __m512) -> __m512 {
