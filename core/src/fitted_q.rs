@@ -132,7 +132,7 @@ impl FittedQ {
                 &mut self.kernel,
                 &network,
                 spec.rule,
-                spec.gamma,
+                spec.step_discount(),
                 episodes,
                 &mut targets[..transitions],
             );
@@ -211,4 +211,46 @@ pub fn network_activations(spec: &TaskSpec) -> Vec<crate::activation::Activation
     let mut acts = vec![spec.network.hidden_activation; spec.network.hidden.len()];
     acts.push(spec.network.output_activation);
     acts
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::greedy::GreedyPolicy;
+    use crate::presets;
+    use crate::targets::UpdateRule;
+    use rand::SeedableRng;
+
+    #[test]
+    fn a_held_step_discounts_its_successor_by_gamma_to_the_decision_cycles() {
+        let mut spec = presets::rotate();
+        spec.gamma = 0.5;
+        spec.rule = UpdateRule::QLearning;
+        spec.loops = 1;
+        spec.epochs = 1;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let states = vec![1.0, 0.0, 2.0, 0.5, 0.5, 1.0];
+        let costs = vec![0.25, 0.5];
+        let mean_target = |spec: &TaskSpec, rng: &mut rand_chacha::ChaCha8Rng| {
+            let mut learner = FittedQ::new(spec, FitOptions::default());
+            let start = learner.fresh_network(&mut rand_chacha::ChaCha8Rng::seed_from_u64(9));
+            let episode =
+                Episode::from_flat(spec, states.clone(), vec![0, 2], costs.clone(), false).unwrap();
+            let phase = learner.run_phase(&[episode], &start, rng, &|| false);
+            let mut policy = GreedyPolicy::new(spec, start, 0);
+            let mut q = [0.0; 3];
+            let mut value = |s: &[f32]| {
+                policy.q_values(s, &mut q);
+                q.iter().copied().fold(f32::INFINITY, f32::min)
+            };
+            let successors = value(&states[2..4]) + value(&states[4..6]);
+            (phase.loops[0].mean_target, successors)
+        };
+        let (one, v) = mean_target(&spec, &mut rng);
+        assert!((one - (0.75 + 0.5 * v) / 2.0).abs() < 1e-5, "{one} {v}");
+        spec.decision_cycles = 3;
+        let (held, v) = mean_target(&spec, &mut rng);
+        assert!((held - (0.75 + 0.125 * v) / 2.0).abs() < 1e-5, "{held} {v}");
+        assert!((one - held).abs() > 0.05, "{one} {held}");
+    }
 }

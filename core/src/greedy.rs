@@ -20,6 +20,7 @@ pub struct GreedyPolicy {
     input: Vec<f32>,
     values: ActionValues,
     version: u64,
+    decision_cycles: u32,
 }
 
 impl GreedyPolicy {
@@ -32,6 +33,7 @@ impl GreedyPolicy {
             spec.state_dim(),
             spec.actions.clone(),
             version,
+            spec.decision_cycles,
         )
     }
 
@@ -44,6 +46,7 @@ impl GreedyPolicy {
             doc.state_dim,
             doc.actions.clone(),
             doc.version,
+            doc.decision_cycles,
         ))
     }
 
@@ -53,6 +56,7 @@ impl GreedyPolicy {
         state_dim: usize,
         actions: Vec<Vec<f32>>,
         version: u64,
+        decision_cycles: u32,
     ) -> Self {
         let dim = network.input_dim();
         // Pre-scale the action part of each input row.
@@ -80,12 +84,20 @@ impl GreedyPolicy {
             input: vec![0.0; state_dim],
             values,
             version,
+            decision_cycles: decision_cycles.max(1),
         }
     }
 
     /// The policy's version.
     pub fn version(&self) -> u64 {
         self.version
+    }
+
+    /// Control cycles each decision is held, as the policy was learned
+    /// ([`TaskSpec::decision_cycles`]); whoever runs the policy decides this often
+    /// ([`crate::decisions::HeldDecision`]).
+    pub fn decision_cycles(&self) -> u32 {
+        self.decision_cycles
     }
 
     /// The network behind the policy.
@@ -126,8 +138,9 @@ impl GreedyPolicy {
 /// it for [`Exploration::hold_cycles`] cycles; otherwise the greedy action is taken.
 ///
 /// With `hold_cycles = 1` this is plain ε-greedy: one draw per cycle, and a second for the
-/// random action. Create one per episode (or call [`Explorer::restart`]) so no hold crosses
-/// episodes.
+/// random action. Under held decisions ([`TaskSpec::decision_cycles`] > 1) it is asked once
+/// per decision, so ε is a probability per decision and `hold_cycles` counts decisions.
+/// Create one per episode (or call [`Explorer::restart`]) so no hold crosses episodes.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Explorer {
     exploration: Exploration,

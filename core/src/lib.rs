@@ -15,6 +15,7 @@
 //! - [`targets`]: the update rules (batch Q-learning, Q-Batch); [`successor_values`]: the
 //!   batched `V(s')` and the targets of a phase; [`fitted_q`]: one phase of K loops.
 //! - [`scaling`]: input scaling; [`greedy`]: the argmin policy with ε-greedy exploration;
+//!   [`decisions`]: decisions held for several cycles and the episodes folded to them;
 //!   [`action_values`]: every action's Q̂ of one state in one vector pass (the decision path).
 //! - [`policy`]: the versioned, hashed policy document that travels to the robots.
 //! - [`wire`]: the JSON protocol between the server and the agents (uploads, runs, policies,
@@ -22,6 +23,7 @@
 
 pub mod action_values;
 pub mod activation;
+pub mod decisions;
 pub mod episode;
 pub mod fit;
 pub mod fitted_q;

@@ -54,8 +54,22 @@ pub struct PolicyDocument {
     pub input_scaling: InputScaling,
     /// The layers from input to output; the last has one unit, Q̂(s, a).
     pub layers: Vec<LayerDocument>,
+    /// Control cycles each decision is held, as the policy was learned
+    /// ([`TaskSpec::decision_cycles`]); range [1, 100]. Absent (and not hashed) when 1, so a
+    /// policy deciding every cycle is the same document, with the same hash, as before the
+    /// field existed.
+    #[serde(default = "one_cycle", skip_serializing_if = "is_one_cycle")]
+    pub decision_cycles: u32,
     /// `sha256:` and the hex digest of the canonical encoding.
     pub content_hash: String,
+}
+
+fn one_cycle() -> u32 {
+    1
+}
+
+fn is_one_cycle(cycles: &u32) -> bool {
+    *cycles == 1
 }
 
 /// Why a policy document is refused.
@@ -119,6 +133,7 @@ impl PolicyDocument {
             actions: spec.actions.clone(),
             input_scaling: InputScaling::for_spec(spec),
             layers,
+            decision_cycles: spec.decision_cycles,
             content_hash: String::new(),
         };
         doc.content_hash = doc.digest();
@@ -139,7 +154,8 @@ impl PolicyDocument {
     /// UTF-8; version u64; state_dim u32; action count u32 and feature count u32, then every
     /// feature f32 in order; input count u32, then every offset f32, then every scale f32;
     /// layer count u32, then per layer inputs u32, outputs u32, activation name as u32 length
-    /// and UTF-8, weights f32 row by row, biases f32.
+    /// and UTF-8, weights f32 row by row, biases f32; then, only when `decision_cycles` is not
+    /// 1, the bytes `decision_cycles` and the value as u32.
     pub fn digest(&self) -> String {
         let mut h = Sha256::new();
         let u32le = |h: &mut Sha256, v: usize| h.update((v as u32).to_le_bytes());
@@ -173,6 +189,10 @@ impl PolicyDocument {
             }
             f32s(&mut h, &l.biases);
         }
+        if self.decision_cycles != 1 {
+            h.update(b"decision_cycles");
+            u32le(&mut h, self.decision_cycles as usize);
+        }
         format!("sha256:{}", hex::encode(h.finalize()))
     }
 
@@ -192,6 +212,13 @@ impl PolicyDocument {
             });
         }
         let shape = |m: String| Err(PolicyError::Shape(m));
+        let most = crate::spec::limits::MAX_DECISION_CYCLES;
+        if !(1..=most).contains(&self.decision_cycles) {
+            return shape(format!(
+                "decision_cycles must be in [1, {most}], got {}",
+                self.decision_cycles
+            ));
+        }
         let action_dim = self.actions.first().map_or(0, Vec::len);
         if self.actions.is_empty() || action_dim == 0 {
             return shape("the action set is empty".into());
@@ -261,6 +288,12 @@ impl PolicyDocument {
                 spec.layer_sizes()
             )));
         }
+        if self.decision_cycles != spec.decision_cycles {
+            return Err(PolicyError::Shape(format!(
+                "the policy was learned deciding every {} cycles, the task spec decides every {}",
+                self.decision_cycles, spec.decision_cycles
+            )));
+        }
         let acts: Vec<Activation> = self.layers.iter().map(|l| l.activation).collect();
         if acts != network_activations(spec) {
             return Err(PolicyError::Shape(
@@ -317,6 +350,44 @@ mod tests {
         back.verify(&spec, Some(7)).unwrap();
         let input = [0.1f32; 8];
         assert_eq!(back.network().output(&input), doc.network().output(&input));
+    }
+
+    #[test]
+    fn a_document_carries_its_decision_cycles_and_one_cycle_leaves_it_as_before() {
+        let one = document();
+        let json = serde_json::to_value(&one).unwrap();
+        assert!(json.get("decision_cycles").is_none(), "{json}");
+        assert_eq!(one.decision_cycles, 1);
+
+        let mut spec = presets::dribble();
+        spec.decision_cycles = 3;
+        let held = PolicyDocument::from_network(&spec, &one.network(), 7);
+        assert_eq!(held.decision_cycles, 3);
+        assert_ne!(held.content_hash, one.content_hash, "N is hashed");
+        let bytes = serde_json::to_vec(&held).unwrap();
+        let back = PolicyDocument::decode(&bytes).unwrap();
+        assert_eq!(back.decision_cycles, 3);
+        back.verify(&spec, None).unwrap();
+        assert_eq!(
+            crate::GreedyPolicy::from_document(&back)
+                .unwrap()
+                .decision_cycles(),
+            3
+        );
+        // Run the way it was learned, or not at all.
+        let e = back.verify(&presets::dribble(), None).unwrap_err();
+        assert!(e.to_string().contains("every 3 cycles"), "{e}");
+        assert!(matches!(
+            one.verify(&spec, None),
+            Err(PolicyError::Shape(_))
+        ));
+        // The value is covered by the hash and range-checked.
+        let mut tampered = back.clone();
+        tampered.decision_cycles = 2;
+        assert!(matches!(tampered.check(), Err(PolicyError::Hash { .. })));
+        tampered.decision_cycles = 0;
+        tampered.content_hash = tampered.digest();
+        assert!(matches!(tampered.check(), Err(PolicyError::Shape(_))));
     }
 
     #[test]

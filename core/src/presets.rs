@@ -62,6 +62,7 @@ pub fn rotate() -> TaskSpec {
         target_range: Some(SIGMOID_TARGETS),
         max_steps: 70,
         rprop: RpropConfig::default(),
+        decision_cycles: 1,
     }
 }
 
@@ -109,6 +110,7 @@ pub fn dribble() -> TaskSpec {
         target_range: None,
         max_steps: 100,
         rprop: RpropConfig::default(),
+        decision_cycles: 1,
     }
 }
 
@@ -145,5 +147,6 @@ pub fn pass() -> TaskSpec {
         target_range: Some(SIGMOID_TARGETS),
         max_steps: 100,
         rprop: RpropConfig::default(),
+        decision_cycles: 1,
     }
 }

@@ -36,6 +36,8 @@ pub mod limits {
     pub const MAX_EPISODE_STEPS: usize = 10_000;
     /// Most cycles an exploratory action is held.
     pub const MAX_HOLD_CYCLES: u32 = 1_000;
+    /// Most control cycles one decision of the learned controller is held.
+    pub const MAX_DECISION_CYCLES: u32 = 100;
 }
 
 /// The inclusive range `[low, high]` a state dimension is expected to lie in; used to scale inputs.
@@ -161,6 +163,18 @@ pub struct TaskSpec {
     /// RProp parameters.
     #[serde(default)]
     pub rprop: RpropConfig,
+    /// Control cycles each decision of the learned controller is held (1: a decision every
+    /// cycle, the paper's); range [1, 100] and at most `max_steps`. The learner's step is then
+    /// this many cycles: a stored transition runs from one decision to the next, its cost is
+    /// the discounted sum of the cycles' costs and its successor is discounted by
+    /// γ^decision_cycles ([`TaskSpec::step_discount`]). Exploration decides per decision too
+    /// (`exploration.hold_cycles` then counts decisions). A spec without the field reads as 1.
+    #[serde(default = "default_decision_cycles")]
+    pub decision_cycles: u32,
+}
+
+fn default_decision_cycles() -> u32 {
+    1
 }
 
 /// What is wrong with a spec, naming the field.
@@ -210,6 +224,16 @@ impl TaskSpec {
     /// The network's input size: state followed by action features.
     pub fn input_dim(&self) -> usize {
         self.state_dim() + self.action_dim()
+    }
+
+    /// The discount of one learner step: γ per control cycle over the
+    /// [`TaskSpec::decision_cycles`] cycles of a decision, γ^decision_cycles (γ itself for 1).
+    pub fn step_discount(&self) -> f32 {
+        if self.decision_cycles == 1 {
+            self.gamma
+        } else {
+            f64::from(self.gamma).powi(self.decision_cycles as i32) as f32
+        }
     }
 
     /// Layer sizes from input to output, e.g. `[8, 20, 20, 1]`.
@@ -314,6 +338,12 @@ impl TaskSpec {
             1,
             MAX_HOLD_CYCLES,
         )?;
+        check_range(
+            "decision_cycles",
+            self.decision_cycles,
+            1,
+            MAX_DECISION_CYCLES.min(self.max_steps),
+        )?;
         if let Some(r) = self.target_range
             && !(r.low.is_finite() && r.high.is_finite() && r.low < r.high)
         {
@@ -408,6 +438,40 @@ mod tests {
         let e = spec.validate().unwrap_err();
         assert_eq!(e.field, "exploration.hold_cycles");
         assert!(e.message.contains("[1, 1000]"), "{e}");
+    }
+
+    #[test]
+    fn a_spec_without_decision_cycles_decides_every_cycle_and_the_range_is_checked() {
+        let mut json = serde_json::to_value(presets::dribble()).unwrap();
+        json.as_object_mut().unwrap().remove("decision_cycles");
+        let spec: crate::TaskSpec = serde_json::from_value(json).unwrap();
+        assert_eq!(spec.decision_cycles, 1);
+        assert_eq!(spec.step_discount(), spec.gamma);
+        let mut held = spec.clone();
+        held.decision_cycles = 3;
+        held.validate().unwrap();
+        assert!((held.step_discount() - 0.99f32.powi(3)).abs() < 1e-7);
+        for bad in [0, 101] {
+            held.decision_cycles = bad;
+            let e = held.validate().unwrap_err();
+            assert_eq!(e.field, "decision_cycles");
+            assert!(
+                e.message.contains("[1, 100]") && e.message.contains(&bad.to_string()),
+                "{e}"
+            );
+        }
+        // A decision may not outlast the episode.
+        let mut short = presets::rotate();
+        short.decision_cycles = 71;
+        let e = short.validate().unwrap_err();
+        assert!(e.message.contains("[1, 70]"), "{e}");
+        short.decision_cycles = 70;
+        short.validate().unwrap();
+        // The field travels with the spec.
+        held.decision_cycles = 3;
+        let back: crate::TaskSpec =
+            serde_json::from_value(serde_json::to_value(&held).unwrap()).unwrap();
+        assert_eq!(back.decision_cycles, 3);
     }
 
     #[test]

@@ -5,11 +5,11 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
-use qbatch_core::{GreedyPolicy, PolicyDocument, UpdateRule};
+use qbatch_core::{PolicyDocument, UpdateRule};
 use serde_json::json;
 
 use crate::compare::{self, CompareConfig};
-use crate::evaluation::{evaluate_hand_coded, evaluate_policy, start_seeds};
+use crate::evaluation::{evaluate_hand_coded, evaluate_policy, policy_from_document, start_seeds};
 use crate::experiment::{self, ExperimentConfig};
 use crate::figures::{self, FigurePolicies};
 use crate::tasks;
@@ -99,7 +99,9 @@ enum Command {
         /// Dribble only: every episode is the 180° comparison turn instead of a random direction.
         #[arg(long)]
         turn_180: bool,
-        /// The spec patch the policy was learned with (its network's shape is checked against it).
+        /// The spec patch the policy was learned with (its network's shape is checked against
+        /// it). The policy decides as often as it was learned to (its document's
+        /// `decision_cycles`); a patch that names `decision_cycles` must agree with it.
         #[arg(long)]
         spec_patch: Option<String>,
     },
@@ -227,13 +229,8 @@ pub fn main() -> anyhow::Result<()> {
                 let bytes = std::fs::read(&controller)
                     .with_context(|| format!("reading the policy {controller}"))?;
                 let doc = PolicyDocument::decode(&bytes)?;
-                match parse_patch(spec_patch.as_deref())? {
-                    Some(patch) => {
-                        doc.verify(&experiment::patch_spec(sim.spec(), &patch)?, None)?
-                    }
-                    None => doc.verify(sim.spec(), None)?,
-                }
-                let mut policy = GreedyPolicy::from_document(&doc)?;
+                let patch = parse_patch(spec_patch.as_deref())?;
+                let mut policy = policy_from_document(sim.spec(), patch.as_ref(), &doc)?;
                 evaluate_policy(sim.as_mut(), &mut policy, &seeds)
             };
             let mut out = json!({

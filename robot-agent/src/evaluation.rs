@@ -2,7 +2,7 @@
 
 use std::collections::BTreeMap;
 
-use qbatch_core::GreedyPolicy;
+use qbatch_core::{GreedyPolicy, PolicyDocument, TaskSpec};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -45,7 +45,29 @@ impl Evaluation {
     }
 }
 
-/// Runs the greedy `policy` (no exploration) from every start seed.
+/// The greedy policy of a saved document, checked against the task's spec with the spec
+/// patch it was learned with (`patch`: its network shape and output unit). A policy runs the
+/// way it was learned: the document's `decision_cycles` is the spec's unless the patch names
+/// `decision_cycles`, in which case they must agree.
+pub fn policy_from_document(
+    task_spec: &TaskSpec,
+    patch: Option<&serde_json::Value>,
+    doc: &PolicyDocument,
+) -> anyhow::Result<GreedyPolicy> {
+    let mut spec = match patch {
+        Some(patch) => crate::experiment::patch_spec(task_spec, patch)?,
+        None => task_spec.clone(),
+    };
+    if patch.is_none_or(|p| p.get("decision_cycles").is_none()) {
+        spec.decision_cycles = doc.decision_cycles;
+        spec.validate()?;
+    }
+    doc.verify(&spec, None)?;
+    Ok(GreedyPolicy::from_document(doc)?)
+}
+
+/// Runs the greedy `policy` (no exploration) from every start seed, deciding as often as it
+/// was learned to ([`GreedyPolicy::decision_cycles`]).
 pub fn evaluate_policy(
     task: &mut dyn Task,
     policy: &mut GreedyPolicy,

@@ -237,6 +237,32 @@ mod tests {
     }
 
     #[test]
+    fn an_experiment_with_held_decisions_learns_from_and_keeps_decision_steps() {
+        let config = ExperimentConfig {
+            task: "rotate".into(),
+            rule: UpdateRule::QBatch,
+            iterations: 1,
+            seed: 3,
+            episodes_per_phase: Some(2),
+            eval_episodes: 2,
+            eval_seed: 1000,
+            eval_turn_180: false,
+            threads: 1,
+            spec_patch: Some(json!({"decision_cycles": 3, "loops": 1, "epochs": 5})),
+        };
+        let mut reports = Vec::new();
+        let best = run(&config, |r| reports.push(r.clone())).unwrap().unwrap();
+        // Rotate runs 70 cycles without terminal states: 23 whole decisions of 3 per episode.
+        assert_eq!(reports[0].transitions, 2 * 23);
+        assert_eq!(best.document.decision_cycles, 3);
+        let bad = ExperimentConfig {
+            spec_patch: Some(json!({"decision_cycles": 71})),
+            ..config
+        };
+        assert!(run(&bad, |_| {}).is_err());
+    }
+
+    #[test]
     fn a_spec_patch_may_not_change_the_task_or_break_the_spec() {
         let preset = presets::pass();
         let actions = patch_spec(&preset, &json!({"actions": [[0.0, 0.0]]})).unwrap_err();

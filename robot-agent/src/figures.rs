@@ -43,9 +43,9 @@ fn load_policy(task: &dyn Task, path: Option<&Path>) -> anyhow::Result<Option<Gr
     let Some(path) = path else { return Ok(None) };
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let doc = PolicyDocument::decode(&bytes)?;
-    doc.verify(task.spec(), None)
+    let policy = crate::evaluation::policy_from_document(task.spec(), None, &doc)
         .with_context(|| format!("{} is not a {} policy", path.display(), task.spec().name))?;
-    Ok(Some(GreedyPolicy::from_document(&doc)?))
+    Ok(Some(policy))
 }
 
 /// Runs both controllers from the same start; `None` for the learned one when no policy is given.

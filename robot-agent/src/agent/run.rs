@@ -90,6 +90,14 @@ fn check_robot_fits(robot: &dyn Robot, spec: &TaskSpec) -> anyhow::Result<()> {
             spec.actions.len()
         );
     }
+    // The control loop decides every cycle and uploads the episodes as recorded; a run
+    // whose learner steps over held decisions would fit those with the wrong discount.
+    anyhow::ensure!(
+        spec.decision_cycles == 1,
+        "the run's spec holds each decision for {} cycles; `robot-agent run` decides every cycle \
+         (held decisions are supported only by the in-process `learn` and `eval`)",
+        spec.decision_cycles
+    );
     Ok(())
 }
 
