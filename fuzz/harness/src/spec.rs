@@ -111,6 +111,10 @@ fn keeps_the_rules(spec: &TaskSpec) -> Result<(), &'static str> {
         (1..=limits::MAX_EPISODE_STEPS).contains(&(spec.max_steps as usize)),
         "max_steps",
     )?;
+    rule(
+        (1..=limits::MAX_DECISION_CYCLES.min(spec.max_steps)).contains(&spec.decision_cycles),
+        "decision_cycles",
+    )?;
     rule(spec.hints.len() <= limits::MAX_HINTS, "hint count")?;
     rule(
         spec.hints.iter().all(|h| {
