@@ -340,26 +340,28 @@ pub fn back_propagate<S: Simd, const C: usize>(
     input: &[f32],
     delta_prev: &mut [f32],
 ) {
-    let args = (params, shape, delta, input, delta_prev);
     match input_act {
-        Activation::Tanh => back_propagate_with::<S, C, TanhUnit>(s, args),
-        Activation::Sigmoid => back_propagate_with::<S, C, SigmoidUnit>(s, args),
-        Activation::Linear => back_propagate_with::<S, C, LinearUnit>(s, args),
+        Activation::Tanh => {
+            back_propagate_with::<S, C, TanhUnit>(s, params, shape, delta, input, delta_prev)
+        }
+        Activation::Sigmoid => {
+            back_propagate_with::<S, C, SigmoidUnit>(s, params, shape, delta, input, delta_prev)
+        }
+        Activation::Linear => {
+            back_propagate_with::<S, C, LinearUnit>(s, params, shape, delta, input, delta_prev)
+        }
     }
 }
 
-/// The parameters, the layer, its deltas, its input and the previous layer's deltas.
-type BackArgs<'a> = (
-    &'a [f32],
-    &'a LayerShape,
-    &'a [f32],
-    &'a [f32],
-    &'a mut [f32],
-);
-
 #[inline(always)]
-fn back_propagate_with<S: Simd, const C: usize, A: Unit>(s: S, args: BackArgs<'_>) {
-    let (params, shape, delta, input, delta_prev) = args;
+fn back_propagate_with<S: Simd, const C: usize, A: Unit>(
+    s: S,
+    params: &[f32],
+    shape: &LayerShape,
+    delta: &[f32],
+    input: &[f32],
+    delta_prev: &mut [f32],
+) {
     let mut col = 0;
     while col < BLOCK {
         let mut i = 0;
