@@ -10,7 +10,7 @@
 //!
 //! With `N = 1` both are the identity: a decision every cycle, the recorded episode unchanged.
 
-use crate::episode::{Episode, EpisodeError};
+use crate::episode::{Episode, EpisodeError, err};
 use crate::spec::TaskSpec;
 
 /// Holds the action of a decision for `cycles` control cycles: the first cycle of every
@@ -83,12 +83,8 @@ pub fn fold_cycles(
     }
     let dim = spec.state_dim();
     let cycles = actions.len();
-    let refuse = |field: &str, message: String| EpisodeError {
-        field: field.into(),
-        message,
-    };
     if costs.len() != cycles {
-        return Err(refuse(
+        return Err(err(
             "costs",
             format!(
                 "must have one cost per cycle ({cycles}), got {}",
@@ -97,7 +93,7 @@ pub fn fold_cycles(
         ));
     }
     if dim == 0 || states.len() != (cycles + 1) * dim {
-        return Err(refuse(
+        return Err(err(
             "states",
             format!(
                 "must have one more state than cycles ({}) of {dim} values",
@@ -117,8 +113,8 @@ pub fn fold_cycles(
         }
         let action = actions[start];
         if let Some(k) = (start..end).find(|&k| actions[k] != action) {
-            return Err(refuse(
-                &format!("actions[{k}]"),
+            return Err(err(
+                format!("actions[{k}]"),
                 format!(
                     "a decision is held for {n} cycles: cycle {k} must repeat the action {action} \
                      decided at cycle {start}, got {}",

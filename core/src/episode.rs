@@ -26,7 +26,8 @@ pub struct EpisodeError {
     pub message: String,
 }
 
-fn err(field: impl Into<String>, message: impl Into<String>) -> EpisodeError {
+/// An [`EpisodeError`] naming `field`.
+pub(crate) fn err(field: impl Into<String>, message: impl Into<String>) -> EpisodeError {
     EpisodeError {
         field: field.into(),
         message: message.into(),
