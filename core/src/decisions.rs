@@ -54,12 +54,51 @@ impl HeldDecision {
     }
 }
 
+/// Checks that the actions of an episode recorded every control cycle hold each decision for
+/// `spec.decision_cycles` cycles (every cycle of a decision repeats the action of its first,
+/// the last decision may be shorter) and that [`fold_cycles`] leaves the learner at least one
+/// decision: a truncated episode must hold one whole decision. Always `Ok` for one cycle per
+/// decision.
+pub fn check_held(spec: &TaskSpec, actions: &[u32], terminal: bool) -> Result<(), EpisodeError> {
+    let n = spec.decision_cycles.max(1) as usize;
+    if n == 1 {
+        return Ok(());
+    }
+    for (d, decision) in actions.chunks(n).enumerate() {
+        let start = d * n;
+        if let Some(j) = decision.iter().position(|&a| a != decision[0]) {
+            return Err(err(
+                format!("actions[{}]", start + j),
+                format!(
+                    "a decision is held for {n} cycles: cycle {} must repeat the action {} \
+                     decided at cycle {start}, got {}",
+                    start + j,
+                    decision[0],
+                    decision[j]
+                ),
+            ));
+        }
+    }
+    if !terminal && actions.len() < n {
+        return Err(err(
+            "actions",
+            format!(
+                "an episode that is not terminal must hold at least one whole decision of {n} \
+                 cycles, got {} cycles",
+                actions.len()
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Folds an episode recorded every control cycle (`states` flat, one more row than there are
 /// cycles; the action and cost of every cycle) into the learner's episode of one transition per
 /// decision of `spec.decision_cycles` cycles:
 ///
 /// - the states are those at the decision points (cycles 0, N, 2N, ...), the actions those
-///   decided there (every cycle of a decision must repeat it, else the record is refused);
+///   decided there (every cycle of a decision must repeat it, else the record is refused:
+///   [`check_held`]);
 /// - a decision's cost is `Σ_k γ^k · c_k` over its cycles (the plain sum at γ = 1), so that
 ///   with the step discount γ^N on the successor the return is the per-cycle return;
 /// - an episode that ends in a terminal state inside a decision keeps that shorter last
@@ -101,6 +140,7 @@ pub fn fold_cycles(
             ),
         ));
     }
+    check_held(spec, &actions, terminal)?;
     let gamma = f64::from(spec.gamma);
     let mut folded_states = Vec::with_capacity((cycles / n + 2) * dim);
     let mut folded_actions = Vec::with_capacity(cycles / n + 1);
@@ -112,16 +152,6 @@ pub fn fold_cycles(
             break; // truncated inside a decision: end at its decision point
         }
         let action = actions[start];
-        if let Some(k) = (start..end).find(|&k| actions[k] != action) {
-            return Err(err(
-                format!("actions[{k}]"),
-                format!(
-                    "a decision is held for {n} cycles: cycle {k} must repeat the action {action} \
-                     decided at cycle {start}, got {}",
-                    actions[k]
-                ),
-            ));
-        }
         let (mut cost, mut discount) = (0.0f64, 1.0f64);
         for &c in &costs[start..end] {
             cost += discount * f64::from(c);
@@ -256,5 +286,21 @@ mod tests {
         assert_eq!(e.field, "actions[2]");
         let e = fold_cycles(&spec(3), states(2), vec![1, 1, 1], vec![0.0; 3], false).unwrap_err();
         assert_eq!(e.field, "states");
+    }
+
+    #[test]
+    fn the_held_check_names_the_first_cycle_that_breaks_a_decision() {
+        let s = spec(3);
+        assert!(check_held(&s, &[1, 1, 1, 2, 2, 2, 0], false).is_ok());
+        assert!(
+            check_held(&s, &[1, 1], true).is_ok(),
+            "a terminal first decision may be short"
+        );
+        let e = check_held(&s, &[1, 1, 1, 2, 0], false).unwrap_err();
+        assert_eq!(e.field, "actions[4]");
+        assert!(e.message.contains("repeat the action 2"), "{}", e.message);
+        let e = check_held(&s, &[1, 1], false).unwrap_err();
+        assert_eq!(e.field, "actions");
+        assert!(check_held(&spec(1), &[0, 1, 2], false).is_ok());
     }
 }

@@ -1,10 +1,12 @@
 //! Validation and content digests of incoming episodes, before anything is stored.
 //!
 //! Every number must be finite as an f32 (`1e39` parses to infinity and is refused here), the
-//! shape must fit the run's spec ([`qbatch_core::Episode::new`]), and the optional display
+//! shape must fit the run's spec ([`qbatch_core::Episode::new`]), a run whose decisions are held
+//! for several cycles needs every decision held ([`check_held`]), and the optional display
 //! trace must have one finite row per state. The digest decides whether a retry with a known
 //! episode id is the same episode (answered as stored) or a different one (`409`).
 
+use qbatch_core::decisions::check_held;
 use qbatch_core::spec::limits::MAX_EPISODE_STEPS;
 use qbatch_core::{Episode, TaskSpec};
 use sha2::{Digest, Sha256};
@@ -60,6 +62,8 @@ pub fn validate_upload(
         upload.terminal,
     )
     .map_err(|e| invalid(prefix, &e.field, &e.message))?;
+    check_held(spec, episode.actions(), episode.terminal())
+        .map_err(|e| invalid(prefix, &e.field, &e.message))?;
     assemble(
         upload.id.to_string(),
         episode,

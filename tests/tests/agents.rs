@@ -71,6 +71,16 @@ impl Server {
         }
     }
 
+    /// A started server and a client of its API.
+    fn start_with_api(profile: &Path, dir: &Path) -> (Self, Api) {
+        let server = Self::start(profile, dir);
+        let api = Api {
+            http: reqwest::Client::new(),
+            base: server.base(),
+        };
+        (server, api)
+    }
+
     fn base(&self) -> String {
         format!("http://{}", self.addr)
     }
@@ -218,14 +228,12 @@ fn evaluate(bytes: &[u8], seeds: &[u64]) -> f64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn agents_learn_a_good_rotation_controller_through_the_server() {
-    let profile = build_binaries(&["server", "robot-agent"]);
-    let tmp = tempfile::tempdir().expect("a temp dir");
+    let (profile, tmp) = (
+        build_binaries(&["server", "robot-agent"]),
+        tempfile::tempdir().expect("a temp dir"),
+    );
     let root = tmp.path().to_path_buf();
-    let server = Server::start(&profile, &root);
-    let api = Api {
-        http: reqwest::Client::new(),
-        base: server.base(),
-    };
+    let (server, api) = Server::start_with_api(&profile, &root);
     let (run, token) = api
         .create_run(json!({"task": "rotate", "seed": 1, "loops": 5, "epochs": 150}))
         .await;
@@ -299,14 +307,12 @@ async fn agents_learn_a_good_rotation_controller_through_the_server() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_server_killed_mid_run_loses_and_duplicates_no_recorded_episode() {
-    let profile = build_binaries(&["server", "robot-agent"]);
-    let tmp = tempfile::tempdir().expect("a temp dir");
+    let (profile, tmp) = (
+        build_binaries(&["server", "robot-agent"]),
+        tempfile::tempdir().expect("a temp dir"),
+    );
     let root = tmp.path().to_path_buf();
-    let mut server = Server::start(&profile, &root);
-    let api = Api {
-        http: reqwest::Client::new(),
-        base: server.base(),
-    };
+    let (mut server, api) = Server::start_with_api(&profile, &root);
     let (run, token) = api
         .create_run(
             json!({"task": "rotate", "seed": 2, "loops": 2, "epochs": 40, "episodes_per_phase": 4}),
@@ -390,4 +396,68 @@ async fn a_server_killed_mid_run_loses_and_duplicates_no_recorded_episode() {
             i + 1
         );
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_agent_holds_its_decisions_in_a_run_that_asks_for_it_and_the_trainer_learns_from_them() {
+    let (profile, tmp) = (
+        build_binaries(&["server", "robot-agent"]),
+        tempfile::tempdir().expect("a temp dir"),
+    );
+    let root = tmp.path().to_path_buf();
+    let (server, api) = Server::start_with_api(&profile, &root);
+    let (run, token) = api
+        .create_run(json!({"task": "rotate", "seed": 2, "decision_cycles": 3,
+                           "episodes_per_phase": 4, "loops": 2, "epochs": 30}))
+        .await;
+    let mut agents = vec![start_agent(
+        &profile,
+        &root,
+        &server.base(),
+        &run,
+        &token,
+        1,
+        &["--episodes-per-version", "4"],
+    )];
+    let deadline = Instant::now() + Duration::from_secs(90);
+    while api.run(&run).await["policy_version"].as_u64().unwrap_or(0) < 2 {
+        assert!(
+            Instant::now() < deadline && agents[0].child.is_running(),
+            "no second policy version within the bound (logs in {})",
+            root.display()
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    stop_agents(&mut agents, Duration::from_secs(40));
+
+    // The trainer learned in steps of 3 cycles: its documents carry the hold.
+    let doc = PolicyDocument::decode(&api.policy(&run, 2).await).expect("a valid document");
+    assert_eq!(doc.decision_cycles, 3);
+    // Episodes are stored cycle by cycle, each decision held for 3 of them, also those the
+    // learned versions chose.
+    let ids = api.episode_ids(&run).await;
+    assert_eq!(
+        ids.len() as u64,
+        read_stats(&agents[0].stats)["episodes_recorded"]
+            .as_u64()
+            .unwrap()
+    );
+    let mut learned = 0;
+    for id in &ids {
+        let e = api
+            .get_json(&format!("/api/runs/{run}/episodes/{id}"))
+            .await;
+        let actions: Vec<u64> = e["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|a| a.as_u64().unwrap())
+            .collect();
+        assert_eq!(actions.len(), 70, "rotate runs 70 cycles");
+        for decision in actions.chunks(3) {
+            assert!(decision.iter().all(|&a| a == decision[0]), "{actions:?}");
+        }
+        learned += usize::from(e["policy_version"].as_u64().is_some());
+    }
+    assert!(learned >= 4, "episodes of learned versions: {learned}");
 }

@@ -54,6 +54,17 @@ pub fn entry(name: &str) -> Option<fn(&[u8]) -> Verdict> {
     }
 }
 
+/// The specs the episode targets check every input against: the presets, and the rotation
+/// task with decisions held for 3 cycles, where ingestion also checks that every decision is
+/// held.
+pub(crate) fn episode_specs() -> Vec<qbatch_core::TaskSpec> {
+    let mut held = qbatch_core::presets::rotate();
+    held.decision_cycles = 3;
+    let mut specs = qbatch_core::presets::all();
+    specs.push(held);
+    specs
+}
+
 /// Whether every number is finite.
 pub(crate) fn all_finite<'a>(values: impl IntoIterator<Item = &'a f32>) -> bool {
     values.into_iter().all(|x| x.is_finite())

@@ -3,7 +3,7 @@
 //! `seq`, `server::ingest::check_step` and `check_state`), and assembled into episodes by the
 //! writer's rules (`begin` opens, a step is appended at the committed count, resent if equal,
 //! refused if different or leaving a gap; `end` builds the episode with
-//! `Episode::from_flat` and `server::ingest::assemble`), with the session's ledger: an `end`
+//! `Episode::from_flat`, `check_held` and `server::ingest::assemble`), with the session's ledger: an `end`
 //! is refused while a step of its episode was refused on the connection since its last
 //! `begin` (frames that do not decode are skipped here, where the session also counts them as
 //! refused steps). An in-memory store stands in for the database.
@@ -19,13 +19,14 @@
 
 use std::collections::{HashMap, HashSet};
 
+use qbatch_core::decisions::check_held;
 use qbatch_core::spec::limits::MAX_EPISODE_STEPS;
 use qbatch_core::wire::{AgentMessage, EpisodeUpload, WS_PROTOCOL};
-use qbatch_core::{Episode, TaskSpec, presets};
+use qbatch_core::{Episode, TaskSpec};
 use server::ingest::{self, NewEpisode};
 use uuid::Uuid;
 
-use crate::{Verdict, all_finite};
+use crate::{Verdict, all_finite, episode_specs};
 
 /// Most frames read from one input, as a session reads a bounded number before acknowledging.
 const MAX_FRAMES: usize = 4096;
@@ -63,7 +64,7 @@ pub fn ws_stream(data: &[u8]) -> Verdict {
         check_round_trip(msg);
     }
     let mut accepted = false;
-    for spec in presets::all() {
+    for spec in episode_specs() {
         let mut conn = Connection::new(&spec);
         for msg in &messages {
             conn.receive(msg.clone());
@@ -282,6 +283,7 @@ impl<'a> Connection<'a> {
         }
         states.extend(final_state);
         let valid = Episode::from_flat(self.spec, states, actions, costs, terminal).ok()?;
+        check_held(self.spec, valid.actions(), valid.terminal()).ok()?;
         let prefix = "";
         ingest::assemble(
             episode.to_string(),

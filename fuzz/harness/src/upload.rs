@@ -1,23 +1,25 @@
 //! Target `episode_upload`: the body of `POST /api/runs/{id}/episodes`, decoded as the
 //! handler decodes it (serde_json into the upload types), then every episode through
-//! `server::ingest::validate_upload` (which calls `qbatch_core::Episode::new`) against each
-//! built-in task.
+//! `server::ingest::validate_upload` (which calls `qbatch_core::Episode::new` and
+//! `check_held`) against each built-in task and the rotation task with held decisions.
 //!
 //! Properties:
 //! - A refused episode's error is a 400 naming a field inside that episode (`episodes[i]...`).
 //! - An accepted episode has 1 to `MAX_EPISODE_STEPS` transitions, one more state than
 //!   actions, every state of the task's size, every number finite, every action in the action
 //!   set, a trace (if any) of one finite row per state of 1 to 16 numbers, and exactly the
-//!   uploaded content.
+//!   uploaded content, and it folds into the learner's decisions (`fold_cycles`: a stored
+//!   episode never breaks the trainer's batch).
 //! - Its digest is the digest of its content, and the upload re-encoded as JSON validates
 //!   again to the same digest (a retry of the same episode is recognised as the same).
 
+use qbatch_core::TaskSpec;
+use qbatch_core::decisions::fold_cycles;
 use qbatch_core::spec::limits::MAX_EPISODE_STEPS;
 use qbatch_core::wire::{EpisodeUpload, UploadRequest};
-use qbatch_core::{TaskSpec, presets};
 use server::ingest::{self, MAX_TRACE_WIDTH, NewEpisode};
 
-use crate::{Verdict, all_finite};
+use crate::{Verdict, all_finite, episode_specs};
 
 /// The server's default number of episodes per upload.
 fn max_episodes() -> usize {
@@ -34,7 +36,7 @@ pub fn episode_upload(data: &[u8]) -> Verdict {
         return Verdict::Refused;
     }
     let mut accepted = false;
-    for spec in presets::all() {
+    for spec in episode_specs() {
         let mut all_valid = true;
         for (i, upload) in request.episodes.iter().enumerate() {
             let prefix = format!("episodes[{i}]");
@@ -85,6 +87,14 @@ fn check_accepted(spec: &TaskSpec, upload: &EpisodeUpload, new: &NewEpisode, pre
     );
     assert_eq!(bits(episode.costs()), bits(&upload.costs), "costs changed");
     assert_eq!(episode.terminal(), upload.terminal);
+    fold_cycles(
+        spec,
+        uploaded,
+        upload.actions.clone(),
+        upload.costs.clone(),
+        upload.terminal,
+    )
+    .expect("an accepted episode folds into the learner's decisions");
     assert_eq!(new.id, upload.id.to_string());
     assert_eq!(new.policy_version, upload.policy_version);
     assert_eq!(new.success, upload.success);

@@ -1,7 +1,9 @@
-//! The control loop: one episode on the robot, one decision per 33 ms control cycle.
+//! The control loop: one episode on the robot, one action per 33 ms control cycle.
 //!
 //! Each cycle observes the robot, runs the policy locally (the greedy action of least Q̂, or
-//! an ε-greedy exploratory one), and executes the action. With `--realtime` the cycles follow a
+//! an ε-greedy exploratory one) on the first cycle of each decision and holds that action for
+//! the run's `decision_cycles` (every cycle by default), and executes the action. The episode
+//! is recorded cycle by cycle; the server folds it into decisions for the learner. With `--realtime` the cycles follow a
 //! `tokio::time::interval` of 33 ms whose missed-tick behaviour is `Skip`: a cycle that
 //! overran does not cause a burst of catch-up cycles (the default `Burst` would replay every
 //! missed tick back to back, which on a robot means stale commands), it waits for the next
@@ -10,6 +12,7 @@
 
 use std::time::{Duration, Instant};
 
+use qbatch_core::decisions::HeldDecision;
 use qbatch_core::greedy::Explorer;
 use qbatch_core::{GreedyPolicy, Rows};
 use rand::Rng;
@@ -83,16 +86,27 @@ pub struct Decider<'a, R: Rng> {
     pub policy: Option<&'a mut GreedyPolicy>,
     /// How the policy explores (the run's exploration setting); made fresh for each episode.
     pub explorer: Explorer,
+    /// How long each decision is held (the run's `decision_cycles`); made fresh for each
+    /// episode, so the first cycle decides.
+    pub held: HeldDecision,
     /// The exploration randomness.
     pub rng: &'a mut R,
 }
 
 impl<R: Rng> Decider<'_, R> {
+    /// This cycle's action: a new decision on the first cycle of each held step, else the
+    /// held action.
     fn decide(&mut self, state: &[f32], actions: usize) -> usize {
-        match self.policy.as_deref_mut() {
-            Some(p) => self.explorer.decide(p, state, self.rng),
-            None => self.rng.random_range(0..actions),
-        }
+        let Self {
+            policy,
+            explorer,
+            held,
+            rng,
+        } = self;
+        held.action(|| match policy.as_deref_mut() {
+            Some(p) => explorer.decide(p, state, &mut **rng),
+            None => rng.random_range(0..actions),
+        })
     }
 
     fn version(&self) -> Option<u64> {
@@ -132,9 +146,12 @@ pub async fn run_episode<R: Rng>(
             tokio::task::yield_now().await;
         }
         let state = robot.observe();
+        let deciding = decider.held.deciding();
         let started = Instant::now();
         let action = decider.decide(&state, actions);
-        stats.decision(started.elapsed());
+        if deciding {
+            stats.decision(started.elapsed());
+        }
         if let Some(row) = robot.trace_row() {
             trace.push(row);
         }
@@ -173,6 +190,7 @@ mod tests {
         let mut decider = Decider {
             policy: None,
             explorer: Explorer::new(Exploration::epsilon_greedy(0.0)),
+            held: HeldDecision::new(1),
             rng: &mut rng,
         };
         let e = run_episode(&mut robot, &mut decider, 5, &mut Pacer::unpaced(), &stats).await;
@@ -193,6 +211,38 @@ mod tests {
         );
     }
 
+    #[tokio::test]
+    async fn a_held_decision_is_made_once_and_repeated_for_its_cycles() {
+        let mut robot = SimulatedRobot::by_name("rotate").unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let stats = AgentStats::default();
+        let mut decider = Decider {
+            policy: None,
+            explorer: Explorer::new(Exploration::epsilon_greedy(0.0)),
+            held: HeldDecision::new(4),
+            rng: &mut rng,
+        };
+        let e = run_episode(&mut robot, &mut decider, 5, &mut Pacer::unpaced(), &stats).await;
+        assert_eq!(e.actions.len(), 70, "every cycle is recorded");
+        for decision in e.actions.chunks(4) {
+            assert!(
+                decision.iter().all(|&a| a == decision[0]),
+                "{:?}",
+                e.actions
+            );
+        }
+        let distinct = e.actions.chunks(4).map(|d| d[0]).collect::<Vec<_>>();
+        assert!(
+            distinct.windows(2).any(|w| w[0] != w[1]),
+            "random decisions vary"
+        );
+        // Only the 18 decisions (70 / 4, rounded up) are timed.
+        assert_eq!(stats.report("a", "r", false, 0).decision_time.count, 18);
+        let mut spec = robot.spec().clone();
+        spec.decision_cycles = 4;
+        qbatch_core::decisions::check_held(&spec, &e.actions, e.terminal).unwrap();
+    }
+
     #[tokio::test(start_paused = true)]
     async fn a_realtime_episode_takes_one_period_per_cycle() {
         let mut robot = SimulatedRobot::by_name("rotate").unwrap();
@@ -201,6 +251,7 @@ mod tests {
         let mut decider = Decider {
             policy: None,
             explorer: Explorer::new(Exploration::epsilon_greedy(0.0)),
+            held: HeldDecision::new(1),
             rng: &mut rng,
         };
         let mut pacer = Pacer::realtime(CONTROL_PERIOD);

@@ -8,6 +8,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
+use qbatch_core::decisions::HeldDecision;
 use qbatch_core::greedy::Explorer;
 use qbatch_core::{GreedyPolicy, TaskSpec};
 use rand::{Rng, SeedableRng};
@@ -90,14 +91,6 @@ fn check_robot_fits(robot: &dyn Robot, spec: &TaskSpec) -> anyhow::Result<()> {
             spec.actions.len()
         );
     }
-    // The control loop decides every cycle and uploads the episodes as recorded; a run
-    // whose learner steps over held decisions would fit those with the wrong discount.
-    anyhow::ensure!(
-        spec.decision_cycles == 1,
-        "the run's spec holds each decision for {} cycles; `robot-agent run` decides every cycle \
-         (held decisions are supported only by the in-process `learn` and `eval`)",
-        spec.decision_cycles
-    );
     Ok(())
 }
 
@@ -302,6 +295,7 @@ async fn record(
         let mut decider = Decider {
             policy: policy.as_mut(),
             explorer: Explorer::new(spec.exploration),
+            held: HeldDecision::new(spec.decision_cycles),
             rng: &mut rng,
         };
         let start_seed = decider.rng.random::<u64>();

@@ -4,6 +4,7 @@
 use std::collections::{HashMap, HashSet};
 
 use anyhow::{Context, anyhow};
+use qbatch_core::decisions::fold_cycles;
 use qbatch_core::{Episode, TaskSpec};
 use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, SqliteConnection, SqliteExecutor};
@@ -187,7 +188,9 @@ pub async fn detail(
     }))
 }
 
-/// The run's first `count` stored episodes, decoded for the learner, in storage order.
+/// The run's first `count` stored episodes, decoded for the learner, in storage order. They
+/// are stored as recorded, one step per control cycle; the learner gets one step per decision
+/// of the spec's `decision_cycles` ([`fold_cycles`]; unchanged for one cycle per decision).
 pub async fn load_for_training(
     e: impl SqliteExecutor<'_>,
     spec: &TaskSpec,
@@ -207,7 +210,7 @@ pub async fn load_for_training(
             let idx: i64 = r.try_get("idx")?;
             let actions = unpack_u32(&r.try_get::<Vec<u8>, _>("actions")?)
                 .ok_or_else(|| anyhow!("corrupt actions blob"))?;
-            Episode::from_flat(
+            fold_cycles(
                 spec,
                 blob_f32(r, "states")?,
                 actions,
@@ -475,5 +478,47 @@ mod tests {
             (285.0f32).sin(),
             "the last episode, first state"
         );
+    }
+
+    #[tokio::test]
+    async fn a_run_with_held_decisions_loads_one_learner_step_per_decision() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut store = crate::db::open(&dir.path().join("t.sqlite"), None)
+            .await
+            .unwrap();
+        let mut spec = presets::rotate();
+        spec.decision_cycles = 3;
+        spec.gamma = 0.5;
+        let run = NewRun {
+            id: "held".into(),
+            name: "h".into(),
+            spec: spec.clone(),
+            seed: 1,
+            token_digest: [0; 32],
+        };
+        insert_run(&mut store.writer, &run).await.unwrap();
+        // 7 cycles recorded: decisions at cycles 0 and 3, and a truncated one at 6.
+        let states: Vec<f32> = (0..8).flat_map(|k| [k as f32, 0.0]).collect();
+        let ep = Episode::from_flat(
+            &spec,
+            states,
+            vec![2, 2, 2, 0, 0, 0, 1],
+            vec![1.0; 7],
+            false,
+        )
+        .unwrap();
+        let ep = assemble("e0".into(), ep, None, None, None, "").unwrap();
+        insert(&mut store.writer, "held", 0, &ep).await.unwrap();
+
+        let loaded = load_for_training(&store.readers, &spec, "held", 1)
+            .await
+            .unwrap();
+        assert_eq!(loaded[0].actions(), &[2, 0]);
+        assert_eq!(
+            loaded[0].costs(),
+            &[1.75, 1.75],
+            "1 + 0.5 + 0.25 per decision"
+        );
+        assert_eq!(loaded[0].states(), &[0.0, 0.0, 3.0, 0.0, 6.0, 0.0]);
     }
 }

@@ -9,6 +9,8 @@
 
 use std::collections::HashMap;
 
+use qbatch_core::decisions::check_held;
+use qbatch_core::{Episode, EpisodeError};
 use sqlx::SqliteConnection;
 
 use super::store::{check_version, db_err, episode_count};
@@ -404,10 +406,12 @@ pub(super) async fn end_episode(
         ..
     } = kept;
     states.extend(&e.final_state);
-    let episode = qbatch_core::Episode::from_flat(&e.spec, states, actions, costs, e.terminal)
-        .map_err(|err| {
-            WriteError::invalid("invalid_episode", err.field.clone(), err.to_string())
-        })?;
+    let refused = |err: EpisodeError| {
+        WriteError::invalid("invalid_episode", err.field.clone(), err.to_string())
+    };
+    let episode =
+        Episode::from_flat(&e.spec, states, actions, costs, e.terminal).map_err(refused)?;
+    check_held(&e.spec, episode.actions(), episode.terminal()).map_err(refused)?;
     let new = ingest::assemble(
         e.episode_id.clone(),
         episode,

@@ -167,3 +167,57 @@ async fn a_large_upload_is_stored_in_order_and_a_repeated_id_in_it_is_a_duplicat
     assert_eq!(v["field"], "episodes[1].id");
     assert_eq!(app.run(&run.id).await["episodes"], 150);
 }
+
+/// A rotation episode of `steps` cycles whose actions hold each decision for `cycles` cycles.
+fn held_episode(steps: usize, cycles: usize, salt: u32) -> serde_json::Value {
+    let mut e = episode(steps, salt);
+    let actions: Vec<u32> = (0..steps).map(|j| (j / cycles) as u32 % 3).collect();
+    e["actions"] = json!(actions);
+    e
+}
+
+#[tokio::test]
+async fn a_run_with_held_decisions_stores_every_cycle_and_refuses_a_decision_that_is_not_held() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100, "decision_cycles": 3}))
+        .await;
+    assert_eq!(app.run(&run.id).await["spec"]["decision_cycles"], 3);
+    // 8 cycles: two whole decisions and a truncated third, stored as recorded.
+    let held = held_episode(8, 3, 1);
+    let v = json_of(
+        app.upload(&run.id, &run.token, std::slice::from_ref(&held))
+            .await,
+        200,
+    )
+    .await;
+    assert_eq!(v["stored"], 1);
+    assert_eq!(app.run(&run.id).await["transitions"], 8);
+    let stored = json_of(
+        app.episode(&run.id, held["id"].as_str().unwrap()).await,
+        200,
+    )
+    .await;
+    assert_eq!(stored["actions"], held["actions"]);
+
+    // Cycle 4 changes the action the decision at cycle 3 chose.
+    let mut broken = held_episode(8, 3, 2);
+    broken["actions"][4] = json!(2);
+    let body = assert_error(
+        app.upload(&run.id, &run.token, &[broken]).await,
+        400,
+        "invalid_episode",
+    )
+    .await;
+    assert_eq!(body["field"], "episodes[0].actions[4]", "{body}");
+    // Truncated before its first decision ends: nothing the learner could use.
+    let body = assert_error(
+        app.upload(&run.id, &run.token, &[held_episode(2, 3, 3)])
+            .await,
+        400,
+        "invalid_episode",
+    )
+    .await;
+    assert_eq!(body["field"], "episodes[0].actions", "{body}");
+    assert_eq!(app.run(&run.id).await["episodes"], 1, "nothing else stored");
+}

@@ -397,3 +397,42 @@ async fn an_end_waits_for_its_steps_and_is_refused_if_the_store_refused_one() {
     );
     assert_eq!(app.episode(&run.id, &id).await.status(), 404);
 }
+
+/// Sends a whole 4-step episode (begin, steps, end) from `seq`; returns the end's seq.
+async fn send_episode(s: &mut Socket, e: &Value, seq: u64) -> u64 {
+    let id = e["id"].as_str().unwrap();
+    send(s, json!({"type": "begin", "seq": seq, "episode": id})).await;
+    for j in 0..4 {
+        send(s, step(seq + 1 + j as u64, id, j, e)).await;
+    }
+    send(s, end(seq + 5, id, e, 4)).await;
+    seq + 5
+}
+
+#[tokio::test]
+async fn a_streamed_episode_that_does_not_hold_its_decisions_is_refused_at_its_end() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100, "decision_cycles": 2}))
+        .await;
+    let mut s = connect(&app, &run.id, Some(&run.token), None)
+        .await
+        .unwrap();
+    hello(&mut s, "robot-6").await;
+    // Actions 0, 0, 1, 1: two decisions of two cycles, stored.
+    let mut held = episode(4, 1);
+    held["actions"] = json!([0, 0, 1, 1]);
+    let last = send_episode(&mut s, &held, 1).await;
+    wait_ack(&mut s, last).await;
+    assert_eq!(app.run(&run.id).await["episodes"], 1);
+    // Actions 0, 2, 1, 1: cycle 1 breaks the first decision.
+    let mut broken = episode(4, 2);
+    broken["actions"] = json!([0, 2, 1, 1]);
+    let last = send_episode(&mut s, &broken, last + 1).await;
+    let errors = errors_until(&mut s, last).await;
+    assert_eq!(errors.len(), 1, "{errors:?}");
+    assert_eq!(errors[0]["seq"], last, "{errors:?}");
+    assert_eq!(errors[0]["error"], "invalid_episode", "{errors:?}");
+    assert_eq!(errors[0]["field"], "actions[1]", "{errors:?}");
+    assert_eq!(app.run(&run.id).await["episodes"], 1, "nothing else stored");
+}
