@@ -1,6 +1,7 @@
 //! Learning tests bounded in time: a shortened rotation experiment must find a controller that
 //! succeeds on most evaluation starts; shortened dribble and pass experiments' best greedy
-//! policy must clearly beat the policy of the first iteration on the fixed evaluation starts.
+//! policy must clearly beat the policy of the first iteration on the fixed evaluation starts,
+//! the pass also with decisions held for 8 cycles.
 //!
 //! Both runs are deterministic (one seed, one thread), so a pass is not luck of the draw; the
 //! margins leave room for small numeric differences between machines (AVX-512 or AVX2 kernels).
@@ -10,17 +11,28 @@ use robot_agent::experiment::{ExperimentConfig, IterationReport, run};
 
 /// Runs `iterations` of the task's paper protocol and returns every iteration's report.
 fn learn(task: &str, iterations: u32, eval_episodes: usize) -> Vec<IterationReport> {
+    learn_with(task, iterations, eval_episodes, 1, None)
+}
+
+/// [`learn`] with another seed and a spec patch.
+fn learn_with(
+    task: &str,
+    iterations: u32,
+    eval_episodes: usize,
+    seed: u64,
+    spec_patch: Option<serde_json::Value>,
+) -> Vec<IterationReport> {
     let config = ExperimentConfig {
         task: task.into(),
         rule: UpdateRule::QBatch,
         iterations,
-        seed: 1,
+        seed,
         episodes_per_phase: None,
         eval_episodes,
         eval_seed: 1000,
         eval_turn_180: false,
         threads: 1,
-        spec_patch: None,
+        spec_patch,
     };
     let mut reports = Vec::new();
     let best = run(&config, |r| reports.push(r.clone()))
@@ -77,4 +89,28 @@ fn pass_learns_to_receive_within_thirteen_iterations() {
         reports.iter().map(success).collect::<Vec<_>>()
     );
     assert!(reports.iter().all(|r| !r.diverged), "no fit may diverge");
+}
+
+#[test]
+fn pass_with_decisions_held_for_eight_cycles_learns_to_receive_on_two_seeds() {
+    // Held decisions learn the pass faster and more steadily than one decision per cycle
+    // (docs/results.md): over 13 iterations seeds 1 and 2 go from 12 % and 24 % to a best of
+    // 40 % and 46 %.
+    for seed in [1, 2] {
+        let reports = learn_with(
+            "pass",
+            13,
+            50,
+            seed,
+            Some(serde_json::json!({"decision_cycles": 8})),
+        );
+        let first = success(&reports[0]);
+        let best = reports.iter().map(success).fold(0.0, f64::max);
+        assert!(
+            best >= first + 0.15,
+            "seed {seed}: expected the best success to beat the first iteration's {first} by 0.15, got {best}: {:?}",
+            reports.iter().map(success).collect::<Vec<_>>()
+        );
+        assert!(reports.iter().all(|r| !r.diverged), "no fit may diverge");
+    }
 }
