@@ -3,12 +3,14 @@
 //! Each cycle observes the robot, runs the policy locally (the greedy action of least Q̂, or
 //! an ε-greedy exploratory one) on the first cycle of each decision and holds that action for
 //! the run's `decision_cycles` (every cycle by default), and executes the action. The episode
-//! is recorded cycle by cycle; the server folds it into decisions for the learner. With `--realtime` the cycles follow a
-//! `tokio::time::interval` of 33 ms whose missed-tick behaviour is `Skip`: a cycle that
-//! overran does not cause a burst of catch-up cycles (the default `Burst` would replay every
-//! missed tick back to back, which on a robot means stale commands), it waits for the next
-//! tick on the grid and the skipped ticks are counted. Without it, a simulated robot runs as
-//! fast as it can. Decision time and tick lateness go to [`AgentStats`].
+//! is recorded cycle by cycle; the server folds it into decisions for the learner.
+//!
+//! With `--realtime` the cycles follow a `tokio::time::interval` of 33 ms whose missed-tick
+//! behaviour is `Skip`: a cycle that overran does not cause a burst of catch-up cycles (the
+//! default `Burst` would replay every missed tick back to back, which on a robot means stale
+//! commands), it waits for the next tick on the grid and the skipped ticks are counted. Without
+//! it, a simulated robot runs as fast as it can. Decision time (of the deciding cycles) and tick
+//! lateness go to [`AgentStats`].
 
 use std::time::{Duration, Instant};
 
