@@ -108,17 +108,18 @@ async fn a_non_finite_weight_is_never_published_and_training_goes_on() {
             "a diverged iteration published: {e}"
         );
     }
+    // The summary that shows the error is the one checked: with a phase per episode the
+    // trainer may start the next phase (state "training") right after.
+    let mut summary = serde_json::Value::Null;
     wait_for(
         Duration::from_secs(60),
         "the trainer state shows the error",
-        async || api.get(&format!("/api/runs/{run}")).await.body["trainer"]["state"] == "error",
+        async || {
+            summary = api.get(&format!("/api/runs/{run}")).await.body;
+            summary["trainer"]["state"] == "error"
+        },
     )
     .await;
-    let summary = api.get(&format!("/api/runs/{run}")).await.body;
-    assert_eq!(
-        summary["trainer"]["state"], "error",
-        "the divergence shows in the run's state: {summary}"
-    );
     assert!(summary["trainer"]["detail"].is_string(), "{summary}");
     assert!(summary["policy_version"].is_null(), "{summary}");
     assert_eq!(
