@@ -10,7 +10,7 @@
 //!
 //! With `N = 1` both are the identity: a decision every cycle, the recorded episode unchanged.
 
-use crate::episode::{Episode, EpisodeError, err};
+use crate::episode::{Episode, EpisodeError, check_lengths, err};
 use crate::spec::TaskSpec;
 
 /// Holds the action of a decision for `cycles` control cycles: the first cycle of every
@@ -122,24 +122,7 @@ pub fn fold_cycles(
     }
     let dim = spec.state_dim();
     let cycles = actions.len();
-    if costs.len() != cycles {
-        return Err(err(
-            "costs",
-            format!(
-                "must have one cost per cycle ({cycles}), got {}",
-                costs.len()
-            ),
-        ));
-    }
-    if dim == 0 || states.len() != (cycles + 1) * dim {
-        return Err(err(
-            "states",
-            format!(
-                "must have one more state than cycles ({}) of {dim} values",
-                cycles + 1
-            ),
-        ));
-    }
+    check_lengths(dim, &states, &actions, &costs)?;
     check_held(spec, &actions, terminal)?;
     let gamma = f64::from(spec.gamma);
     let mut folded_states = Vec::with_capacity((cycles / n + 2) * dim);

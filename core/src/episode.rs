@@ -34,6 +34,40 @@ pub(crate) fn err(field: impl Into<String>, message: impl Into<String>) -> Episo
     }
 }
 
+/// Checks that a flat record has one cost per action and one more state of `dim` values than
+/// actions.
+pub(crate) fn check_lengths(
+    dim: usize,
+    states: &[f32],
+    actions: &[u32],
+    costs: &[f32],
+) -> Result<(), EpisodeError> {
+    let steps = actions.len();
+    if costs.len() != steps {
+        return Err(err(
+            "costs",
+            format!(
+                "must have one cost per action ({steps}), got {}",
+                costs.len()
+            ),
+        ));
+    }
+    if !states.len().is_multiple_of(dim) {
+        return Err(err("states", format!("rows must have {dim} values")));
+    }
+    if states.len() / dim != steps + 1 {
+        return Err(err(
+            "states",
+            format!(
+                "must have one more state than actions ({}), got {}",
+                steps + 1,
+                states.len() / dim
+            ),
+        ));
+    }
+    Ok(())
+}
+
 impl Episode {
     /// An episode checked against a task spec: at least one transition, at most the step
     /// limit, `states` one longer than `actions` and `costs`, every state of the spec's size,
@@ -74,28 +108,7 @@ impl Episode {
                 format!("at most {MAX_EPISODE_STEPS} transitions, got {steps}"),
             ));
         }
-        if costs.len() != steps {
-            return Err(err(
-                "costs",
-                format!(
-                    "must have one cost per action ({steps}), got {}",
-                    costs.len()
-                ),
-            ));
-        }
-        if !states.len().is_multiple_of(dim) {
-            return Err(err("states", format!("rows must have {dim} values")));
-        }
-        if states.len() / dim != steps + 1 {
-            return Err(err(
-                "states",
-                format!(
-                    "must have one more state than actions ({}), got {}",
-                    steps + 1,
-                    states.len() / dim
-                ),
-            ));
-        }
+        check_lengths(dim, &states, &actions, &costs)?;
         if let Some(k) = states.iter().position(|x| !x.is_finite()) {
             return Err(err(
                 format!("states[{}][{}]", k / dim, k % dim),
