@@ -48,6 +48,22 @@ fn success(report: &IterationReport) -> f64 {
         .unwrap_or_else(|| panic!("iteration {} was not evaluated", report.iteration))
 }
 
+/// The best evaluation success of the run beats the first iteration's by `margin`, and no fit
+/// diverged.
+fn assert_best_beats_first(reports: &[IterationReport], margin: f64, what: &str) {
+    let first = success(&reports[0]);
+    let best = reports.iter().map(success).fold(0.0, f64::max);
+    assert!(
+        best >= first + margin,
+        "{what}: expected the best success to beat the first iteration's {first} by {margin}, got {best}: {:?}",
+        reports.iter().map(success).collect::<Vec<_>>()
+    );
+    assert!(
+        reports.iter().all(|r| !r.diverged),
+        "{what}: no fit may diverge"
+    );
+}
+
 #[test]
 fn rotation_learns_a_controller_that_succeeds_on_most_evaluation_starts() {
     // The greedy policy's success swings between iterations, and which iteration first passes
@@ -66,29 +82,13 @@ fn rotation_learns_a_controller_that_succeeds_on_most_evaluation_starts() {
 
 #[test]
 fn dribble_learns_to_turn_with_the_ball_within_six_iterations() {
-    let reports = learn("dribble", 6, 50);
-    let first = success(&reports[0]);
-    let best = reports.iter().map(success).fold(0.0, f64::max);
     // With the linear output unit (seed 1) the best of 6 iterations is 52 % against 2 %.
-    assert!(
-        best >= first + 0.3,
-        "expected the best success to beat the first iteration's {first} by 0.3, got {best}: {:?}",
-        reports.iter().map(success).collect::<Vec<_>>()
-    );
-    assert!(reports.iter().all(|r| !r.diverged), "no fit may diverge");
+    assert_best_beats_first(&learn("dribble", 6, 50), 0.3, "dribble");
 }
 
 #[test]
 fn pass_learns_to_receive_within_thirteen_iterations() {
-    let reports = learn("pass", 13, 50);
-    let first = success(&reports[0]);
-    let best = reports.iter().map(success).fold(0.0, f64::max);
-    assert!(
-        best >= first + 0.1,
-        "expected the best success to beat the first iteration's {first} by 0.1, got {best}: {:?}",
-        reports.iter().map(success).collect::<Vec<_>>()
-    );
-    assert!(reports.iter().all(|r| !r.diverged), "no fit may diverge");
+    assert_best_beats_first(&learn("pass", 13, 50), 0.1, "pass");
 }
 
 #[test]
@@ -104,13 +104,6 @@ fn pass_with_decisions_held_for_eight_cycles_learns_to_receive_on_two_seeds() {
             seed,
             Some(serde_json::json!({"decision_cycles": 8})),
         );
-        let first = success(&reports[0]);
-        let best = reports.iter().map(success).fold(0.0, f64::max);
-        assert!(
-            best >= first + 0.15,
-            "seed {seed}: expected the best success to beat the first iteration's {first} by 0.15, got {best}: {:?}",
-            reports.iter().map(success).collect::<Vec<_>>()
-        );
-        assert!(reports.iter().all(|r| !r.diverged), "no fit may diverge");
+        assert_best_beats_first(&reports, 0.15, &format!("pass held 8, seed {seed}"));
     }
 }

@@ -71,18 +71,38 @@ impl Server {
         }
     }
 
-    /// A started server and a client of its API.
-    fn start_with_api(profile: &Path, dir: &Path) -> (Self, Api) {
-        let server = Self::start(profile, dir);
+    fn base(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+}
+
+/// What every test starts from: the binaries, a temporary directory (removed when `_dir` is
+/// dropped), a server in it and a client of its API.
+struct Setup {
+    _dir: tempfile::TempDir,
+    profile: PathBuf,
+    root: PathBuf,
+    server: Server,
+    api: Api,
+}
+
+impl Setup {
+    fn start() -> Self {
+        let profile = build_binaries(&["server", "robot-agent"]);
+        let dir = tempfile::tempdir().expect("a temp dir");
+        let root = dir.path().to_path_buf();
+        let server = Server::start(&profile, &root);
         let api = Api {
             http: reqwest::Client::new(),
             base: server.base(),
         };
-        (server, api)
-    }
-
-    fn base(&self) -> String {
-        format!("http://{}", self.addr)
+        Self {
+            _dir: dir,
+            profile,
+            root,
+            server,
+            api,
+        }
     }
 }
 
@@ -228,12 +248,13 @@ fn evaluate(bytes: &[u8], seeds: &[u64]) -> f64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn agents_learn_a_good_rotation_controller_through_the_server() {
-    let (profile, tmp) = (
-        build_binaries(&["server", "robot-agent"]),
-        tempfile::tempdir().expect("a temp dir"),
-    );
-    let root = tmp.path().to_path_buf();
-    let (server, api) = Server::start_with_api(&profile, &root);
+    let Setup {
+        _dir,
+        profile,
+        root,
+        server,
+        api,
+    } = Setup::start();
     let (run, token) = api
         .create_run(json!({"task": "rotate", "seed": 1, "loops": 5, "epochs": 150}))
         .await;
@@ -307,12 +328,13 @@ async fn agents_learn_a_good_rotation_controller_through_the_server() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_server_killed_mid_run_loses_and_duplicates_no_recorded_episode() {
-    let (profile, tmp) = (
-        build_binaries(&["server", "robot-agent"]),
-        tempfile::tempdir().expect("a temp dir"),
-    );
-    let root = tmp.path().to_path_buf();
-    let (mut server, api) = Server::start_with_api(&profile, &root);
+    let Setup {
+        _dir,
+        profile,
+        root,
+        mut server,
+        api,
+    } = Setup::start();
     let (run, token) = api
         .create_run(
             json!({"task": "rotate", "seed": 2, "loops": 2, "epochs": 40, "episodes_per_phase": 4}),
@@ -400,12 +422,13 @@ async fn a_server_killed_mid_run_loses_and_duplicates_no_recorded_episode() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_agent_holds_its_decisions_in_a_run_that_asks_for_it_and_the_trainer_learns_from_them() {
-    let (profile, tmp) = (
-        build_binaries(&["server", "robot-agent"]),
-        tempfile::tempdir().expect("a temp dir"),
-    );
-    let root = tmp.path().to_path_buf();
-    let (server, api) = Server::start_with_api(&profile, &root);
+    let Setup {
+        _dir,
+        profile,
+        root,
+        server,
+        api,
+    } = Setup::start();
     let (run, token) = api
         .create_run(json!({"task": "rotate", "seed": 2, "decision_cycles": 3,
                            "episodes_per_phase": 4, "loops": 2, "epochs": 30}))

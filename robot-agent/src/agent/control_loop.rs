@@ -183,18 +183,24 @@ mod tests {
     use crate::robot::SimulatedRobot;
     use qbatch_core::spec::Exploration;
     use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    /// Uniformly random actions (no policy yet), each held for `cycles` cycles.
+    fn random_decider(rng: &mut ChaCha8Rng, cycles: u32) -> Decider<'_, ChaCha8Rng> {
+        Decider {
+            policy: None,
+            explorer: Explorer::new(Exploration::epsilon_greedy(0.0)),
+            held: HeldDecision::new(cycles),
+            rng,
+        }
+    }
 
     #[tokio::test]
     async fn an_unpaced_episode_records_consistent_lengths() {
         let mut robot = SimulatedRobot::by_name("rotate").unwrap();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
         let stats = AgentStats::default();
-        let mut decider = Decider {
-            policy: None,
-            explorer: Explorer::new(Exploration::epsilon_greedy(0.0)),
-            held: HeldDecision::new(1),
-            rng: &mut rng,
-        };
+        let mut decider = random_decider(&mut rng, 1);
         let e = run_episode(&mut robot, &mut decider, 5, &mut Pacer::unpaced(), &stats).await;
         let spec = robot.spec().clone();
         assert_eq!(e.states.len(), e.actions.len() + 1);
@@ -216,14 +222,9 @@ mod tests {
     #[tokio::test]
     async fn a_held_decision_is_made_once_and_repeated_for_its_cycles() {
         let mut robot = SimulatedRobot::by_name("rotate").unwrap();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
         let stats = AgentStats::default();
-        let mut decider = Decider {
-            policy: None,
-            explorer: Explorer::new(Exploration::epsilon_greedy(0.0)),
-            held: HeldDecision::new(4),
-            rng: &mut rng,
-        };
+        let mut decider = random_decider(&mut rng, 4);
         let e = run_episode(&mut robot, &mut decider, 5, &mut Pacer::unpaced(), &stats).await;
         assert_eq!(e.actions.len(), 70, "every cycle is recorded");
         for decision in e.actions.chunks(4) {
@@ -248,14 +249,9 @@ mod tests {
     #[tokio::test(start_paused = true)]
     async fn a_realtime_episode_takes_one_period_per_cycle() {
         let mut robot = SimulatedRobot::by_name("rotate").unwrap();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
         let stats = AgentStats::default();
-        let mut decider = Decider {
-            policy: None,
-            explorer: Explorer::new(Exploration::epsilon_greedy(0.0)),
-            held: HeldDecision::new(1),
-            rng: &mut rng,
-        };
+        let mut decider = random_decider(&mut rng, 1);
         let mut pacer = Pacer::realtime(CONTROL_PERIOD);
         let start = tokio::time::Instant::now();
         let e = run_episode(&mut robot, &mut decider, 5, &mut pacer, &stats).await;

@@ -431,21 +431,27 @@ mod tests {
     use crate::ingest::assemble;
     use qbatch_core::presets;
 
-    #[tokio::test]
-    async fn twenty_thousand_transitions_load_back_in_storage_order() {
+    /// A fresh store in a temporary directory (removed when it is dropped) with one run `id`.
+    async fn store_with_run(spec: &TaskSpec, id: &str) -> (tempfile::TempDir, crate::db::Store) {
         let dir = tempfile::tempdir().unwrap();
         let mut store = crate::db::open(&dir.path().join("t.sqlite"), None)
             .await
             .unwrap();
-        let spec = presets::rotate();
         let run = NewRun {
-            id: "run".into(),
-            name: "r".into(),
+            id: id.into(),
+            name: id.into(),
             spec: spec.clone(),
             seed: 1,
             token_digest: [0; 32],
         };
         insert_run(&mut store.writer, &run).await.unwrap();
+        (dir, store)
+    }
+
+    #[tokio::test]
+    async fn twenty_thousand_transitions_load_back_in_storage_order() {
+        let spec = presets::rotate();
+        let (_dir, mut store) = store_with_run(&spec, "run").await;
         // 286 rotation episodes of 70 steps: 20,020 transitions.
         sqlx::query("BEGIN")
             .execute(&mut store.writer)
@@ -482,21 +488,10 @@ mod tests {
 
     #[tokio::test]
     async fn a_run_with_held_decisions_loads_one_learner_step_per_decision() {
-        let dir = tempfile::tempdir().unwrap();
-        let mut store = crate::db::open(&dir.path().join("t.sqlite"), None)
-            .await
-            .unwrap();
         let mut spec = presets::rotate();
         spec.decision_cycles = 3;
         spec.gamma = 0.5;
-        let run = NewRun {
-            id: "held".into(),
-            name: "h".into(),
-            spec: spec.clone(),
-            seed: 1,
-            token_digest: [0; 32],
-        };
-        insert_run(&mut store.writer, &run).await.unwrap();
+        let (_dir, mut store) = store_with_run(&spec, "held").await;
         // 7 cycles recorded: decisions at cycles 0 and 3, and a truncated one at 6.
         let states: Vec<f32> = (0..8).flat_map(|k| [k as f32, 0.0]).collect();
         let ep = Episode::from_flat(
