@@ -22,10 +22,19 @@ pub fn patterns(len: usize, dim: usize, seed: u64) -> PatternSet {
     }
 }
 
-/// The dribble task (8-20-20-1, sigmoid output, γ = 0.99) with `actions` actions: the preset's
+/// The dribble preset deciding every cycle, as the synthetic episodes do (a random action per
+/// cycle): the paper's setting, and the workload every recorded figure was measured on.
+pub fn dribble_spec() -> TaskSpec {
+    TaskSpec {
+        decision_cycles: 1,
+        ..presets::dribble()
+    }
+}
+
+/// [`dribble_spec`] (8-20-20-1, linear output, γ = 0.99) with `actions` actions: the preset's
 /// six, or as many distinct ⟨vx, vy, ω⟩ triples spread over the same ranges.
 pub fn spec_with_actions(actions: usize) -> anyhow::Result<TaskSpec> {
-    let mut spec = presets::dribble();
+    let mut spec = dribble_spec();
     if actions != spec.actions.len() {
         spec.actions = (0..actions)
             .map(|a| {

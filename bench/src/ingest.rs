@@ -208,7 +208,7 @@ fn raw(
 fn breakdown(bank: &EpisodeBank, n: usize, repeats: u32) -> anyhow::Result<Value> {
     use server::ingest::{digest, validate_upload};
     use server::wire::UploadRequest;
-    let spec = qbatch_core::presets::dribble();
+    let spec = crate::data::dribble_spec();
     let body = bank.upload_body(0, n);
     let bytes = axum::body::Bytes::from(body.clone());
     let transitions = (n * bank.shape.steps) as f64;

@@ -42,7 +42,7 @@ pub async fn insert(
     let rows_per_commit = rows_per_commit.max(1);
     let mut store = server::db::open(path, None).await?;
     let conn = &mut store.writer;
-    let spec = qbatch_core::presets::dribble();
+    let spec = crate::data::dribble_spec();
     let run = server::db::runs::NewRun {
         id: uuid::Uuid::new_v4().to_string(),
         name: "raw".into(),

@@ -354,13 +354,19 @@ mod tests {
 
     #[test]
     fn a_document_carries_its_decision_cycles_and_one_cycle_leaves_it_as_before() {
-        let one = document();
+        let every_cycle = TaskSpec {
+            decision_cycles: 1,
+            ..presets::dribble()
+        };
+        let one = PolicyDocument::from_network(&every_cycle, &document().network(), 7);
         let json = serde_json::to_value(&one).unwrap();
         assert!(json.get("decision_cycles").is_none(), "{json}");
         assert_eq!(one.decision_cycles, 1);
 
-        let mut spec = presets::dribble();
-        spec.decision_cycles = 3;
+        let spec = TaskSpec {
+            decision_cycles: 3,
+            ..presets::dribble()
+        };
         let held = PolicyDocument::from_network(&spec, &one.network(), 7);
         assert_eq!(held.decision_cycles, 3);
         assert_ne!(held.content_hash, one.content_hash, "N is hashed");
@@ -375,7 +381,7 @@ mod tests {
             3
         );
         // Run the way it was learned, or not at all.
-        let e = back.verify(&presets::dribble(), None).unwrap_err();
+        let e = back.verify(&every_cycle, None).unwrap_err();
         assert!(e.to_string().contains("every 3 cycles"), "{e}");
         assert!(matches!(
             one.verify(&spec, None),

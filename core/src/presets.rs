@@ -74,6 +74,10 @@ pub fn rotate() -> TaskSpec {
 /// (15 iterations, seeds 1 and 2) it raised the greedy policy's mean success over the
 /// iterations from 12–22 % to 30–33 % and all but removed the iterations that never turn
 /// (`docs/deviations.md`).
+///
+/// Decisions are held for 3 cycles (99 ms), not made every cycle: over twelve seeds the kept
+/// 180° turners lose the ball about half as often (median 13.5 % against 25 %) and three
+/// times as many seeds meet issue 4's goals (`docs/deviations.md`).
 pub fn dribble() -> TaskSpec {
     TaskSpec {
         name: "dribble".into(),
@@ -110,12 +114,15 @@ pub fn dribble() -> TaskSpec {
         target_range: None,
         max_steps: 100,
         rprop: RpropConfig::default(),
-        decision_cycles: 1,
+        decision_cycles: 3,
     }
 }
 
 /// Receive a pass: state ⟨‖v_ball‖, px, |py|, vx, sign(py)·vy, cycles engaged⟩ in the ball frame,
 /// actions ⟨vx, vy⟩ (+vy toward the ball's path), 8-20-20-1, γ = 1, no hints.
+///
+/// Decisions are held for 8 cycles (264 ms), not made every cycle: over six seeds the kept
+/// receivers get 68 % of the passes against 45 % (`docs/deviations.md`).
 pub fn pass() -> TaskSpec {
     TaskSpec {
         name: "pass".into(),
@@ -147,6 +154,6 @@ pub fn pass() -> TaskSpec {
         target_range: Some(SIGMOID_TARGETS),
         max_steps: 100,
         rprop: RpropConfig::default(),
-        decision_cycles: 1,
+        decision_cycles: 8,
     }
 }

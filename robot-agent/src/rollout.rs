@@ -114,6 +114,14 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
     use serde_json::json;
 
+    /// The dribble preset deciding every cycle (the preset holds its decisions).
+    fn dribble_every_cycle() -> TaskSpec {
+        TaskSpec {
+            decision_cycles: 1,
+            ..presets::dribble()
+        }
+    }
+
     fn policy(spec: &TaskSpec) -> GreedyPolicy {
         let learner = FittedQ::new(spec, Default::default());
         let network = learner.fresh_network(&mut ChaCha8Rng::seed_from_u64(11));
@@ -133,7 +141,7 @@ mod tests {
 
     #[test]
     fn one_cycle_per_decision_runs_and_records_every_cycle_as_before() {
-        let spec = presets::dribble();
+        let spec = dribble_every_cycle();
         let mut p = policy(&spec);
         let rollout = explore(&mut p, 0.3, 8);
         // The loop before held decisions, stated directly: ε-greedy every cycle.
@@ -191,7 +199,7 @@ mod tests {
         let undiscounted: f32 = episode.costs().iter().sum();
         assert!(undiscounted <= rollout.run.total_cost() as f32 + 1e-5);
         // Learning from it with a spec that decides every cycle is refused.
-        let e = rollout.to_episode(&presets::dribble()).unwrap_err();
+        let e = rollout.to_episode(&dribble_every_cycle()).unwrap_err();
         assert_eq!(e.field, "decision_cycles");
     }
 

@@ -1,7 +1,7 @@
 //! Learning tests bounded in time: a shortened rotation experiment must find a controller that
 //! succeeds on most evaluation starts; shortened dribble and pass experiments' best greedy
 //! policy must clearly beat the policy of the first iteration on the fixed evaluation starts,
-//! the pass also with decisions held for 8 cycles.
+//! with the presets' held decisions and with the paper's decision every cycle.
 //!
 //! Both runs are deterministic (one seed, one thread), so a pass is not luck of the draw; the
 //! margins leave room for small numeric differences between machines (AVX-512 or AVX2 kernels).
@@ -9,9 +9,16 @@
 use qbatch_core::UpdateRule;
 use robot_agent::experiment::{ExperimentConfig, IterationReport, run};
 
-/// Runs `iterations` of the task's paper protocol and returns every iteration's report.
+/// Runs `iterations` of the task's preset protocol and returns every iteration's report.
 fn learn(task: &str, iterations: u32, eval_episodes: usize) -> Vec<IterationReport> {
     learn_with(task, iterations, eval_episodes, 1, None)
+}
+
+/// [`learn`] deciding every cycle, the paper's setting (the dribble and pass presets hold
+/// their decisions).
+fn learn_every_cycle(task: &str, iterations: u32, eval_episodes: usize) -> Vec<IterationReport> {
+    let patch = serde_json::json!({"decision_cycles": 1});
+    learn_with(task, iterations, eval_episodes, 1, Some(patch))
 }
 
 /// [`learn`] with another seed and a spec patch.
@@ -82,28 +89,31 @@ fn rotation_learns_a_controller_that_succeeds_on_most_evaluation_starts() {
 
 #[test]
 fn dribble_learns_to_turn_with_the_ball_within_six_iterations() {
-    // With the linear output unit (seed 1) the best of 6 iterations is 52 % against 2 %.
+    // Decisions held for 3 cycles (the preset), seed 1: the best of 6 iterations is 72 % against
+    // 2 %.
     assert_best_beats_first(&learn("dribble", 6, 50), 0.3, "dribble");
 }
 
 #[test]
-fn pass_learns_to_receive_within_thirteen_iterations() {
-    assert_best_beats_first(&learn("pass", 13, 50), 0.1, "pass");
+fn dribble_deciding_every_cycle_learns_to_turn_with_the_ball_within_six_iterations() {
+    // With the linear output unit (seed 1) the best of 6 iterations is 52 % against 2 %.
+    let reports = learn_every_cycle("dribble", 6, 50);
+    assert_best_beats_first(&reports, 0.3, "dribble, every cycle");
 }
 
 #[test]
-fn pass_with_decisions_held_for_eight_cycles_learns_to_receive_on_two_seeds() {
-    // Held decisions learn the pass faster and more steadily than one decision per cycle
-    // (docs/results.md): over 13 iterations seeds 1 and 2 go from 12 % and 24 % to a best of
-    // 40 % and 46 %.
+fn pass_learns_to_receive_on_two_seeds() {
+    // Decisions held for 8 cycles (the preset) learn the pass faster and more steadily than one
+    // decision per cycle (docs/results.md): over 13 iterations seeds 1 and 2 go from 12 % and
+    // 24 % to a best of 40 % and 46 %.
     for seed in [1, 2] {
-        let reports = learn_with(
-            "pass",
-            13,
-            50,
-            seed,
-            Some(serde_json::json!({"decision_cycles": 8})),
-        );
-        assert_best_beats_first(&reports, 0.15, &format!("pass held 8, seed {seed}"));
+        let reports = learn_with("pass", 13, 50, seed, None);
+        assert_best_beats_first(&reports, 0.15, &format!("pass, seed {seed}"));
     }
+}
+
+#[test]
+fn pass_deciding_every_cycle_learns_to_receive_within_thirteen_iterations() {
+    let reports = learn_every_cycle("pass", 13, 50);
+    assert_best_beats_first(&reports, 0.1, "pass, every cycle");
 }

@@ -23,7 +23,8 @@ struct Cli {
     /// The server, `http://127.0.0.1:PORT` (loopback addresses only).
     #[arg(long, default_value = "http://127.0.0.1:8080")]
     server: String,
-    /// The run to load (with `--token`); without it a dribble run is created with `--admin-token`.
+    /// The run to load (with `--token`), one that decides every cycle like the synthetic episodes
+    /// (`decision_cycles` 1); without it such a dribble run is created with `--admin-token`.
     #[arg(long, requires = "token")]
     run: Option<String>,
     /// The run's agent token.

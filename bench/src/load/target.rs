@@ -59,15 +59,16 @@ impl Target {
     }
 
     /// Creates a run (admin token) from a built-in task with spec overrides; returns its id and
-    /// agent token. A `503` (the write queue still full of an earlier load) is retried, at most
-    /// [`CREATE_RUN_ATTEMPTS`] times in all.
+    /// agent token. The run decides every cycle unless the overrides say otherwise, as the
+    /// synthetic episodes do (a random action per cycle). A `503` (the write queue still full
+    /// of an earlier load) is retried, at most [`CREATE_RUN_ATTEMPTS`] times in all.
     pub async fn create_run(
         &self,
         admin_token: &str,
         task: &str,
         overrides: Value,
     ) -> anyhow::Result<RunAccess> {
-        let mut body = json!({"task": task, "seed": 1});
+        let mut body = json!({"task": task, "seed": 1, "decision_cycles": 1});
         if let (Some(b), Value::Object(o)) = (body.as_object_mut(), overrides) {
             b.extend(o);
         }

@@ -54,15 +54,11 @@ pub fn entry(name: &str) -> Option<fn(&[u8]) -> Verdict> {
     }
 }
 
-/// The specs the episode targets check every input against: the presets, and the rotation
-/// task with decisions held for 3 cycles, where ingestion also checks that every decision is
-/// held.
+/// The specs the episode targets check every input against: the presets, whose dribble and
+/// pass hold their decisions (3 and 8 cycles), where ingestion also checks that every decision
+/// is held.
 pub(crate) fn episode_specs() -> Vec<qbatch_core::TaskSpec> {
-    let mut held = qbatch_core::presets::rotate();
-    held.decision_cycles = 3;
-    let mut specs = qbatch_core::presets::all();
-    specs.push(held);
-    specs
+    qbatch_core::presets::all()
 }
 
 /// Whether every number is finite.

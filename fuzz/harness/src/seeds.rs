@@ -111,7 +111,9 @@ fn stream_seeds() -> Vec<Seed> {
         json!({"type": "hello", "protocol": 1, "agent": "dribbler"}),
         json!({"type": "begin", "seq": 10, "episode": ID_B, "policy_version": 2}),
         json!({"type": "step", "seq": 11, "episode": ID_B, "index": 0, "state": [0.1, 0.2, 0.0, 0.1, 1.0], "action": 4, "cost": 0.02}),
-        json!({"type": "end", "seq": 12, "episode": ID_B, "final_state": [0.1, 0.1, 0.0, 0.0, 1.0], "terminal": false}),
+        json!({"type": "step", "seq": 12, "episode": ID_B, "index": 1, "state": [0.1, 0.2, 0.0, 0.1, 1.0], "action": 4, "cost": 0.02}),
+        json!({"type": "step", "seq": 13, "episode": ID_B, "index": 2, "state": [0.1, 0.1, 0.0, 0.1, 1.0], "action": 4, "cost": 0.02}),
+        json!({"type": "end", "seq": 14, "episode": ID_B, "final_state": [0.1, 0.1, 0.0, 0.0, 1.0], "terminal": false}),
     ];
     let no_hello = [
         json!({"type": "begin", "seq": 1, "episode": ID_A}),

@@ -1,7 +1,7 @@
 //! Target `episode_upload`: the body of `POST /api/runs/{id}/episodes`, decoded as the
 //! handler decodes it (serde_json into the upload types), then every episode through
 //! `server::ingest::validate_upload` (which calls `qbatch_core::Episode::new` and
-//! `check_held`) against each built-in task and the rotation task with held decisions.
+//! `check_held`) against each built-in task.
 //!
 //! Properties:
 //! - A refused episode's error is a 400 naming a field inside that episode (`episodes[i]...`).
