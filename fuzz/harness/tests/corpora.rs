@@ -1,6 +1,8 @@
 //! Replays every committed fuzz input through the same entry functions the fuzz targets call:
 //! each file of `fuzz/corpus/<target>/` and of `fuzz/artifacts/<target>/` (crash reproducers).
 //! A missing or empty corpus directory fails the test, so the corpora cannot silently vanish.
+//! Each hand-written seed must be in its corpus byte for byte as `seeds` builds it now, so the
+//! committed seeds cannot go stale when a preset or a format changes.
 
 use std::path::{Path, PathBuf};
 
@@ -69,7 +71,7 @@ fn every_fuzz_target_has_its_entry_and_source() {
 }
 
 #[test]
-fn every_seed_gets_its_verdict_and_is_in_the_corpus() {
+fn every_seed_gets_its_verdict_and_is_in_the_corpus_as_built() {
     for seed in seeds::all() {
         let run = entry(seed.target).expect("a known target");
         assert_eq!(
@@ -83,7 +85,13 @@ fn every_seed_gets_its_verdict_and_is_in_the_corpus() {
             .join("corpus")
             .join(seed.target)
             .join(format!("seed-{}", seed.name));
-        assert!(file.is_file(), "{} is missing", file.display());
+        let stored =
+            std::fs::read(&file).unwrap_or_else(|_| panic!("{} is missing", file.display()));
+        assert!(
+            stored == seed.bytes,
+            "{} is not the seed as built now: rerun `cargo run -p qbatch-fuzz-harness --example write_seeds`",
+            file.display()
+        );
     }
 }
 
