@@ -154,6 +154,7 @@ pub async fn run_episode<R: Rng>(
         if deciding {
             stats.decision(started.elapsed());
         }
+        stats.cycle();
         if let Some(row) = robot.trace_row() {
             trace.push(row);
         }
@@ -239,8 +240,10 @@ mod tests {
             distinct.windows(2).any(|w| w[0] != w[1]),
             "random decisions vary"
         );
-        // Only the 18 decisions (70 / 4, rounded up) are timed.
-        assert_eq!(stats.report("a", "r", false, 0).decision_time.count, 18);
+        // Only the 18 decisions (70 / 4, rounded up) are timed; every cycle is counted.
+        let report = stats.report("a", "r", false, 0);
+        assert_eq!(report.decision_time.count, 18);
+        assert_eq!(report.cycles, e.actions.len() as u64);
         let mut spec = robot.spec().clone();
         spec.decision_cycles = 4;
         qbatch_core::decisions::check_held(&spec, &e.actions, e.terminal).unwrap();

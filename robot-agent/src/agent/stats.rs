@@ -149,7 +149,7 @@ pub struct StatsReport {
     pub realtime: bool,
     /// Control cycles run.
     pub cycles: u64,
-    /// Time from observation to chosen action, per cycle.
+    /// Time from observation to chosen action, per decision (a held decision is timed once).
     pub decision_time: TimingSummary,
     /// How late each tick of the 33 ms clock was served (realtime only).
     pub tick_lateness: TimingSummary,
@@ -192,12 +192,14 @@ impl AgentStats {
         f(&mut guard)
     }
 
-    /// One control cycle's decision time.
+    /// One control cycle run.
+    pub fn cycle(&self) {
+        self.with(|s| s.cycles += 1);
+    }
+
+    /// One decision's time (every cycle, or the first cycle of each held decision).
     pub fn decision(&self, d: Duration) {
-        self.with(|s| {
-            s.decision.record(d);
-            s.cycles += 1;
-        });
+        self.with(|s| s.decision.record(d));
     }
 
     /// One tick's lateness, and how many ticks were skipped before it.
