@@ -151,10 +151,7 @@ pub async fn run_episode<R: Rng>(
         let deciding = decider.held.deciding();
         let started = Instant::now();
         let action = decider.decide(&state, actions);
-        if deciding {
-            stats.decision(started.elapsed());
-        }
-        stats.cycle();
+        stats.cycle(deciding.then(|| started.elapsed()));
         if let Some(row) = robot.trace_row() {
             trace.push(row);
         }

@@ -192,14 +192,15 @@ impl AgentStats {
         f(&mut guard)
     }
 
-    /// One control cycle run.
-    pub fn cycle(&self) {
-        self.with(|s| s.cycles += 1);
-    }
-
-    /// One decision's time (every cycle, or the first cycle of each held decision).
-    pub fn decision(&self, d: Duration) {
-        self.with(|s| s.decision.record(d));
+    /// One control cycle run, with its decision's time if it decided (every cycle, or the
+    /// first cycle of each held decision).
+    pub fn cycle(&self, decision: Option<Duration>) {
+        self.with(|s| {
+            s.cycles += 1;
+            if let Some(d) = decision {
+                s.decision.record(d);
+            }
+        });
     }
 
     /// One tick's lateness, and how many ticks were skipped before it.
