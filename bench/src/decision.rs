@@ -31,7 +31,7 @@ pub struct DecisionArgs {
 
 /// Runs the decision workload; one figure.
 pub fn run(args: &DecisionArgs) -> anyhow::Result<Vec<Value>> {
-    let spec = presets::by_name(&args.task).ok_or_else(|| {
+    let spec = presets::in_regime(&args.task, presets::Regime::Paper).ok_or_else(|| {
         anyhow::anyhow!(
             "unknown task {:?}; the built-in tasks are {:?}",
             args.task,
@@ -45,7 +45,7 @@ pub fn run(args: &DecisionArgs) -> anyhow::Result<Vec<Value>> {
         1.0,
         &mut rng,
     );
-    let mut policy = GreedyPolicy::new(&spec, network, 1);
+    let mut policy = GreedyPolicy::new(&spec, network.into(), 1);
     let states: Vec<Vec<f32>> = (0..1024)
         .map(|_| {
             spec.state_bounds

@@ -12,7 +12,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
-use qbatch_core::{Episode, FitOptions, FittedQ, Mlp, TaskSpec};
+use qbatch_core::presets::Regime;
+use qbatch_core::{Episode, FitOptions, FittedQ, QFunction, TaskSpec};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
@@ -50,6 +51,14 @@ pub struct PhaseArgs {
     /// Seed of the episodes and the networks.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The training regime applied to the workload's spec: `paper` (one network) or
+    /// `ensemble` (the default presets' Q-function).
+    #[arg(long, default_value = "paper", value_parser = parse_regime)]
+    pub preset: Regime,
+}
+
+fn parse_regime(name: &str) -> Result<Regime, String> {
+    Regime::from_name(name).ok_or_else(|| format!("{name:?} is not a preset: paper or ensemble"))
 }
 
 /// Where a phase reads its episodes.
@@ -72,7 +81,7 @@ impl Source {
 
 /// Runs the phase workload; one figure.
 pub fn run(args: &PhaseArgs) -> anyhow::Result<Vec<Value>> {
-    let mut spec = data::spec_with_actions(6)?;
+    let mut spec = args.preset.apply(data::spec_with_actions(6)?);
     spec.loops = args.loops;
     spec.epochs = args.epochs;
     spec.validate()?;
@@ -126,6 +135,8 @@ pub fn run(args: &PhaseArgs) -> anyhow::Result<Vec<Value>> {
     let loop_s: Vec<f64> = outcome.loops.iter().map(|l| l.seconds).collect();
     Ok(vec![json!({
         "bench": "phase",
+        "preset": args.preset.name(),
+        "ensemble": spec.network.ensemble,
         "source": args.source.name(),
         "task": spec.name,
         "threads": args.threads,
@@ -147,7 +158,7 @@ fn run_phase(
     spec: &TaskSpec,
     threads: usize,
     episodes: &[Episode],
-    start: &Mlp,
+    start: &QFunction,
     rng: &mut ChaCha8Rng,
 ) -> qbatch_core::PhaseOutcome {
     let mut learner = FittedQ::new(spec, FitOptions { threads });

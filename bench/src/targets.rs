@@ -8,7 +8,7 @@ use qbatch_core::fitted_q::network_activations;
 use qbatch_core::kernel::TrainKernel;
 use qbatch_core::scaling::InputScaling;
 use qbatch_core::successor_values::SuccessorValues;
-use qbatch_core::{Mlp, UpdateRule};
+use qbatch_core::{Mlp, QFunction, UpdateRule};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
@@ -57,12 +57,13 @@ pub fn run(args: &TargetsArgs) -> anyhow::Result<Vec<Value>> {
     let mut kernel = TrainKernel::new(&spec.layer_sizes(), &acts, args.threads as usize)
         .with_isa(isa)
         .ok_or_else(|| anyhow::anyhow!("instruction set {} unavailable", isa.name()))?;
-    let network = Mlp::random(
+    let network: QFunction = Mlp::random(
         spec.layer_sizes(),
         acts,
         1.0,
         &mut ChaCha8Rng::seed_from_u64(args.seed + 1),
-    );
+    )
+    .into();
     let packing = Instant::now();
     let mut values = SuccessorValues::new(&spec, &InputScaling::for_spec(&spec), &episodes);
     let packing_ms = packing.elapsed().as_secs_f64() * 1e3;

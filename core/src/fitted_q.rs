@@ -1,9 +1,10 @@
 //! Neural Fitted Q iteration: one policy-evaluation phase over all stored episodes.
 //!
 //! A phase runs K loops. Each loop (1) evaluates `V(s) = min_b Q̂(s, b)` for every stored
-//! successor state with the current network, (2) builds the targets with the spec's update
-//! rule plus the hint-to-goal patterns, and (3) fits a network to them with E epochs of
-//! RProp, fresh or warm-started as the spec says. The last fit is the phase's network.
+//! successor state with the current Q-function, (2) builds the targets with the spec's update
+//! rule plus the hint-to-goal patterns, and (3) fits each network of the Q-function (one, or
+//! the members of an ensemble, in order) to them with E epochs of RProp, fresh or
+//! warm-started as the spec says. The last loop's fits are the phase's Q-function.
 //! The pattern inputs never change within a phase, so they are packed once.
 
 use std::time::Instant;
@@ -14,8 +15,9 @@ use crate::episode::Episode;
 use crate::fit::fit;
 use crate::kernel::{PackedPatterns, TrainKernel};
 use crate::mlp::Mlp;
+use crate::q_function::QFunction;
 use crate::scaling::InputScaling;
-use crate::spec::{FitStart, TaskSpec};
+use crate::spec::{EnsembleFit, FitStart, TaskSpec};
 use crate::successor_values::SuccessorValues;
 
 /// How a phase uses the machine.
@@ -34,7 +36,7 @@ impl Default for FitOptions {
 /// One policy-evaluation loop's figures.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LoopReport {
-    /// Final mean squared error of the loop's fit.
+    /// Final mean squared error of the loop's fit (the members' mean for an ensemble).
     pub fit_mse: f32,
     /// Wall time of the loop (targets and fit), seconds.
     pub seconds: f64,
@@ -45,8 +47,8 @@ pub struct LoopReport {
 /// The result of a phase.
 #[derive(Clone, Debug)]
 pub struct PhaseOutcome {
-    /// The phase's network: the last good fit (the starting network if none was good).
-    pub network: Mlp,
+    /// The phase's Q-function: the last good loop's fits (the starting one if none was good).
+    pub network: QFunction,
     /// One report per completed loop.
     pub loops: Vec<LoopReport>,
     /// Whether a fit diverged (non-finite loss, gradient or weights); the phase stopped there.
@@ -84,22 +86,20 @@ impl FittedQ {
         &self.spec
     }
 
-    /// A freshly initialised network for the spec.
-    pub fn fresh_network(&self, rng: &mut impl Rng) -> Mlp {
-        Mlp::random(
-            self.spec.layer_sizes(),
-            network_activations(&self.spec),
-            self.spec.network.init_scale,
-            rng,
-        )
+    /// A freshly initialised Q-function for the spec: its ensemble's members drawn in order.
+    pub fn fresh_network(&self, rng: &mut impl Rng) -> QFunction {
+        let members = (0..self.spec.network.ensemble.max(1))
+            .map(|_| fresh_member(&self.spec, rng))
+            .collect();
+        QFunction::new(members).expect("members of the spec's one shape")
     }
 
     /// Runs one phase of K loops over `episodes`, starting from `start` (the previous phase's
-    /// network). `cancelled` is polled between loops.
+    /// Q-function). `cancelled` is polled between loops.
     pub fn run_phase(
         &mut self,
         episodes: &[Episode],
-        start: &Mlp,
+        start: &QFunction,
         rng: &mut impl Rng,
         cancelled: &dyn Fn() -> bool,
     ) -> PhaseOutcome {
@@ -145,27 +145,17 @@ impl FittedQ {
             }
             patterns.set_targets(&targets);
 
-            // ---- fit: E epochs of RProp, fresh or warm-started -----------------------------
-            let mut candidate = match spec.fit_start {
-                FitStart::Fresh => self.fresh_network(rng),
-                FitStart::Warm => network.clone(),
-            };
-            let report = fit(
-                &mut candidate,
-                &mut self.kernel,
-                &patterns,
-                spec.epochs,
-                spec.rprop,
-            );
-            if report.diverged || !candidate.is_finite() {
+            // ---- fit: E epochs of RProp per member, fresh or warm-started ----------------
+            let fitted = fit_members(spec, &mut self.kernel, &network, &patterns, rng);
+            let Some((fitted, fit_mse)) = fitted else {
                 outcome.diverged = true;
                 break;
-            }
-            network = candidate;
+            };
+            network = fitted;
 
             // ---- metrics ---------------------------------------------------------------
             outcome.loops.push(LoopReport {
-                fit_mse: report.mse,
+                fit_mse,
                 seconds: began.elapsed().as_secs_f64(),
                 mean_target,
             });
@@ -203,6 +193,58 @@ impl FittedQ {
         }
         let targets = vec![0.0; transitions + hint_count];
         (PackedPatterns::new(dim, &inputs, &targets), hint_count)
+    }
+}
+
+/// One freshly initialised network of the spec's shape.
+fn fresh_member(spec: &TaskSpec, rng: &mut impl Rng) -> Mlp {
+    Mlp::random(
+        spec.layer_sizes(),
+        network_activations(spec),
+        spec.network.init_scale,
+        rng,
+    )
+}
+
+/// The fits of one loop ([`EnsembleFit`]): every member of the spec's ensemble in order, or,
+/// rolling, one network that replaces `current`'s oldest member. A fit starts from a fresh
+/// network (drawn from `rng`) or, warm-started, from `current`'s member of that index (rolling:
+/// its newest; fresh when it has none). Returns the new Q-function and the fits' mean final
+/// error, or `None` when a fit diverged.
+fn fit_members(
+    spec: &TaskSpec,
+    kernel: &mut TrainKernel,
+    current: &QFunction,
+    patterns: &PackedPatterns,
+    rng: &mut impl Rng,
+) -> Option<(QFunction, f32)> {
+    let count = spec.network.ensemble.max(1) as usize;
+    let mut fit_one = |warm: Option<&Mlp>, rng: &mut _| {
+        let mut candidate = match (spec.fit_start, warm) {
+            (FitStart::Warm, Some(member)) => member.clone(),
+            _ => fresh_member(spec, rng),
+        };
+        let report = fit(&mut candidate, kernel, patterns, spec.epochs, spec.rprop);
+        (!report.diverged && candidate.is_finite()).then_some((candidate, report.mse))
+    };
+    match spec.network.ensemble_fit {
+        EnsembleFit::Independent => {
+            let mut members = Vec::with_capacity(count);
+            let mut mse = 0.0;
+            for i in 0..count {
+                let (member, error) = fit_one(current.members().get(i), rng)?;
+                mse += error;
+                members.push(member);
+            }
+            Some((QFunction::new(members)?, mse / count as f32))
+        }
+        EnsembleFit::Rolling => {
+            let (newest, mse) = fit_one(current.members().last(), rng)?;
+            let kept = current.len().min(count - 1);
+            let mut members = current.members()[current.len() - kept..].to_vec();
+            members.push(newest);
+            Some((QFunction::new(members)?, mse))
+        }
     }
 }
 
@@ -252,5 +294,180 @@ mod tests {
         let (held, v) = mean_target(&spec, &mut rng);
         assert!((held - (0.75 + 0.125 * v) / 2.0).abs() < 1e-5, "{held} {v}");
         assert!((one - held).abs() > 0.05, "{one} {held}");
+    }
+
+    fn short_episodes(spec: &TaskSpec) -> Vec<Episode> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+        (0..4)
+            .map(|e| {
+                let steps = 5 + e;
+                let states = (0..(steps + 1) * spec.state_dim())
+                    .map(|k| {
+                        let b = spec.state_bounds[k % spec.state_dim()];
+                        rng.random_range(b.low..=b.high)
+                    })
+                    .collect();
+                let actions = (0..steps)
+                    .map(|k| (k % spec.actions.len()) as u32)
+                    .collect();
+                let costs = (0..steps).map(|k| 0.01 * k as f32).collect();
+                Episode::from_flat(spec, states, actions, costs, e == 0).unwrap()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn an_ensemble_phase_fits_each_member_to_the_targets_of_the_mean() {
+        let mut spec = presets::rotate();
+        spec.network.ensemble = 3;
+        spec.loops = 1;
+        spec.epochs = 20;
+        spec.hints.clear();
+        let episodes = short_episodes(&spec);
+        let mut learner = FittedQ::new(&spec, FitOptions::default());
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let start = learner.fresh_network(&mut rng);
+        assert_eq!(start.len(), 3);
+        let mut reference_rng = rng.clone();
+        let phase = learner.run_phase(&episodes, &start, &mut rng, &|| false);
+        assert_eq!(phase.network.len(), 3);
+
+        // The reference: targets from the start's mean Q̂ one state at a time, then three
+        // fresh networks drawn in order from the same generator, each fitted on its own.
+        let scaling = InputScaling::for_spec(&spec);
+        let mut row = vec![0.0; spec.input_dim()];
+        let mut inputs = Vec::new();
+        let mut targets = Vec::new();
+        for episode in &episodes {
+            let t = episode.len();
+            let next: Vec<f32> = (1..=t)
+                .map(|j| {
+                    if j == t && episode.terminal() {
+                        return 0.0;
+                    }
+                    spec.actions
+                        .iter()
+                        .map(|a| {
+                            scaling.write(episode.state(j), a, &mut row);
+                            start.output(&row)
+                        })
+                        .fold(f32::INFINITY, f32::min)
+                })
+                .collect();
+            let mut out = vec![0.0; t];
+            crate::targets::episode_targets(
+                spec.rule,
+                spec.step_discount(),
+                episode.costs(),
+                &next,
+                episode.terminal(),
+                &mut out,
+            );
+            for (j, &a) in episode.actions().iter().enumerate() {
+                scaling.write(episode.state(j), &spec.actions[a as usize], &mut row);
+                inputs.extend_from_slice(&row);
+            }
+            let range = spec.target_range.unwrap();
+            targets.extend(out.iter().map(|t| t.clamp(range.low, range.high)));
+        }
+        let patterns = PackedPatterns::new(spec.input_dim(), &inputs, &targets);
+        let mut kernel = TrainKernel::new(&spec.layer_sizes(), &network_activations(&spec), 1);
+        for member in phase.network.members() {
+            let mut expected = fresh_member(&spec, &mut reference_rng);
+            fit(
+                &mut expected,
+                &mut kernel,
+                &patterns,
+                spec.epochs,
+                spec.rprop,
+            );
+            for (got, want) in member.params().iter().zip(expected.params()) {
+                assert!(
+                    (got - want).abs() < 1e-4,
+                    "member differs: {got} against {want}"
+                );
+            }
+        }
+        // The members were drawn independently, so they differ.
+        assert_ne!(phase.network.members()[0], phase.network.members()[1]);
+    }
+
+    #[test]
+    fn an_ensemble_phase_is_deterministic_per_seed_and_thread_count() {
+        let mut spec = presets::dribble();
+        spec.network.ensemble = 2;
+        spec.loops = 2;
+        spec.epochs = 10;
+        let episodes = short_episodes(&spec);
+        for threads in [1, 2] {
+            let phase = |seed: u64| {
+                let mut learner = FittedQ::new(&spec, FitOptions { threads });
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+                let start = learner.fresh_network(&mut rng);
+                learner
+                    .run_phase(&episodes, &start, &mut rng, &|| false)
+                    .network
+            };
+            assert_eq!(phase(3), phase(3), "{threads} threads");
+            assert_ne!(phase(3), phase(4), "{threads} threads");
+        }
+    }
+
+    #[test]
+    fn a_warm_ensemble_continues_each_member_from_its_own_weights() {
+        let mut spec = presets::rotate();
+        spec.network.ensemble = 2;
+        spec.loops = 1;
+        spec.epochs = 1;
+        spec.fit_start = FitStart::Warm;
+        let episodes = short_episodes(&spec);
+        let mut learner = FittedQ::new(&spec, FitOptions::default());
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let start = learner.fresh_network(&mut rng);
+        let phase = learner.run_phase(&episodes, &start, &mut rng, &|| false);
+        // One RProp epoch moves each parameter by at most the initial step (0.1 by default).
+        for (member, before) in phase.network.members().iter().zip(start.members()) {
+            for (a, b) in member.params().iter().zip(before.params()) {
+                assert!((a - b).abs() <= 0.1 + 1e-6, "{a} {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_rolling_ensemble_replaces_its_oldest_member_with_each_loops_fit() {
+        let mut spec = presets::rotate();
+        spec.network.ensemble = 3;
+        spec.network.ensemble_fit = crate::spec::EnsembleFit::Rolling;
+        spec.loops = 2;
+        spec.epochs = 5;
+        let episodes = short_episodes(&spec);
+        let mut learner = FittedQ::new(&spec, FitOptions::default());
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+        let start = learner.fresh_network(&mut rng);
+        let phase = learner.run_phase(&episodes, &start, &mut rng, &|| false);
+        let members = phase.network.members();
+        assert_eq!(members.len(), 3);
+        // Two loops, one fit each: the start's newest member survives, now the oldest.
+        assert_eq!(members[0], start.members()[2]);
+        assert!(
+            start
+                .members()
+                .iter()
+                .all(|m| m != &members[1] && m != &members[2])
+        );
+        assert_ne!(members[1], members[2]);
+
+        // One fit a loop: the same draws as a single network's phase for the new members.
+        spec.loops = 1;
+        let mut learner = FittedQ::new(&spec, FitOptions::default());
+        let mut a = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let mut b = a.clone();
+        let one = learner.run_phase(&episodes, &start, &mut a, &|| false);
+        let mut single = spec.clone();
+        single.network.ensemble = 1;
+        let _ = fresh_member(&single, &mut b);
+        let drawn: u64 = a.random();
+        assert_eq!(drawn, b.random::<u64>(), "a rolling loop draws one network");
+        assert_eq!(one.network.members()[..2], start.members()[1..]);
     }
 }

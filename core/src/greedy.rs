@@ -3,29 +3,34 @@
 use rand::Rng;
 
 use crate::action_values::ActionValues;
-use crate::mlp::Mlp;
 use crate::policy::{PolicyDocument, PolicyError};
+use crate::q_function::QFunction;
 use crate::scaling::InputScaling;
 use crate::spec::{Exploration, TaskSpec};
 
-/// A network ready to decide: scaled action inputs prepared once, every action evaluated in one
-/// vector pass ([`ActionValues`]) with owned buffers, so a decision allocates nothing.
+/// A Q-function ready to decide: scaled action inputs prepared once, every action evaluated in
+/// one vector pass per network ([`ActionValues`]) with owned buffers, so a decision allocates
+/// nothing. An ensemble decides on the mean of its members' Q̂.
 #[derive(Clone, Debug)]
 pub struct GreedyPolicy {
-    network: Mlp,
+    network: QFunction,
     scaling: InputScaling,
     /// Per action, its full raw input row with the state part left to fill.
     actions: Vec<Vec<f32>>,
     /// The scaled state of the current decision.
     input: Vec<f32>,
-    values: ActionValues,
+    /// One evaluator per member.
+    values: Vec<ActionValues>,
+    /// An ensemble's mean Q̂ per action and one member's Q̂ (unused for a single network).
+    mean: Vec<f32>,
+    member: Vec<f32>,
     version: u64,
     decision_cycles: u32,
 }
 
 impl GreedyPolicy {
     /// The greedy policy of `network` for `spec`, labelled `version`.
-    pub fn new(spec: &TaskSpec, network: Mlp, version: u64) -> Self {
+    pub fn new(spec: &TaskSpec, network: QFunction, version: u64) -> Self {
         let scaling = InputScaling::for_spec(spec);
         Self::from_parts(
             network,
@@ -41,7 +46,7 @@ impl GreedyPolicy {
     pub fn from_document(doc: &PolicyDocument) -> Result<Self, PolicyError> {
         doc.check()?;
         Ok(Self::from_parts(
-            doc.network(),
+            doc.q_function(),
             doc.input_scaling.clone(),
             doc.state_dim,
             doc.actions.clone(),
@@ -51,14 +56,14 @@ impl GreedyPolicy {
     }
 
     fn from_parts(
-        network: Mlp,
+        network: QFunction,
         scaling: InputScaling,
         state_dim: usize,
         actions: Vec<Vec<f32>>,
         version: u64,
         decision_cycles: u32,
     ) -> Self {
-        let dim = network.input_dim();
+        let dim = network.first().input_dim();
         // Pre-scale the action part of each input row.
         let actions = actions
             .iter()
@@ -75,14 +80,23 @@ impl GreedyPolicy {
             .iter()
             .map(|row| row[state_dim..].to_vec())
             .collect();
-        let values = ActionValues::new(&network, state_dim, &scaled)
-            .expect("a checked network has one input per state and action feature");
+        let values = network
+            .members()
+            .iter()
+            .map(|member| {
+                ActionValues::new(member, state_dim, &scaled)
+                    .expect("a checked network has one input per state and action feature")
+            })
+            .collect();
+        let count = actions.len();
         Self {
             network,
             scaling,
             actions,
             input: vec![0.0; state_dim],
             values,
+            mean: vec![0.0; count],
+            member: vec![0.0; count],
             version,
             decision_cycles: decision_cycles.max(1),
         }
@@ -100,8 +114,8 @@ impl GreedyPolicy {
         self.decision_cycles
     }
 
-    /// The network behind the policy.
-    pub fn network(&self) -> &Mlp {
+    /// The Q-function behind the policy.
+    pub fn network(&self) -> &QFunction {
         &self.network
     }
 
@@ -110,10 +124,32 @@ impl GreedyPolicy {
         self.actions.len()
     }
 
-    /// Q̂(state, a) for every action, written to `out`.
+    /// Q̂(state, a) for every action (an ensemble's mean), written to `out`.
     pub fn q_values(&mut self, state: &[f32], out: &mut [f32]) {
         self.scale(state);
-        self.values.evaluate(&self.input, out);
+        if let [single] = self.values.as_mut_slice() {
+            single.evaluate(&self.input, out);
+        } else {
+            self.ensemble_mean();
+            let n = self.mean.len().min(out.len());
+            out[..n].copy_from_slice(&self.mean[..n]);
+        }
+    }
+
+    /// An ensemble's mean Q̂ of the scaled state, per action, into `mean`: the members summed in
+    /// order, then divided by their count.
+    fn ensemble_mean(&mut self) {
+        self.mean.fill(0.0);
+        for values in &mut self.values {
+            values.evaluate(&self.input, &mut self.member);
+            for (m, q) in self.mean.iter_mut().zip(&self.member) {
+                *m += q;
+            }
+        }
+        let count = self.values.len() as f32;
+        for m in &mut self.mean {
+            *m /= count;
+        }
     }
 
     /// Scales `state` into the input buffer.
@@ -126,10 +162,20 @@ impl GreedyPolicy {
         }
     }
 
-    /// The index of the action of least Q̂ (the first on ties).
+    /// The index of the action of least Q̂ (the first on ties; a NaN value is never chosen).
     pub fn decide(&mut self, state: &[f32]) -> usize {
         self.scale(state);
-        self.values.argmin(&self.input)
+        if let [single] = self.values.as_mut_slice() {
+            return single.argmin(&self.input);
+        }
+        self.ensemble_mean();
+        let mut best = (0, f32::INFINITY);
+        for (a, &q) in self.mean.iter().enumerate() {
+            if q < best.1 {
+                best = (a, q);
+            }
+        }
+        best.0
     }
 }
 
@@ -189,6 +235,7 @@ impl Explorer {
 mod tests {
     use super::*;
     use crate::activation::Activation;
+    use crate::mlp::Mlp;
     use crate::presets;
 
     #[test]
@@ -201,7 +248,7 @@ mod tests {
             vec![0.0, 0.0, 1.0, 0.0, 1.0, 0.0],
         )
         .unwrap();
-        let mut policy = GreedyPolicy::new(&spec, mlp, 1);
+        let mut policy = GreedyPolicy::new(&spec, mlp.into(), 1);
         assert_eq!(policy.decide(&[1.0, 0.0]), 0);
         let mut q = [0.0; 3];
         policy.q_values(&[1.0, 0.0], &mut q);
@@ -216,7 +263,38 @@ mod tests {
             vec![0.0, 0.0, 1.0, 0.0, 1.0, 0.0],
         )
         .unwrap();
-        GreedyPolicy::new(&presets::rotate(), mlp, 1)
+        GreedyPolicy::new(&presets::rotate(), mlp.into(), 1)
+    }
+
+    #[test]
+    fn an_ensemble_decides_on_the_mean_of_its_members() {
+        // Member 1 prefers the smallest ω (Q = +ω scaled), member 2 the largest, twice as
+        // strongly (Q = −2ω): the mean −ω/2 prefers the largest; each alone decides its own way.
+        let spec = presets::rotate();
+        let member = |w: f32| {
+            Mlp::from_parts(
+                vec![3, 1, 1],
+                vec![Activation::Linear, Activation::Linear],
+                vec![0.0, 0.0, w, 0.0, 1.0, 0.0],
+            )
+            .unwrap()
+        };
+        let state = [1.0, 0.0];
+        let mut up = GreedyPolicy::new(&spec, member(1.0).into(), 1);
+        let mut down = GreedyPolicy::new(&spec, member(-2.0).into(), 1);
+        assert_eq!((up.decide(&state), down.decide(&state)), (0, 2));
+        let ensemble = QFunction::new(vec![member(1.0), member(-2.0)]).unwrap();
+        let mut both = GreedyPolicy::new(&spec, ensemble.clone(), 1);
+        assert_eq!(both.decide(&state), 2);
+        let mut q = [0.0; 3];
+        both.q_values(&state, &mut q);
+        // Scaled ω is −1, 0, 1 for 0, π/2, π: the mean is −ω/2.
+        for (got, want) in q.iter().zip([0.5, 0.0, -0.5]) {
+            assert!((got - want).abs() < 1e-6, "{q:?}");
+        }
+        let mut input = [0.0; 3];
+        crate::scaling::InputScaling::for_spec(&spec).write(&state, &spec.actions[2], &mut input);
+        assert!((ensemble.output(&input) - q[2]).abs() < 1e-6);
     }
 
     #[test]

@@ -217,6 +217,11 @@ impl TrainKernel {
         self.workspaces.len()
     }
 
+    /// The number of network inputs.
+    pub fn input_dim(&self) -> usize {
+        self.sizes[0]
+    }
+
     /// The number of parameters of the network shape.
     pub fn param_count(&self) -> usize {
         self.net.params

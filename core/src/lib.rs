@@ -6,10 +6,11 @@
 //!
 //! Layout:
 //! - [`spec`]: task specs (state bounds, actions, network, γ, rule, K, E, hints), validated once;
-//!   [`presets`]: the paper's three tasks as data.
+//!   [`presets`]: the paper's three tasks as data, under the paper's regime or the project's.
 //! - [`episode`]: stored episodes, validated against a spec; [`rows`]: their states as read
 //!   from JSON, flat.
-//! - [`mlp`], [`activation`]: the Q-network; [`kernel`]: the fast batched f32 passes;
+//! - [`mlp`], [`activation`]: the Q-network; [`q_function`]: one network or an ensemble whose
+//!   mean is Q̂; [`kernel`]: the fast batched f32 passes;
 //!   [`linalg`]: the f64 faer reference they are checked against.
 //! - [`rprop`]: full-batch iRprop⁻; [`fit`]: one E-epoch fit.
 //! - [`targets`]: the update rules (batch Q-learning, Q-Batch); [`successor_values`]: the
@@ -33,6 +34,7 @@ pub mod linalg;
 pub mod mlp;
 pub mod policy;
 pub mod presets;
+pub mod q_function;
 pub mod rows;
 pub mod rprop;
 pub mod scaling;
@@ -47,6 +49,7 @@ pub use fitted_q::{FitOptions, FittedQ, PhaseOutcome};
 pub use greedy::GreedyPolicy;
 pub use mlp::Mlp;
 pub use policy::{PolicyDocument, PolicyError};
+pub use q_function::QFunction;
 pub use rows::Rows;
 pub use spec::{SpecError, TaskSpec};
 pub use targets::UpdateRule;

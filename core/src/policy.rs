@@ -12,6 +12,7 @@ use sha2::{Digest, Sha256};
 use crate::activation::Activation;
 use crate::fitted_q::network_activations;
 use crate::mlp::{Mlp, layer_shapes};
+use crate::q_function::QFunction;
 use crate::scaling::InputScaling;
 use crate::spec::TaskSpec;
 
@@ -54,6 +55,12 @@ pub struct PolicyDocument {
     pub input_scaling: InputScaling,
     /// The layers from input to output; the last has one unit, Q̂(s, a).
     pub layers: Vec<LayerDocument>,
+    /// The further members of an ensemble, each laid out like `layers` with the same sizes and
+    /// activations; Q̂(s, a) is then the mean of the outputs of `layers` and every member
+    /// ([`TaskSpec`]'s `network.ensemble`). Absent (and not hashed) for a single network, so
+    /// such a policy is the same document, with the same hash, as before the field existed.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ensemble: Vec<Vec<LayerDocument>>,
     /// Control cycles each decision is held, as the policy was learned
     /// ([`TaskSpec::decision_cycles`]); range [1, 100]. Absent (and not hashed) when 1, so a
     /// policy deciding every cycle is the same document, with the same hash, as before the
@@ -70,6 +77,44 @@ fn one_cycle() -> u32 {
 
 fn is_one_cycle(cycles: &u32) -> bool {
     *cycles == 1
+}
+
+/// One network's layers as documents.
+fn layer_documents(network: &Mlp) -> Vec<LayerDocument> {
+    let params = network.params();
+    layer_shapes(network.sizes())
+        .into_iter()
+        .zip(network.activations())
+        .map(|(s, &activation)| LayerDocument {
+            inputs: s.inputs,
+            outputs: s.outputs,
+            activation,
+            weights: (0..s.outputs)
+                .map(|j| params[s.weights + j * s.inputs..s.weights + (j + 1) * s.inputs].to_vec())
+                .collect(),
+            biases: params[s.biases..s.biases + s.outputs].to_vec(),
+        })
+        .collect()
+}
+
+/// The network of one member's layers (checked to fit together).
+fn network_of(layers: &[LayerDocument]) -> Mlp {
+    let mut sizes = vec![layers[0].inputs];
+    sizes.extend(layers.iter().map(|l| l.outputs));
+    let activations = layers.iter().map(|l| l.activation).collect();
+    let params = layers
+        .iter()
+        .flat_map(|l| l.weights.iter().flatten().chain(&l.biases).copied())
+        .collect();
+    Mlp::from_parts(sizes, activations, params).expect("a checked document has a consistent shape")
+}
+
+/// The layer sizes, input first, and the activations of one member's layers.
+fn shape_of(layers: &[LayerDocument]) -> (Vec<usize>, Vec<Activation>) {
+    let sizes = std::iter::once(layers[0].inputs)
+        .chain(layers.iter().map(|l| l.outputs))
+        .collect();
+    (sizes, layers.iter().map(|l| l.activation).collect())
 }
 
 /// Why a policy document is refused.
@@ -106,24 +151,10 @@ pub enum PolicyError {
 }
 
 impl PolicyDocument {
-    /// The document of a network learned for `spec`, as version `version`, with its hash.
-    pub fn from_network(spec: &TaskSpec, network: &Mlp, version: u64) -> Self {
-        let params = network.params();
-        let layers = layer_shapes(network.sizes())
-            .into_iter()
-            .zip(network.activations())
-            .map(|(s, &activation)| LayerDocument {
-                inputs: s.inputs,
-                outputs: s.outputs,
-                activation,
-                weights: (0..s.outputs)
-                    .map(|j| {
-                        params[s.weights + j * s.inputs..s.weights + (j + 1) * s.inputs].to_vec()
-                    })
-                    .collect(),
-                biases: params[s.biases..s.biases + s.outputs].to_vec(),
-            })
-            .collect();
+    /// The document of a Q-function learned for `spec`, as version `version`, with its hash.
+    pub fn from_network(spec: &TaskSpec, network: &QFunction, version: u64) -> Self {
+        let mut members = network.members().iter().map(layer_documents);
+        let layers = members.next().expect("a Q-function has a first member");
         let mut doc = Self {
             format: FORMAT.into(),
             format_version: FORMAT_VERSION,
@@ -133,6 +164,7 @@ impl PolicyDocument {
             actions: spec.actions.clone(),
             input_scaling: InputScaling::for_spec(spec),
             layers,
+            ensemble: members.collect(),
             decision_cycles: spec.decision_cycles,
             content_hash: String::new(),
         };
@@ -155,7 +187,9 @@ impl PolicyDocument {
     /// feature f32 in order; input count u32, then every offset f32, then every scale f32;
     /// layer count u32, then per layer inputs u32, outputs u32, activation name as u32 length
     /// and UTF-8, weights f32 row by row, biases f32; then, only when `decision_cycles` is not
-    /// 1, the bytes `decision_cycles` and the value as u32.
+    /// 1, the bytes `decision_cycles` and the value as u32; then, only when `ensemble` is not
+    /// empty, the bytes `ensemble`, the member count u32 and every member's layers encoded as
+    /// the layers above (layer count, then per layer).
     pub fn digest(&self) -> String {
         let mut h = Sha256::new();
         let u32le = |h: &mut Sha256, v: usize| h.update((v as u32).to_le_bytes());
@@ -177,21 +211,31 @@ impl PolicyDocument {
         u32le(&mut h, self.input_scaling.offset.len());
         f32s(&mut h, &self.input_scaling.offset);
         f32s(&mut h, &self.input_scaling.scale);
-        u32le(&mut h, self.layers.len());
-        for l in &self.layers {
-            u32le(&mut h, l.inputs);
-            u32le(&mut h, l.outputs);
-            let name = l.activation.name();
-            u32le(&mut h, name.len());
-            h.update(name.as_bytes());
-            for row in &l.weights {
-                f32s(&mut h, row);
+        let layers = |h: &mut Sha256, layers: &[LayerDocument]| {
+            u32le(h, layers.len());
+            for l in layers {
+                u32le(h, l.inputs);
+                u32le(h, l.outputs);
+                let name = l.activation.name();
+                u32le(h, name.len());
+                h.update(name.as_bytes());
+                for row in &l.weights {
+                    f32s(h, row);
+                }
+                f32s(h, &l.biases);
             }
-            f32s(&mut h, &l.biases);
-        }
+        };
+        layers(&mut h, &self.layers);
         if self.decision_cycles != 1 {
             h.update(b"decision_cycles");
             u32le(&mut h, self.decision_cycles as usize);
+        }
+        if !self.ensemble.is_empty() {
+            h.update(b"ensemble");
+            u32le(&mut h, self.ensemble.len());
+            for member in &self.ensemble {
+                layers(&mut h, member);
+            }
         }
         format!("sha256:{}", hex::encode(h.finalize()))
     }
@@ -254,6 +298,30 @@ impl PolicyDocument {
         if width != 1 {
             return shape("the last layer must have one output".into());
         }
+        let most = crate::spec::limits::MAX_ENSEMBLE as usize;
+        if self.ensemble.len() + 1 > most {
+            return shape(format!(
+                "an ensemble has at most {most} members, got {}",
+                self.ensemble.len() + 1
+            ));
+        }
+        for (m, member) in self.ensemble.iter().enumerate() {
+            let fits = member.len() == self.layers.len()
+                && member.iter().zip(&self.layers).all(|(l, first)| {
+                    l.inputs == first.inputs
+                        && l.outputs == first.outputs
+                        && l.activation == first.activation
+                        && l.weights.len() == l.outputs
+                        && l.weights.iter().all(|r| r.len() == l.inputs)
+                        && l.biases.len() == l.outputs
+                });
+            if !fits {
+                return shape(format!(
+                    "ensemble member {} does not have the layers' sizes and activations",
+                    m + 1
+                ));
+            }
+        }
         let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
         if !self.actions.iter().all(|a| finite(a)) {
             return Err(PolicyError::NonFinite("actions".into()));
@@ -264,6 +332,13 @@ impl PolicyDocument {
         for (i, l) in self.layers.iter().enumerate() {
             if !l.weights.iter().all(|r| finite(r)) || !finite(&l.biases) {
                 return Err(PolicyError::NonFinite(format!("layers[{i}]")));
+            }
+        }
+        for (m, member) in self.ensemble.iter().enumerate() {
+            for (i, l) in member.iter().enumerate() {
+                if !l.weights.iter().all(|r| finite(r)) || !finite(&l.biases) {
+                    return Err(PolicyError::NonFinite(format!("ensemble[{m}][{i}]")));
+                }
             }
         }
         Ok(())
@@ -279,9 +354,7 @@ impl PolicyDocument {
                 spec.name
             )));
         }
-        let sizes: Vec<usize> = std::iter::once(self.layers[0].inputs)
-            .chain(self.layers.iter().map(|l| l.outputs))
-            .collect();
+        let (sizes, acts) = shape_of(&self.layers);
         if sizes != spec.layer_sizes() {
             return Err(PolicyError::Shape(format!(
                 "layer sizes {sizes:?}, the task needs {:?}",
@@ -294,11 +367,17 @@ impl PolicyDocument {
                 self.decision_cycles, spec.decision_cycles
             )));
         }
-        let acts: Vec<Activation> = self.layers.iter().map(|l| l.activation).collect();
         if acts != network_activations(spec) {
             return Err(PolicyError::Shape(
                 "activations differ from the task's".into(),
             ));
+        }
+        let members = self.ensemble.len() + 1;
+        if members != spec.network.ensemble as usize {
+            return Err(PolicyError::Shape(format!(
+                "the policy has {members} networks, the task spec's ensemble has {}",
+                spec.network.ensemble
+            )));
         }
         if let Some(current) = current_version
             && self.version < current
@@ -311,18 +390,14 @@ impl PolicyDocument {
         Ok(())
     }
 
-    /// The network in the document (call after a successful check).
-    pub fn network(&self) -> Mlp {
-        let mut sizes = vec![self.layers[0].inputs];
-        sizes.extend(self.layers.iter().map(|l| l.outputs));
-        let activations = self.layers.iter().map(|l| l.activation).collect();
-        let params = self
-            .layers
-            .iter()
-            .flat_map(|l| l.weights.iter().flatten().chain(&l.biases).copied())
+    /// The Q-function in the document: the layers' network, then every ensemble member (call
+    /// after a successful check).
+    pub fn q_function(&self) -> QFunction {
+        let members = std::iter::once(&self.layers)
+            .chain(&self.ensemble)
+            .map(|layers| network_of(layers))
             .collect();
-        Mlp::from_parts(sizes, activations, params)
-            .expect("a checked document has a consistent shape")
+        QFunction::new(members).expect("a checked document's members share one shape")
     }
 }
 
@@ -349,7 +424,10 @@ mod tests {
         let spec = presets::dribble();
         back.verify(&spec, Some(7)).unwrap();
         let input = [0.1f32; 8];
-        assert_eq!(back.network().output(&input), doc.network().output(&input));
+        assert_eq!(
+            back.q_function().output(&input),
+            doc.q_function().output(&input)
+        );
     }
 
     #[test]
@@ -358,7 +436,7 @@ mod tests {
             decision_cycles: 1,
             ..presets::dribble()
         };
-        let one = PolicyDocument::from_network(&every_cycle, &document().network(), 7);
+        let one = PolicyDocument::from_network(&every_cycle, &document().q_function(), 7);
         let json = serde_json::to_value(&one).unwrap();
         assert!(json.get("decision_cycles").is_none(), "{json}");
         assert_eq!(one.decision_cycles, 1);
@@ -367,7 +445,7 @@ mod tests {
             decision_cycles: 3,
             ..presets::dribble()
         };
-        let held = PolicyDocument::from_network(&spec, &one.network(), 7);
+        let held = PolicyDocument::from_network(&spec, &one.q_function(), 7);
         assert_eq!(held.decision_cycles, 3);
         assert_ne!(held.content_hash, one.content_hash, "N is hashed");
         let bytes = serde_json::to_vec(&held).unwrap();
@@ -415,6 +493,59 @@ mod tests {
         ));
         assert!(matches!(
             doc.verify(&presets::pass(), None),
+            Err(PolicyError::Shape(_))
+        ));
+    }
+
+    #[test]
+    fn an_ensemble_travels_as_one_document_whose_hash_covers_every_member() {
+        let spec = TaskSpec {
+            network: crate::spec::NetworkSpec {
+                ensemble: 3,
+                ..presets::dribble().network
+            },
+            ..presets::dribble()
+        };
+        let learner = crate::fitted_q::FittedQ::new(&spec, Default::default());
+        let q = learner.fresh_network(&mut rand_chacha::ChaCha8Rng::seed_from_u64(2));
+        let doc = PolicyDocument::from_network(&spec, &q, 4);
+        assert_eq!(doc.ensemble.len(), 2);
+        let back = PolicyDocument::decode(&serde_json::to_vec(&doc).unwrap()).unwrap();
+        back.verify(&spec, None).unwrap();
+        assert_eq!(back.q_function(), q);
+        let input = [0.2f32; 8];
+        assert_eq!(back.q_function().output(&input), q.output(&input));
+
+        // A single network writes no ensemble field and keeps the hash it had before.
+        let single =
+            PolicyDocument::from_network(&presets::dribble(), &q.first().clone().into(), 4);
+        assert!(
+            serde_json::to_value(&single)
+                .unwrap()
+                .get("ensemble")
+                .is_none()
+        );
+        let mut dropped = doc.clone();
+        dropped.ensemble.clear();
+        assert_eq!(dropped.digest(), single.digest());
+        assert_ne!(doc.content_hash, single.content_hash);
+
+        // Every member is hashed, shape-checked and finite-checked; the count must match.
+        let mut tampered = doc.clone();
+        tampered.ensemble[1][2].biases[0] += 1e-3;
+        assert!(matches!(tampered.check(), Err(PolicyError::Hash { .. })));
+        let mut short = doc.clone();
+        short.ensemble[0][1].weights.pop();
+        short.content_hash = short.digest();
+        assert!(matches!(short.check(), Err(PolicyError::Shape(_))));
+        let mut nan = doc.clone();
+        nan.ensemble[0][0].weights[0][0] = f32::NAN;
+        nan.content_hash = nan.digest();
+        assert!(matches!(nan.check(), Err(PolicyError::NonFinite(_))));
+        let e = doc.verify(&presets::dribble(), None).unwrap_err();
+        assert!(e.to_string().contains("3 networks"), "{e}");
+        assert!(matches!(
+            single.verify(&spec, None),
             Err(PolicyError::Shape(_))
         ));
     }

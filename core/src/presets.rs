@@ -3,30 +3,93 @@
 //! The dynamics of these tasks (simulation, observation, cost) live in the robot agent; here
 //! is only what the learner needs. Where the paper is silent (bounds, exploration, output
 //! unit), the choice is documented in `docs/tasks.md` and `docs/algorithms.md`.
+//!
+//! Each task is offered under two [`Regime`]s: the paper's ([`rotate`], [`dribble`], [`pass`]
+//! as written here) and the project's default, which changes only how the Q-function is
+//! learned (`docs/algorithms.md`, "Training regimes"). [`by_name`] gives the default.
 
 use std::f32::consts::PI;
 
+use serde::{Deserialize, Serialize};
+
 use crate::activation::Activation;
 use crate::rprop::RpropConfig;
-use crate::spec::{Bounds, Exploration, FitStart, Hint, NetworkSpec, TaskSpec};
+use crate::spec::{Bounds, EnsembleFit, Exploration, FitStart, Hint, NetworkSpec, TaskSpec};
 use crate::targets::UpdateRule;
 
 /// Names of the built-in tasks.
 pub const NAMES: [&str; 3] = ["rotate", "dribble", "pass"];
 
-/// The built-in spec with this name.
-pub fn by_name(name: &str) -> Option<TaskSpec> {
-    match name {
-        "rotate" => Some(rotate()),
-        "dribble" => Some(dribble()),
-        "pass" => Some(pass()),
-        _ => None,
+/// How a built-in task is learned.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Regime {
+    /// The paper's settings (with the deviations of `docs/deviations.md`): one network, fitted
+    /// afresh in every loop. Reproduces the project's figures before the ensemble regime.
+    Paper,
+    /// The project's default: the paper's settings with a rolling ensemble (Q̂ is the mean of
+    /// the last [`ENSEMBLE_MEMBERS`] fits, one fit a loop as in the paper's regime), greedy on
+    /// that mean. Measured in `docs/results.md` ("Training regimes").
+    #[default]
+    Ensemble,
+}
+
+/// Fits in the ensemble regime's Q-function: as many as a phase has loops, so a phase's policy
+/// is the mean of all its fits.
+pub const ENSEMBLE_MEMBERS: u32 = 10;
+
+impl Regime {
+    /// Every regime, the paper's first.
+    pub const ALL: [Regime; 2] = [Regime::Paper, Regime::Ensemble];
+
+    /// The regime's name (`paper`, `ensemble`), as on the command line and in the API.
+    pub fn name(self) -> &'static str {
+        match self {
+            Regime::Paper => "paper",
+            Regime::Ensemble => "ensemble",
+        }
+    }
+
+    /// The regime of this name.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|r| r.name() == name)
+    }
+
+    /// The paper's spec of a task turned into this regime's: only the learner's settings change.
+    pub fn apply(self, paper: TaskSpec) -> TaskSpec {
+        match self {
+            Regime::Paper => paper,
+            Regime::Ensemble => TaskSpec {
+                network: NetworkSpec {
+                    ensemble: ENSEMBLE_MEMBERS,
+                    ensemble_fit: EnsembleFit::Rolling,
+                    ..paper.network
+                },
+                ..paper
+            },
+        }
     }
 }
 
-/// Every built-in spec.
-pub fn all() -> Vec<TaskSpec> {
-    NAMES.iter().filter_map(|n| by_name(n)).collect()
+/// The built-in spec with this name, under the default regime.
+pub fn by_name(name: &str) -> Option<TaskSpec> {
+    in_regime(name, Regime::default())
+}
+
+/// The built-in spec with this name, under `regime`.
+pub fn in_regime(name: &str, regime: Regime) -> Option<TaskSpec> {
+    let paper = match name {
+        "rotate" => rotate(),
+        "dribble" => dribble(),
+        "pass" => pass(),
+        _ => return None,
+    };
+    Some(regime.apply(paper))
+}
+
+/// Every built-in spec under `regime`.
+pub fn all(regime: Regime) -> Vec<TaskSpec> {
+    NAMES.iter().filter_map(|n| in_regime(n, regime)).collect()
 }
 
 fn network(hidden: usize) -> NetworkSpec {
@@ -35,13 +98,15 @@ fn network(hidden: usize) -> NetworkSpec {
         hidden_activation: Activation::Tanh,
         output_activation: Activation::Sigmoid,
         init_scale: 1.0,
+        ensemble: 1,
+        ensemble_fit: EnsembleFit::Independent,
     }
 }
 
 /// Targets are kept inside the sigmoid's range (Riedmiller's guidance).
 const SIGMOID_TARGETS: Bounds = Bounds::new(0.005, 0.995);
 
-/// Rotate to a point: state ⟨|θe|, sign(θe)·ω⟩, actions ω ∈ {0, π/2, π} rad/s, 3-10-10-1, γ = 1.
+/// Rotate to a point, the paper's regime: state ⟨|θe|, sign(θe)·ω⟩, actions ω ∈ {0, π/2, π} rad/s, 3-10-10-1, γ = 1.
 pub fn rotate() -> TaskSpec {
     TaskSpec {
         name: "rotate".into(),
@@ -66,7 +131,7 @@ pub fn rotate() -> TaskSpec {
     }
 }
 
-/// Dribble the ball: state ⟨|θe|, sign(θe)·vx, vy, sign(θe)·ω, b⟩, actions ⟨vx, vy, ω⟩, 8-20-20-1, γ = 0.99.
+/// Dribble the ball, the paper's regime: state ⟨|θe|, sign(θe)·vx, vy, sign(θe)·ω, b⟩, actions ⟨vx, vy, ω⟩, 8-20-20-1, γ = 0.99.
 ///
 /// The paper prints ⟨1, 1, 3⟩ twice; the sixth action here is ⟨0, 1, 3⟩.
 ///
@@ -118,7 +183,7 @@ pub fn dribble() -> TaskSpec {
     }
 }
 
-/// Receive a pass: state ⟨‖v_ball‖, px, |py|, vx, sign(py)·vy, cycles engaged⟩ in the ball frame,
+/// Receive a pass, the paper's regime: state ⟨‖v_ball‖, px, |py|, vx, sign(py)·vy, cycles engaged⟩ in the ball frame,
 /// actions ⟨vx, vy⟩ (+vy toward the ball's path), 8-20-20-1, γ = 1, no hints.
 ///
 /// Decisions are held for 8 cycles (264 ms), not made every cycle: over six seeds the kept

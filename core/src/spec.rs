@@ -38,6 +38,8 @@ pub mod limits {
     pub const MAX_HOLD_CYCLES: u32 = 1_000;
     /// Most control cycles one decision of the learned controller is held.
     pub const MAX_DECISION_CYCLES: u32 = 100;
+    /// Most networks in a Q-function's ensemble.
+    pub const MAX_ENSEMBLE: u32 = 16;
 }
 
 /// The inclusive range `[low, high]` a state dimension is expected to lie in; used to scale inputs.
@@ -70,6 +72,42 @@ pub struct NetworkSpec {
     /// Initial weights are drawn uniformly from `±init_scale / sqrt(fan_in)`; range (0, 10].
     #[serde(default = "default_init_scale")]
     pub init_scale: f32,
+    /// Networks of this shape in the Q-function, each initialised independently and fitted to
+    /// the same targets; Q̂ is their mean ([`crate::q_function::QFunction`]). Range [1, 16];
+    /// 1 is the paper's single network, and a spec without the field reads (and writes) as 1.
+    #[serde(default = "default_ensemble", skip_serializing_if = "is_single")]
+    pub ensemble: u32,
+    /// How the members of an ensemble are fitted ([`EnsembleFit`]); a spec without the field
+    /// reads (and writes) as `independent`.
+    #[serde(default, skip_serializing_if = "EnsembleFit::is_independent")]
+    pub ensemble_fit: EnsembleFit,
+}
+
+/// How each policy-evaluation loop fits an ensemble's members.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EnsembleFit {
+    /// Every loop fits every member, each from its own initial weights: `ensemble` fits a loop.
+    #[default]
+    Independent,
+    /// Every loop fits one network, which replaces the oldest member: Q̂ is the mean of the
+    /// last `ensemble` fits (Averaged-DQN's average over the latest estimates), at the cost of
+    /// one fit a loop.
+    Rolling,
+}
+
+impl EnsembleFit {
+    fn is_independent(&self) -> bool {
+        *self == EnsembleFit::Independent
+    }
+}
+
+fn default_ensemble() -> u32 {
+    1
+}
+
+fn is_single(members: &u32) -> bool {
+    *members == 1
 }
 
 fn default_hidden_activation() -> Activation {
@@ -289,6 +327,7 @@ impl TaskSpec {
         for (i, &h) in self.network.hidden.iter().enumerate() {
             check_range(&format!("network.hidden[{i}]"), h, 1, MAX_HIDDEN_UNITS)?;
         }
+        check_range("network.ensemble", self.network.ensemble, 1, MAX_ENSEMBLE)?;
         let s = self.network.init_scale;
         if !(s.is_finite() && s > 0.0 && s <= 10.0) {
             return Err(err(
@@ -399,7 +438,7 @@ mod tests {
 
     #[test]
     fn built_in_presets_are_valid() {
-        for spec in presets::all() {
+        for spec in presets::Regime::ALL.into_iter().flat_map(presets::all) {
             spec.validate().unwrap();
         }
     }

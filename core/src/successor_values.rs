@@ -5,10 +5,12 @@
 //! ([`SuccessorValues::new`]); each loop then costs one batched pass of
 //! [`TrainKernel::min_over_actions`] (the state's part of the first layer shared by all
 //! actions) and one sweep of [`episode_targets`] per episode. Nothing is allocated per loop.
+//! An ensemble's `V(s')` is the least *mean* Q̂ over the actions: one pass per member and
+//! action, summed per action, then the minimum.
 
 use crate::episode::Episode;
 use crate::kernel::{PackedPatterns, TrainKernel};
-use crate::mlp::Mlp;
+use crate::q_function::QFunction;
 use crate::scaling::InputScaling;
 use crate::spec::TaskSpec;
 use crate::targets::{UpdateRule, episode_targets};
@@ -22,6 +24,10 @@ pub struct SuccessorValues {
     actions: Vec<f32>,
     /// `V(s')` per packed state.
     values: Vec<f32>,
+    /// An ensemble's per-action sums of Q̂ over the members, `actions × states` (empty until needed).
+    sums: Vec<f32>,
+    /// One member's Q̂ of one action per packed state.
+    single: Vec<f32>,
     /// One episode's `V(s_{j+1})`, with 0 for a terminal last state.
     next: Vec<f32>,
     /// Stored transitions.
@@ -59,6 +65,8 @@ impl SuccessorValues {
             states: PackedPatterns::new(state_dim, &inputs, &vec![0.0; count]),
             actions,
             values: vec![0.0; count],
+            sums: Vec::new(),
+            single: Vec::new(),
             next: Vec::with_capacity(longest),
             transitions: episodes.iter().map(Episode::len).sum(),
         }
@@ -74,24 +82,28 @@ impl SuccessorValues {
         self.transitions
     }
 
-    /// Evaluates `V(s')` with `network` and writes one target per transition to `out`, episode
+    /// Evaluates `V(s')` with `q` and writes one target per transition to `out`, episode
     /// after episode. `episodes` must be the ones given to [`SuccessorValues::new`].
     pub fn targets(
         &mut self,
         kernel: &mut TrainKernel,
-        network: &Mlp,
+        q: &QFunction,
         rule: UpdateRule,
         gamma: f32,
         episodes: &[Episode],
         out: &mut [f32],
     ) {
         assert_eq!(out.len(), self.transitions, "one target per transition");
-        kernel.min_over_actions(
-            network.params(),
-            &self.states,
-            &self.actions,
-            &mut self.values,
-        );
+        if q.len() == 1 {
+            kernel.min_over_actions(
+                q.first().params(),
+                &self.states,
+                &self.actions,
+                &mut self.values,
+            );
+        } else {
+            self.ensemble_values(kernel, q);
+        }
         let mut state = 0;
         let mut offset = 0;
         for episode in episodes {
@@ -117,10 +129,44 @@ impl SuccessorValues {
     }
 }
 
+impl SuccessorValues {
+    /// `V(s') = min_b mean_m Q̂_m(s', b)`: each member's Q̂ of one action at a time (the
+    /// kernel's minimum over a single action is that action's value), summed per action in
+    /// member order, then the least sum divided by the number of members.
+    fn ensemble_values(&mut self, kernel: &mut TrainKernel, q: &QFunction) {
+        let count = self.values.len();
+        let features = kernel.input_dim() - self.states.dim();
+        let action_count = self.actions.len() / features;
+        self.sums.clear();
+        self.sums.resize(action_count * count, 0.0);
+        self.single.resize(count, 0.0);
+        for member in q.members() {
+            for (action, sums) in self
+                .actions
+                .chunks_exact(features)
+                .zip(self.sums.chunks_exact_mut(count))
+            {
+                kernel.min_over_actions(member.params(), &self.states, action, &mut self.single);
+                for (sum, v) in sums.iter_mut().zip(&self.single) {
+                    *sum += v;
+                }
+            }
+        }
+        let members = q.len() as f32;
+        for (i, value) in self.values.iter_mut().enumerate() {
+            let least = (0..action_count)
+                .map(|a| self.sums[a * count + i])
+                .fold(f32::INFINITY, f32::min);
+            *value = least / members;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::fitted_q::network_activations;
+    use crate::mlp::Mlp;
     use crate::presets;
     use rand::{Rng, SeedableRng};
 
@@ -145,10 +191,11 @@ mod tests {
     }
 
     /// The straightforward version: every (successor state, action) through
-    /// [`Mlp::output`] one at a time, the minimum, then [`episode_targets`].
+    /// [`QFunction::output`] (the members' mean) one at a time, the minimum, then
+    /// [`episode_targets`].
     fn reference_targets(
         spec: &TaskSpec,
-        network: &Mlp,
+        network: &QFunction,
         rule: UpdateRule,
         episodes: &[Episode],
     ) -> Vec<f32> {
@@ -191,13 +238,17 @@ mod tests {
         for spec in [presets::dribble(), presets::rotate(), presets::pass()] {
             let eps = episodes(&spec, &mut rng);
             let scaling = InputScaling::for_spec(&spec);
-            let network = Mlp::random(
-                spec.layer_sizes(),
-                network_activations(&spec),
-                1.0,
-                &mut rng,
-            );
-            for threads in [1, 2] {
+            let mut draw = || {
+                Mlp::random(
+                    spec.layer_sizes(),
+                    network_activations(&spec),
+                    1.0,
+                    &mut rng,
+                )
+            };
+            let single = QFunction::from(draw());
+            let ensemble = QFunction::new(vec![draw(), draw(), draw()]).unwrap();
+            for (network, threads) in [(&single, 1), (&single, 2), (&ensemble, 1), (&ensemble, 2)] {
                 for isa in crate::kernel::Isa::supported() {
                     let mut kernel =
                         TrainKernel::new(&spec.layer_sizes(), &network_activations(&spec), threads)
@@ -206,13 +257,14 @@ mod tests {
                     let mut values = SuccessorValues::new(&spec, &scaling, &eps);
                     for rule in [UpdateRule::QLearning, UpdateRule::QBatch] {
                         let mut fast = vec![0.0; values.transitions()];
-                        values.targets(&mut kernel, &network, rule, spec.gamma, &eps, &mut fast);
-                        let slow = reference_targets(&spec, &network, rule, &eps);
+                        values.targets(&mut kernel, network, rule, spec.gamma, &eps, &mut fast);
+                        let slow = reference_targets(&spec, network, rule, &eps);
                         for (k, (f, r)) in fast.iter().zip(&slow).enumerate() {
                             assert!(
                                 (f - r).abs() < 1e-5,
-                                "{} {rule:?} {isa:?}: target {k} fast {f} reference {r}",
-                                spec.name
+                                "{} {rule:?} {isa:?} {} members: target {k} fast {f} reference {r}",
+                                spec.name,
+                                network.len()
                             );
                         }
                     }

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
+use qbatch_core::presets::Regime;
 use qbatch_core::{PolicyDocument, UpdateRule};
 use serde_json::json;
 
@@ -12,6 +13,7 @@ use crate::compare::{self, CompareConfig};
 use crate::evaluation::{evaluate_hand_coded, evaluate_policy, policy_from_document, start_seeds};
 use crate::experiment::{self, ExperimentConfig};
 use crate::figures::{self, FigurePolicies};
+use crate::sweep::{self, SweepConfig};
 use crate::tasks;
 
 /// The qbatch robot agent: simulated robots, in-process learning experiments, evaluation.
@@ -42,6 +44,24 @@ impl From<RuleArg> for UpdateRule {
     }
 }
 
+/// A training regime on the command line.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum PresetArg {
+    /// The paper's settings: one network, fitted afresh per loop.
+    Paper,
+    /// The default: an ensemble of networks, greedy on their mean Q̂.
+    Ensemble,
+}
+
+impl From<PresetArg> for Regime {
+    fn from(p: PresetArg) -> Self {
+        match p {
+            PresetArg::Paper => Regime::Paper,
+            PresetArg::Ensemble => Regime::Ensemble,
+        }
+    }
+}
+
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Learns a task in-process; prints one JSON object per iteration.
@@ -49,6 +69,9 @@ enum Command {
         /// The task (rotate, dribble, pass).
         #[arg(long, default_value = "rotate")]
         task: String,
+        /// The training regime of the task's preset.
+        #[arg(long, value_enum, default_value = "ensemble")]
+        preset: PresetArg,
         /// The update rule.
         #[arg(long, value_enum, default_value = "q-batch")]
         rule: RuleArg,
@@ -105,11 +128,54 @@ enum Command {
         #[arg(long)]
         spec_patch: Option<String>,
     },
+    /// Runs one experiment per seed and evaluates each seed's kept policy and the hand-coded
+    /// controller on the same fresh starts; writes `sweep.json` and `sweep.svg`.
+    Sweep {
+        /// The task (rotate, dribble, pass; the dribble is selected and tested on 180° turns).
+        #[arg(long, default_value = "rotate")]
+        task: String,
+        /// The seeds: a range (`1-10`), a list (`1,3,5`) or both.
+        #[arg(long, default_value = "1-10")]
+        seeds: String,
+        /// The training regime of the task's preset.
+        #[arg(long, value_enum, default_value = "ensemble")]
+        preset: PresetArg,
+        /// The update rule.
+        #[arg(long, value_enum, default_value = "q-batch")]
+        rule: RuleArg,
+        /// Iterations per seed (default: the paper's, 38 for rotate and 34 otherwise).
+        #[arg(long)]
+        iterations: Option<u32>,
+        /// Selection starts every iteration is evaluated on (seed 1000).
+        #[arg(long, default_value_t = 100)]
+        selection_starts: usize,
+        /// Fresh test starts for the kept policies and the hand-coded controller.
+        #[arg(long, default_value_t = 1000)]
+        test_starts: usize,
+        /// Seed of the test starts.
+        #[arg(long, default_value_t = 7)]
+        test_seed: u64,
+        /// Fit threads per seed.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Seeds learned at once (default: the cores over the threads per seed).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// A JSON merge patch applied to every seed's spec (learner options only).
+        #[arg(long)]
+        spec_patch: Option<String>,
+        /// Output directory.
+        #[arg(long, default_value = "sweep")]
+        out: PathBuf,
+    },
     /// Runs the paper's Fig. 7 protocol for both rules and writes CSV, SVG and a summary.
     CompareRules {
         /// The task.
         #[arg(long, default_value = "rotate")]
         task: String,
+        /// The training regime both rules learn under.
+        #[arg(long, value_enum, default_value = "ensemble")]
+        preset: PresetArg,
         /// Experiments per rule.
         #[arg(long, default_value_t = 10)]
         experiments: u32,
@@ -164,6 +230,7 @@ pub fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Learn {
             task,
+            preset,
             rule,
             iterations,
             seed,
@@ -177,6 +244,7 @@ pub fn main() -> anyhow::Result<()> {
         } => {
             let config = ExperimentConfig {
                 task,
+                regime: preset.into(),
                 rule: rule.into(),
                 iterations,
                 seed,
@@ -246,8 +314,72 @@ pub fn main() -> anyhow::Result<()> {
             println!("{out}");
             Ok(())
         }
+        Command::Sweep {
+            task,
+            seeds,
+            preset,
+            rule,
+            iterations,
+            selection_starts,
+            test_starts,
+            test_seed,
+            threads,
+            jobs,
+            spec_patch,
+            out,
+        } => {
+            let cores = std::thread::available_parallelism().map_or(1, usize::from);
+            let config = SweepConfig {
+                iterations: iterations.unwrap_or(if task == "rotate" { 38 } else { 34 }),
+                task,
+                seeds: sweep::parse_seeds(&seeds)?,
+                regime: preset.into(),
+                rule: rule.into(),
+                selection_starts,
+                test_starts,
+                test_seed,
+                threads: threads.max(1),
+                jobs: jobs.unwrap_or((cores / threads.max(1)).max(1)),
+                spec_patch: parse_patch(spec_patch.as_deref())?,
+            };
+            let result = sweep::run(&config, |seed| {
+                eprintln!(
+                    "{}",
+                    json!({
+                        "seed": seed.seed,
+                        "first_success_iteration": seed.first_success_iteration,
+                        "stability_share": seed.stability_share,
+                        "hold_share": seed.hold_share,
+                        "kept_iteration": seed.kept_iteration,
+                        "kept_success_rate": seed.kept.success_rate,
+                        "kept_mean_cost_per_cycle": seed.kept.mean_cost_per_cycle,
+                        "meets_goal": seed.meets_goal,
+                    })
+                );
+            })?;
+            sweep::write_outputs(&out, &result)?;
+            println!(
+                "{}",
+                json!({
+                    "out": out,
+                    "task": result.task,
+                    "preset": result.preset,
+                    "rule": result.rule,
+                    "seeds": result.seeds.len(),
+                    "seeds_meeting_goal": result.seeds_meeting_goal,
+                    "median_stability_share": result.median_stability_share,
+                    "median_hold_share": result.median_hold_share,
+                    "median_kept_success_rate": result.median_kept_success_rate,
+                    "median_kept_cost_per_cycle": result.median_kept_cost_per_cycle,
+                    "hand_coded_success_rate": result.hand_coded.success_rate,
+                    "hand_coded_cost_per_cycle": result.hand_coded.mean_cost_per_cycle,
+                })
+            );
+            Ok(())
+        }
         Command::CompareRules {
             task,
+            preset,
             experiments,
             iterations,
             seed,
@@ -257,6 +389,7 @@ pub fn main() -> anyhow::Result<()> {
         } => {
             let config = CompareConfig {
                 task,
+                regime: preset.into(),
                 experiments,
                 iterations,
                 seed,

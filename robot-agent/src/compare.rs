@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use anyhow::Context;
 use plotters::prelude::*;
 use qbatch_core::UpdateRule;
+use qbatch_core::presets::Regime;
 use serde::Serialize;
 
 use crate::experiment::{self, ExperimentConfig, IterationReport};
@@ -17,6 +18,8 @@ use crate::experiment::{self, ExperimentConfig, IterationReport};
 pub struct CompareConfig {
     /// The task.
     pub task: String,
+    /// The training regime both rules learn under.
+    pub regime: Regime,
     /// Experiments per rule (experiment `e` uses seed `seed + e` under both rules).
     pub experiments: u32,
     /// Iterations per experiment.
@@ -63,6 +66,7 @@ pub fn run(config: &CompareConfig) -> anyhow::Result<Vec<Row>> {
                 while let Some(&(rule, e)) = jobs.get(next.fetch_add(1, Ordering::Relaxed)) {
                     let cfg = ExperimentConfig {
                         task: config.task.clone(),
+                        regime: config.regime,
                         rule,
                         iterations: config.iterations,
                         seed: config.seed + e as u64,

@@ -47,8 +47,8 @@ impl Evaluation {
 
 /// The greedy policy of a saved document, checked against the task's spec with the spec
 /// patch it was learned with (`patch`: its network shape and output unit). A policy runs the
-/// way it was learned: the document's `decision_cycles` is the spec's unless the patch names
-/// `decision_cycles`, in which case they must agree.
+/// way it was learned: the document's `decision_cycles` and ensemble size are the spec's
+/// unless the patch names them, in which case they must agree.
 pub fn policy_from_document(
     task_spec: &TaskSpec,
     patch: Option<&serde_json::Value>,
@@ -60,8 +60,11 @@ pub fn policy_from_document(
     };
     if patch.is_none_or(|p| p.get("decision_cycles").is_none()) {
         spec.decision_cycles = doc.decision_cycles;
-        spec.validate()?;
     }
+    if patch.is_none_or(|p| p.pointer("/network/ensemble").is_none()) {
+        spec.network.ensemble = (doc.ensemble.len() + 1) as u32;
+    }
+    spec.validate()?;
     doc.verify(&spec, None)?;
     Ok(GreedyPolicy::from_document(doc)?)
 }

@@ -5,6 +5,7 @@
 
 use std::time::Instant;
 
+use qbatch_core::presets::Regime;
 use qbatch_core::{
     Episode, FitOptions, FittedQ, GreedyPolicy, PolicyDocument, TaskSpec, UpdateRule,
 };
@@ -21,6 +22,8 @@ use crate::tasks::{self, Task};
 pub struct ExperimentConfig {
     /// A task name from [`tasks::TASK_NAMES`].
     pub task: String,
+    /// The training regime the task's preset is taken in.
+    pub regime: Regime,
     /// The update rule.
     pub rule: UpdateRule,
     /// Learning iterations (interaction phase + policy-evaluation phase).
@@ -76,12 +79,13 @@ pub struct BestPolicy {
     pub document: PolicyDocument,
 }
 
-/// The task spec of an experiment: the task's preset with the spec patch, the rule and the
-/// phase size applied, validated.
+/// The task spec of an experiment: the task's preset in the experiment's regime with the spec
+/// patch, the rule and the phase size applied, validated.
 pub fn experiment_spec(task: &dyn Task, config: &ExperimentConfig) -> anyhow::Result<TaskSpec> {
+    let preset = config.regime.apply(task.spec().clone());
     let mut spec = match &config.spec_patch {
-        Some(patch) => patch_spec(task.spec(), patch)?,
-        None => task.spec().clone(),
+        Some(patch) => patch_spec(&preset, patch)?,
+        None => preset,
     };
     spec.rule = config.rule;
     if let Some(n) = config.episodes_per_phase {
@@ -240,6 +244,7 @@ mod tests {
     fn an_experiment_with_held_decisions_learns_from_and_keeps_decision_steps() {
         let config = ExperimentConfig {
             task: "rotate".into(),
+            regime: Regime::Paper,
             rule: UpdateRule::QBatch,
             iterations: 1,
             seed: 3,

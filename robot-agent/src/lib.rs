@@ -10,7 +10,8 @@
 //!   per task, behind the [`tasks::Task`] trait; `controllers`: the hand-coded baselines.
 //! - [`rollout`]: one episode with a controller; [`evaluation`]: a controller on fixed starts.
 //! - [`experiment`]: in-process learning (collect, fit, evaluate); [`compare`]: the paper's
-//!   Fig. 7 protocol for both update rules; [`figures`]: the learned-versus-hand-coded figures.
+//!   Fig. 7 protocol for both update rules; [`sweep`]: one experiment per seed, each kept policy
+//!   against the hand-coded controller; [`figures`]: the learned-versus-hand-coded figures.
 //! - [`robot`]: the `Robot` trait (observe, act, reset) and the simulated robot; [`agent`]: the
 //!   networked agent (`robot-agent run`): control loop, outbox, uplink, policy verification.
 //! - [`cli`]: the command line.
@@ -25,4 +26,5 @@ pub mod figures;
 pub mod robot;
 pub mod rollout;
 pub mod sim;
+pub mod sweep;
 pub mod tasks;

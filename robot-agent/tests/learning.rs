@@ -7,6 +7,7 @@
 //! margins leave room for small numeric differences between machines (AVX-512 or AVX2 kernels).
 
 use qbatch_core::UpdateRule;
+use qbatch_core::presets::Regime;
 use robot_agent::experiment::{ExperimentConfig, IterationReport, run};
 
 /// Runs `iterations` of the task's preset protocol and returns every iteration's report.
@@ -31,6 +32,7 @@ fn learn_with(
 ) -> Vec<IterationReport> {
     let config = ExperimentConfig {
         task: task.into(),
+        regime: Regime::Paper,
         rule: UpdateRule::QBatch,
         iterations,
         seed,

@@ -229,10 +229,10 @@ impl Trainer {
             let mut learner = FittedQ::new(&phase_spec, FitOptions { threads });
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let mut start = match start {
-                Some(doc) => doc.network(),
+                Some(doc) => doc.q_function(),
                 None => learner.fresh_network(&mut rng),
             };
-            poison_start(&mut start, fault);
+            poison_start(start.first_mut(), fault);
             learner.run_phase(&stored, &start, &mut rng, &|| cancel.is_cancelled())
         })
         .await
@@ -244,7 +244,7 @@ impl Trainer {
         }
         let mut network = outcome.network;
         if fault == Some(TrainerFaultKind::NanWeight)
-            && let Some(w) = network.params_mut().first_mut()
+            && let Some(w) = network.first_mut().params_mut().first_mut()
         {
             *w = f32::NAN;
         }
@@ -377,7 +377,7 @@ mod tests {
             .collect();
         let mut learner = FittedQ::new(&spec, FitOptions { threads: 1 });
         let mut start = learner.fresh_network(&mut rng);
-        poison_start(&mut start, fault);
+        poison_start(start.first_mut(), fault);
         learner.run_phase(&episodes, &start, &mut rng, &|| false)
     }
 

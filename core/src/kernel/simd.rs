@@ -18,9 +18,34 @@ pub enum Isa {
     Portable,
 }
 
+/// The environment variable that pins a lower instruction set than the CPU's best
+/// (`avx2` or `portable`), so a run reproduces the floating-point results of another machine.
+pub const ISA_VARIABLE: &str = "QBATCH_ISA";
+
 impl Isa {
-    /// The best instruction set this CPU supports.
+    /// The instruction set the kernel runs on: the one named by [`ISA_VARIABLE`] when this CPU
+    /// supports it, otherwise the best this CPU supports.
     pub fn detect() -> Self {
+        let pinned = std::env::var(ISA_VARIABLE).ok();
+        pinned
+            .as_deref()
+            .and_then(Isa::from_name)
+            .filter(|isa| isa.is_supported())
+            .unwrap_or_else(Isa::cpu_best)
+    }
+
+    /// The instruction set of this name (`avx512`, `avx2`, `portable`).
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name.trim() {
+            "avx512" => Some(Isa::Avx512),
+            "avx2" | "avx2+fma" => Some(Isa::Avx2),
+            "portable" => Some(Isa::Portable),
+            _ => None,
+        }
+    }
+
+    /// The best instruction set this CPU supports.
+    fn cpu_best() -> Self {
         #[cfg(target_arch = "x86_64")]
         {
             if std::arch::is_x86_feature_detected!("avx512f")
@@ -41,8 +66,8 @@ impl Isa {
     pub fn is_supported(self) -> bool {
         match self {
             Isa::Portable => true,
-            Isa::Avx2 => matches!(Isa::detect(), Isa::Avx2 | Isa::Avx512),
-            Isa::Avx512 => Isa::detect() == Isa::Avx512,
+            Isa::Avx2 => matches!(Isa::cpu_best(), Isa::Avx2 | Isa::Avx512),
+            Isa::Avx512 => Isa::cpu_best() == Isa::Avx512,
         }
     }
 

@@ -13,6 +13,9 @@ use crate::TaskSpec;
 pub struct CreateRun {
     /// A built-in task: `rotate`, `dribble` or `pass`.
     pub task: Option<String>,
+    /// The training regime of the built-in task's preset, `ensemble` (the default) or `paper`
+    /// (goes with `task`).
+    pub preset: Option<String>,
     /// The update rule, `q-batch` or `q-learning` (default: the spec's).
     pub rule: Option<String>,
     /// The run's display name (default: the task's name).

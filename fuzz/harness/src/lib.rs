@@ -56,9 +56,9 @@ pub fn entry(name: &str) -> Option<fn(&[u8]) -> Verdict> {
 
 /// The specs the episode targets check every input against: the presets, whose dribble and
 /// pass hold their decisions (3 and 8 cycles), where ingestion also checks that every decision
-/// is held.
+/// is held (the regime changes only the learner, not what an episode must be).
 pub(crate) fn episode_specs() -> Vec<qbatch_core::TaskSpec> {
-    qbatch_core::presets::all()
+    qbatch_core::presets::all(qbatch_core::presets::Regime::Paper)
 }
 
 /// Whether every number is finite.

@@ -21,7 +21,10 @@ use crate::{Verdict, all_finite};
 
 /// Runs one input through the policy verifier and asserts its properties.
 pub fn policy_verifier(data: &[u8]) -> Verdict {
-    let specs = presets::all();
+    let specs: Vec<TaskSpec> = presets::Regime::ALL
+        .into_iter()
+        .flat_map(presets::all)
+        .collect();
     let mut accepted = false;
     for spec in &specs {
         match verify_policy(data, spec, None, None) {
@@ -70,8 +73,9 @@ fn check_verified(doc: &PolicyDocument, spec: &TaskSpec) {
     assert_eq!(doc.content_hash, doc.digest(), "accepted with a wrong hash");
     assert_eq!(doc.state_dim, spec.state_dim());
     assert_eq!(doc.actions, spec.actions);
-    let network = doc.network();
-    assert_eq!(network.sizes(), spec.layer_sizes().as_slice());
+    let network = doc.q_function();
+    assert_eq!(network.first().sizes(), spec.layer_sizes().as_slice());
+    assert_eq!(network.len(), spec.network.ensemble as usize);
     assert!(network.is_finite(), "accepted with a non-finite weight");
     let mut policy = GreedyPolicy::from_document(doc).expect("a verified document runs");
     let middle: Vec<f32> = spec
@@ -98,8 +102,8 @@ fn check_decoded(doc: &PolicyDocument) {
         doc.content_hash,
         "the re-encoded digest differs"
     );
-    let network = doc.network();
-    assert_eq!(network.input_dim(), doc.input_scaling.len());
+    let network = doc.q_function();
+    assert_eq!(network.first().input_dim(), doc.input_scaling.len());
 }
 
 /// Changes to a checked document that must each be refused.

@@ -156,7 +156,8 @@ pub fn policy_document(spec: &TaskSpec, version: u64) -> PolicyDocument {
 fn policy_seeds() -> Vec<Seed> {
     use Verdict::{Accepted, Refused};
     let t = "policy_verifier";
-    let doc = |name: &str, v: u64| policy_document(&presets::by_name(name).expect("a preset"), v);
+    let paper = |name: &str| presets::in_regime(name, presets::Regime::Paper).expect("a preset");
+    let doc = |name: &str, v: u64| policy_document(&paper(name), v);
     let value = |d: &PolicyDocument| serde_json::to_value(d).expect("a document encodes");
     let mut tampered = doc("rotate", 2);
     tampered.layers[0].weights[0][0] += 0.25;

@@ -4,7 +4,8 @@ use axum::extract::State;
 use axum::http::{HeaderMap, StatusCode};
 use axum::routing::{get, post};
 use axum::{Json, Router};
-use qbatch_core::{TaskSpec, UpdateRule, presets};
+use qbatch_core::presets::{self, Regime};
+use qbatch_core::{TaskSpec, UpdateRule};
 use rand::RngCore;
 use serde::Serialize;
 use utoipa::ToSchema;
@@ -38,6 +39,12 @@ pub fn build_spec(req: &CreateRun) -> Result<TaskSpec, ApiError> {
             ));
         }
         (None, Some(value)) => {
+            if req.preset.is_some() {
+                return Err(spec_error(
+                    "preset",
+                    "preset: goes with task; a full spec names its own settings",
+                ));
+            }
             if let Some(key) = req.overrides.keys().next() {
                 return Err(spec_error(
                     key.clone(),
@@ -48,7 +55,16 @@ pub fn build_spec(req: &CreateRun) -> Result<TaskSpec, ApiError> {
                 .map_err(|e| spec_error("spec", format!("spec: {e}")))?
         }
         (Some(task), None) => {
-            let preset = presets::by_name(task).ok_or_else(|| {
+            let regime = match &req.preset {
+                None => Regime::default(),
+                Some(name) => Regime::from_name(name).ok_or_else(|| {
+                    spec_error(
+                        "preset",
+                        format!("preset: must be ensemble or paper, got {name:?}"),
+                    )
+                })?,
+            };
+            let preset = presets::in_regime(task, regime).ok_or_else(|| {
                 spec_error(
                     "task",
                     format!("task: must be one of rotate, dribble, pass, got {task:?}"),

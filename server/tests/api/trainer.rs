@@ -41,13 +41,15 @@ async fn the_trainer_publishes_after_a_phase_and_the_metrics_grow() {
     assert!(first["mean_cost_per_cycle"].as_f64().is_some(), "{first}");
     assert_eq!(first["success_rate"], 0.5);
 
-    // The document verifies against the task, and episodes collected with it are measured.
+    // The document verifies against the task under the default (ensemble) regime, and
+    // episodes collected with it are measured.
     let doc = app.policy(&run.id, "", None).await.bytes().await.unwrap();
     let doc = PolicyDocument::decode(&doc).expect("a valid policy document");
-    let mut spec = presets::rotate();
+    let mut spec = presets::by_name("rotate").unwrap();
     spec.episodes_per_phase = 2;
     doc.verify(&spec, None).unwrap();
     assert_eq!(doc.version, 1);
+    assert_eq!(doc.ensemble.len() + 1, presets::ENSEMBLE_MEMBERS as usize);
 
     let mut a = episode(10, 3);
     let mut b = episode(10, 4);
@@ -100,4 +102,49 @@ async fn run_once_waits_for_a_full_phase() {
             needed: 2
         }
     );
+}
+
+#[tokio::test]
+async fn a_run_trains_in_the_preset_it_names_and_an_agent_runs_the_document() {
+    let app = TestApp::spawn_with(|s| s.trainer_enabled = false).await;
+    for (preset, members) in [
+        ("paper", 1),
+        ("ensemble", presets::ENSEMBLE_MEMBERS as usize),
+    ] {
+        let mut body = tiny_run();
+        body["preset"] = json!(preset);
+        let run = app.new_run(&body).await;
+        assert_eq!(
+            app.run(&run.id).await["spec"]["network"]["ensemble"]
+                .as_u64()
+                .unwrap_or(1),
+            members as u64,
+            "{preset}"
+        );
+        json_of(
+            app.upload(&run.id, &run.token, &[episode(8, 1), episode(8, 2)])
+                .await,
+            200,
+        )
+        .await;
+        let step = app.trainer.clone().run_once(&run.id).await.unwrap();
+        assert!(
+            matches!(step, server::trainer::Step::Published { version: 1, .. }),
+            "{preset}: {step:?}"
+        );
+        let bytes = app.policy(&run.id, "", None).await.bytes().await.unwrap();
+        let doc = PolicyDocument::decode(&bytes).unwrap();
+        assert_eq!(doc.ensemble.len() + 1, members, "{preset}");
+        // What an agent does with it: decide on the members' mean.
+        let mut policy = qbatch_core::GreedyPolicy::from_document(&doc).unwrap();
+        assert_eq!(policy.network().len(), members);
+        assert!(policy.decide(&[1.0, 0.5]) < 3);
+    }
+    let mut unknown = tiny_run();
+    unknown["preset"] = json!("fastest");
+    let body =
+        crate::helpers::assert_error(app.create_run(&unknown).await, 400, "invalid_spec").await;
+    assert!(body.to_string().contains("preset"), "{body}");
+    let full = json!({"spec": presets::rotate(), "preset": "paper"});
+    crate::helpers::assert_error(app.create_run(&full).await, 400, "invalid_spec").await;
 }
