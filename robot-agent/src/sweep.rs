@@ -425,13 +425,16 @@ fn band(sweep: &Sweep, value: fn(&CurvePoint) -> f64) -> Vec<(f64, f64, f64, f64
         .collect()
 }
 
+/// One panel of the plot: the measure's name, how to read it off a point, the hand-coded level.
+type Panel = (&'static str, fn(&CurvePoint) -> f64, f64);
+
 fn plot(path: &Path, sweep: &Sweep) -> Result<(), Box<dyn std::error::Error>> {
     let root = SVGBackend::new(path, (960, 900)).into_drawing_area();
     root.fill(&WHITE)?;
     let panels = root.split_evenly((2, 1));
     let colour = RGBColor(40, 90, 200);
     let hand = RGBColor(200, 60, 40);
-    let measures: [(&str, fn(&CurvePoint) -> f64, f64); 2] = [
+    let measures: [Panel; 2] = [
         (
             "success rate",
             |p| p.success_rate,

@@ -39,7 +39,7 @@ fn check_a_policy_can_reach_a_robot(spec: &TaskSpec) {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let learner = FittedQ::new(spec, Default::default());
     let network = learner.fresh_network(&mut rng);
-    assert_eq!(network.sizes(), spec.layer_sizes().as_slice());
+    assert_eq!(network.first().sizes(), spec.layer_sizes().as_slice());
     let doc = PolicyDocument::from_network(spec, &network, 1);
     assert!(
         all_finite(&doc.input_scaling.offset) && all_finite(&doc.input_scaling.scale),

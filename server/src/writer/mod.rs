@@ -209,7 +209,7 @@ pub enum Command {
 /// A write other than a streamed step.
 pub enum Change {
     /// Insert a run.
-    CreateRun(runs::NewRun, Reply<()>),
+    CreateRun(Box<runs::NewRun>, Reply<()>),
     /// Store uploaded episodes, all or none.
     StoreEpisodes(String, Vec<NewEpisode>, Reply<Vec<EpisodeStatus>>),
     /// Open a streamed episode; answers its committed step count.
@@ -389,7 +389,8 @@ impl Writer {
 
     /// Inserts a run.
     pub async fn create_run(&self, run: runs::NewRun) -> Result<(), WriteError> {
-        self.try_request(|r| Change::CreateRun(run, r).into()).await
+        self.try_request(|r| Change::CreateRun(Box::new(run), r).into())
+            .await
     }
 
     /// Stores uploaded episodes (all or none).
