@@ -239,6 +239,7 @@ fn breakdown(bank: &EpisodeBank, n: usize, repeats: u32) -> anyhow::Result<Value
                 e.policy_version,
                 e.success,
                 e.trace.as_deref(),
+                e.purpose,
             ));
         }
         let d = t.elapsed().as_secs_f64();

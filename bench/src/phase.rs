@@ -225,6 +225,7 @@ async fn write(
             policy_version: None,
             success: None,
             trace: None,
+            purpose: Default::default(),
             digest,
         };
         episodes::insert(&mut *tx, run_id, index as u64, &new).await?;

@@ -11,10 +11,12 @@
 //! - [`episodes`]: whole-episode uploads and their answers, episode listings and details.
 //! - [`policies`]: the listing of a run's policy versions.
 //! - [`metrics`]: the learning curve.
+//! - [`deployment`]: per-version measurements, the champion and challenger, assignments.
 //! - [`events`]: the Server-Sent Events.
 //! - [`ws`]: the WebSocket messages of both directions.
 //! - [`errors`]: the error envelope of every refusal and which of its kinds are transient.
 
+pub mod deployment;
 pub mod episodes;
 pub mod errors;
 pub mod events;
@@ -24,9 +26,13 @@ pub mod policies;
 pub mod runs;
 pub mod ws;
 
+pub use deployment::{
+    AgentAssignment, Assignment, BaselineComparison, DeploymentAction, DeploymentEvent,
+    DeploymentView, VersionList, VersionPurposeStats, VersionStats,
+};
 pub use episodes::{
-    EpisodeDetail, EpisodeList, EpisodeStatus, EpisodeSummary, EpisodeUpload, UploadRequest,
-    UploadResult,
+    EpisodeDetail, EpisodeList, EpisodeStatus, EpisodeSummary, EpisodeUpload, Purpose,
+    UploadRequest, UploadResult,
 };
 pub use errors::{ErrorBody, is_transient};
 pub use events::{MetricEvent, PolicyEvent};

@@ -12,7 +12,7 @@ use qbatch_core::{Episode, TaskSpec};
 use sha2::{Digest, Sha256};
 
 use crate::error::ApiError;
-use crate::wire::EpisodeUpload;
+use crate::wire::{EpisodeUpload, Purpose};
 
 /// Most numbers in one trace row.
 pub const MAX_TRACE_WIDTH: usize = 16;
@@ -30,6 +30,8 @@ pub struct NewEpisode {
     pub success: Option<bool>,
     /// Display rows, one per state.
     pub trace: Option<Vec<Vec<f32>>>,
+    /// Why it was run.
+    pub purpose: Purpose,
     /// SHA-256 of the canonical content.
     pub digest: [u8; 32],
 }
@@ -70,6 +72,7 @@ pub fn validate_upload(
         upload.policy_version,
         upload.success,
         upload.trace,
+        upload.purpose,
         prefix,
     )
 }
@@ -81,18 +84,20 @@ pub fn assemble(
     policy_version: Option<u64>,
     success: Option<bool>,
     trace: Option<Vec<Vec<f32>>>,
+    purpose: Purpose,
     prefix: &str,
 ) -> Result<NewEpisode, ApiError> {
     if let Some(rows) = &trace {
         check_trace(rows, episode.len() + 1).map_err(|(f, m)| invalid(prefix, &f, m))?;
     }
-    let digest = digest(&episode, policy_version, success, trace.as_deref());
+    let digest = digest(&episode, policy_version, success, trace.as_deref(), purpose);
     Ok(NewEpisode {
         id,
         episode,
         policy_version,
         success,
         trace,
+        purpose,
         digest,
     })
 }
@@ -180,12 +185,15 @@ fn check_trace(rows: &[Vec<f32>], states: usize) -> Result<(), (String, String)>
 /// The canonical content digest: SHA-256 over `qbatch-episode/1\n`, then (little-endian) the
 /// state size u32, the step count u32, every state f32, every action u32, every cost f32,
 /// terminal u8, the policy version (u8 0, or u8 1 and u64), success (u8 0 unknown, 1 false,
-/// 2 true), and the trace (u8 0, or u8 1, rows u32, width u32 and every value f32).
+/// 2 true), the trace (u8 0, or u8 1, rows u32, width u32 and every value f32), and for a
+/// purpose other than `explore` u8 1 (`evaluate`) or 2 (`baseline`): an `explore` episode has the
+/// digest it had before episodes carried a purpose, so stored digests stay valid.
 pub fn digest(
     episode: &Episode,
     policy_version: Option<u64>,
     success: Option<bool>,
     trace: Option<&[Vec<f32>]>,
+    purpose: Purpose,
 ) -> [u8; 32] {
     let mut h = Sha256::new();
     h.update(b"qbatch-episode/1\n");
@@ -224,6 +232,11 @@ pub fn digest(
             }
         }
     }
+    match purpose {
+        Purpose::Explore => {}
+        Purpose::Evaluate => h.update([1u8]),
+        Purpose::Baseline => h.update([2u8]),
+    }
     h.finalize().into()
 }
 
@@ -243,6 +256,7 @@ mod tests {
             policy_version: None,
             success: Some(false),
             trace: None,
+            purpose: Purpose::Explore,
         }
     }
 
@@ -294,6 +308,29 @@ mod tests {
     }
 
     #[test]
+    fn an_explore_episode_keeps_the_digest_of_the_format_before_purposes() {
+        // SHA-256 of the encoding documented on `digest`, written out for this episode before
+        // episodes carried a purpose (state size 2, 2 steps, not terminal, no version, failed).
+        let mut h = Sha256::new();
+        h.update(b"qbatch-episode/1\n");
+        h.update(2u32.to_le_bytes());
+        h.update(2u32.to_le_bytes());
+        for v in [1.0f32, 0.0, 0.9, 0.5, 0.8, 0.5] {
+            h.update(v.to_le_bytes());
+        }
+        for a in [1u32, 2] {
+            h.update(a.to_le_bytes());
+        }
+        for c in [0.01f32, 0.01] {
+            h.update(c.to_le_bytes());
+        }
+        h.update([0u8, 0, 1, 0]);
+        let before: [u8; 32] = h.finalize().into();
+        let now = validate_upload(&presets::rotate(), upload(), "").unwrap();
+        assert_eq!(now.digest, before);
+    }
+
+    #[test]
     fn the_digest_changes_with_any_field() {
         let spec = presets::rotate();
         let base = validate_upload(&spec, upload(), "").unwrap();
@@ -306,6 +343,13 @@ mod tests {
         let mut u = upload();
         u.costs[0] = 0.02;
         assert_ne!(validate_upload(&spec, u, "").unwrap().digest, base.digest);
+        let mut u = upload();
+        u.purpose = Purpose::Evaluate;
+        let evaluate = validate_upload(&spec, u, "").unwrap().digest;
+        let mut u = upload();
+        u.purpose = Purpose::Baseline;
+        let baseline = validate_upload(&spec, u, "").unwrap().digest;
+        assert!(evaluate != base.digest && baseline != base.digest && evaluate != baseline);
         assert_eq!(
             validate_upload(&spec, upload(), "").unwrap().digest,
             base.digest

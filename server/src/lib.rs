@@ -15,11 +15,13 @@
 //! - [`writer`]: the single writer task with group commit.
 //! - [`ingest`]: validation and content digests of incoming episodes.
 //! - [`trainer`]: one background training job per run.
+//! - [`deployment`]: champion and challenger versions, the promotion rule, assignments.
 //! - [`hub`]: events for the dashboard (SSE) and policy pushes for agents.
 
 pub mod api;
 pub mod auth;
 pub mod db;
+pub mod deployment;
 pub mod error;
 pub mod hub;
 pub mod ingest;

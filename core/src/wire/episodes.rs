@@ -5,6 +5,45 @@ use uuid::Uuid;
 
 use crate::rows::Rows;
 
+/// Why an episode was run. Every purpose is stored and learned from; a version is measured on
+/// its `evaluate` episodes only.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Deserialize, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "lowercase")]
+pub enum Purpose {
+    /// ε-greedy exploration with the given version (the default when absent).
+    #[default]
+    Explore,
+    /// Greedy (ε = 0), to measure the version.
+    Evaluate,
+    /// Run by the task's hand-coded controller (or the robot's own), to measure it.
+    Baseline,
+}
+
+impl Purpose {
+    /// Every purpose, in a fixed order.
+    pub const ALL: [Purpose; 3] = [Self::Explore, Self::Evaluate, Self::Baseline];
+
+    /// The name on the wire and in the store.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Explore => "explore",
+            Self::Evaluate => "evaluate",
+            Self::Baseline => "baseline",
+        }
+    }
+
+    /// The purpose of this name, if any.
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.as_str() == name)
+    }
+
+    /// Whether this is the default (`explore`), which the wire may leave out.
+    pub fn is_explore(&self) -> bool {
+        *self == Self::Explore
+    }
+}
+
 /// One episode as uploaded: what the agent records (and keeps in its outbox) and the server
 /// validates and stores.
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
@@ -34,6 +73,9 @@ pub struct EpisodeUpload {
     /// Optional per-state rows for display (one per state, equal widths of 1 to 16 numbers).
     #[serde(default)]
     pub trace: Option<Vec<Vec<f32>>>,
+    /// Why it was run (`explore` when absent).
+    #[serde(default, skip_serializing_if = "Purpose::is_explore")]
+    pub purpose: Purpose,
 }
 
 impl EpisodeUpload {
@@ -89,6 +131,8 @@ pub struct EpisodeSummary {
     pub terminal: bool,
     /// The policy version that produced it.
     pub policy_version: Option<u64>,
+    /// Why it was run.
+    pub purpose: Purpose,
     /// Mean cost per cycle.
     pub mean_cost: f64,
     /// Whether it succeeded, if reported.
@@ -127,6 +171,8 @@ pub struct EpisodeDetail {
     pub success: Option<bool>,
     /// The display rows, if uploaded.
     pub trace: Option<Vec<Vec<f32>>>,
+    /// Why it was run.
+    pub purpose: Purpose,
 }
 
 #[cfg(test)]
@@ -142,6 +188,19 @@ mod tests {
         assert_eq!(upload.policy_version, None);
         assert_eq!(upload.success, None);
         assert_eq!(upload.trace, None);
+        assert_eq!(upload.purpose, Purpose::Explore);
+    }
+
+    #[test]
+    fn a_purpose_reads_and_writes_its_lower_case_name() {
+        for p in Purpose::ALL {
+            let json = serde_json::to_string(&p).unwrap();
+            assert_eq!(json, format!("\"{}\"", p.as_str()));
+            assert_eq!(serde_json::from_str::<Purpose>(&json).unwrap(), p);
+            assert_eq!(Purpose::parse(p.as_str()), Some(p));
+        }
+        assert!(serde_json::from_str::<Purpose>("\"greedy\"").is_err());
+        assert_eq!(Purpose::parse("Explore"), None);
     }
 
     #[test]
@@ -155,6 +214,7 @@ mod tests {
             policy_version: Some(3),
             success: Some(true),
             trace: None,
+            purpose: Purpose::Evaluate,
         };
         let value = serde_json::to_value(&upload).unwrap();
         let keys: Vec<&str> = value
@@ -172,6 +232,7 @@ mod tests {
             "policy_version",
             "success",
             "trace",
+            "purpose",
         ] {
             assert!(keys.contains(&key), "missing {key} in {value}");
         }

@@ -3,6 +3,8 @@
 use serde::{Deserialize, Serialize};
 use uuid::Uuid;
 
+use super::Purpose;
+
 /// The WebSocket protocol version both sides speak.
 pub const WS_PROTOCOL: u32 = 1;
 
@@ -31,6 +33,9 @@ pub enum AgentMessage {
         /// The policy version that will choose the actions.
         #[serde(default)]
         policy_version: Option<u64>,
+        /// Why it is run (`explore` when absent).
+        #[serde(default, skip_serializing_if = "Purpose::is_explore")]
+        purpose: Purpose,
     },
     /// One transition: from `state` (s_index) with `action`, paying `cost`.
     Step {
@@ -76,6 +81,9 @@ pub struct OpenEpisode {
     /// The policy version given at `begin`.
     #[serde(default)]
     pub policy_version: Option<u64>,
+    /// The purpose given at `begin`.
+    #[serde(default, skip_serializing_if = "Purpose::is_explore")]
+    pub purpose: Purpose,
 }
 
 /// The newest policy, as announced to agents.

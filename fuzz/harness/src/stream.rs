@@ -21,7 +21,7 @@ use std::collections::{HashMap, HashSet};
 
 use qbatch_core::decisions::check_held;
 use qbatch_core::spec::limits::MAX_EPISODE_STEPS;
-use qbatch_core::wire::{AgentMessage, EpisodeUpload, WS_PROTOCOL};
+use qbatch_core::wire::{AgentMessage, EpisodeUpload, Purpose, WS_PROTOCOL};
 use qbatch_core::{Episode, TaskSpec};
 use server::ingest::{self, NewEpisode};
 use uuid::Uuid;
@@ -37,6 +37,7 @@ type Step = (Vec<f32>, u32, f32);
 /// An episode begun and not yet ended.
 struct Open {
     policy_version: Option<u64>,
+    purpose: Purpose,
     steps: Vec<Step>,
 }
 
@@ -192,17 +193,19 @@ impl<'a> Connection<'a> {
             AgentMessage::Begin {
                 episode,
                 policy_version,
+                purpose,
                 ..
             } => {
                 if self.stored.contains_key(&episode) {
                     return true;
                 }
                 match self.open.get(&episode) {
-                    Some(open) => open.policy_version == policy_version,
+                    Some(open) => open.policy_version == policy_version && open.purpose == purpose,
                     None => {
                         let steps = Vec::new();
                         let open = Open {
                             policy_version,
+                            purpose,
                             steps,
                         };
                         self.open.insert(episode, open);
@@ -291,6 +294,7 @@ impl<'a> Connection<'a> {
             open.policy_version,
             success,
             trace,
+            open.purpose,
             prefix,
         )
         .ok()
@@ -317,6 +321,7 @@ impl<'a> Connection<'a> {
             policy_version: new.policy_version,
             success: new.success,
             trace: new.trace.clone(),
+            purpose: new.purpose,
         };
         let http = ingest::validate_upload(self.spec, upload, "")
             .expect("a streamed episode is also a valid upload");

@@ -109,6 +109,7 @@ fn check_accepted(spec: &TaskSpec, upload: &EpisodeUpload, new: &NewEpisode, pre
         new.policy_version,
         new.success,
         new.trace.as_deref(),
+        new.purpose,
     );
     assert_eq!(digest, new.digest, "the digest is not of the content");
 

@@ -23,7 +23,7 @@ use uuid::Uuid;
 
 use super::stats::AgentStats;
 use crate::robot::Robot;
-use qbatch_core::wire::EpisodeUpload;
+use qbatch_core::wire::{EpisodeUpload, Purpose};
 
 /// The paper's control cycle.
 pub const CONTROL_PERIOD: Duration = Duration::from_millis(33);
@@ -93,6 +93,8 @@ pub struct Decider<'a, R: Rng> {
     pub held: HeldDecision,
     /// The exploration randomness.
     pub rng: &'a mut R,
+    /// Why the episode is run (recorded with it).
+    pub purpose: Purpose,
 }
 
 impl<R: Rng> Decider<'_, R> {
@@ -104,6 +106,7 @@ impl<R: Rng> Decider<'_, R> {
             explorer,
             held,
             rng,
+            ..
         } = self;
         held.action(|| match policy.as_deref_mut() {
             Some(p) => explorer.decide(p, state, &mut **rng),
@@ -138,6 +141,7 @@ pub async fn run_episode<R: Rng>(
         policy_version: decider.version(),
         success: None,
         trace: None,
+        purpose: decider.purpose,
     };
     let mut trace = Vec::with_capacity(max_steps + 1);
     for _ in 0..max_steps {
@@ -190,6 +194,7 @@ mod tests {
             explorer: Explorer::new(Exploration::epsilon_greedy(0.0)),
             held: HeldDecision::new(cycles),
             rng,
+            purpose: Purpose::Explore,
         }
     }
 

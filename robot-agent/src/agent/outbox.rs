@@ -181,6 +181,7 @@ mod tests {
             policy_version: Some(3),
             success: Some(true),
             trace: None,
+            purpose: Default::default(),
         }
     }
 

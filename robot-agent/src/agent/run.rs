@@ -10,6 +10,7 @@ use std::time::Duration;
 use anyhow::Context;
 use qbatch_core::decisions::HeldDecision;
 use qbatch_core::greedy::Explorer;
+use qbatch_core::wire::Purpose;
 use qbatch_core::{GreedyPolicy, TaskSpec};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -297,6 +298,7 @@ async fn record(
             explorer: Explorer::new(spec.exploration),
             held: HeldDecision::new(spec.decision_cycles),
             rng: &mut rng,
+            purpose: Purpose::Explore,
         };
         let start_seed = decider.rng.random::<u64>();
         let episode = run_episode(robot, &mut decider, start_seed, &mut pacer, stats).await;

@@ -181,6 +181,7 @@ where
                     seq,
                     episode: episode.id,
                     policy_version: episode.policy_version,
+                    purpose: episode.purpose,
                 }))
                 .await
                 .map_err(disconnected)?;
@@ -353,6 +354,7 @@ mod tests {
             policy_version: Some(1),
             success: None,
             trace: None,
+            purpose: Default::default(),
         }
     }
 
@@ -463,6 +465,7 @@ mod tests {
             episode: e.id.to_string(),
             committed_steps: 4,
             policy_version: None,
+            purpose: Default::default(),
         };
         to_agent
             .unbounded_send(server_text(&welcome(vec![open], None)))

@@ -32,6 +32,7 @@ use tokio_util::sync::CancellationToken;
 use uuid::Uuid;
 
 use crate::db;
+use crate::db::episodes::Begun;
 use crate::error::{ApiError, ApiPath, ErrorBody};
 use crate::hub::ServerEvent;
 use crate::ingest::{check_state, check_step, valid_agent_name};
@@ -370,7 +371,17 @@ impl Session {
                 seq,
                 episode,
                 policy_version,
-            } => (seq, Msg::Begin(episode, policy_version)),
+                purpose,
+            } => (
+                seq,
+                Msg::Begin(
+                    episode,
+                    Begun {
+                        policy_version,
+                        purpose,
+                    },
+                ),
+            ),
             AgentMessage::Step {
                 seq,
                 episode,
@@ -448,7 +459,7 @@ impl Session {
         conn.last_seq = seq;
         let name = conn.agent.clone().unwrap_or_default();
         let submitted = match command {
-            Msg::Begin(episode, policy_version) => {
+            Msg::Begin(episode, begun) => {
                 conn.ledgers.insert(episode, Arc::default());
                 self.writer
                     .submit(|reply| {
@@ -456,7 +467,7 @@ impl Session {
                             run_id: self.run_id.clone(),
                             agent: name,
                             episode_id: episode.to_string(),
-                            policy_version,
+                            begun,
                             reply,
                         }
                         .into()
@@ -605,7 +616,7 @@ impl Undecodable {
 }
 
 enum Msg {
-    Begin(Uuid, Option<u64>),
+    Begin(Uuid, Begun),
     Step(Uuid, StepWrite),
     End(Uuid, EndWrite),
 }

@@ -12,7 +12,7 @@ use sqlx::{Row, SqliteConnection, SqliteExecutor};
 use super::codec::{pack_f32, pack_u32, unpack_f32, unpack_u32};
 use super::{NOW, fetch_in};
 use crate::ingest::NewEpisode;
-use crate::wire::{EpisodeDetail, EpisodeSummary, OpenEpisode};
+use crate::wire::{EpisodeDetail, EpisodeSummary, OpenEpisode, Purpose};
 
 /// What is known of a stored episode id.
 #[derive(Debug, Clone)]
@@ -80,7 +80,7 @@ pub async fn insert_many(
     );
     let mut insert = sqlx::QueryBuilder::new(
         "INSERT INTO episodes (id, run_id, idx, digest, steps, state_dim, states, actions, costs,
-             terminal, policy_version, success, trace, cost_sum, created_at) ",
+             terminal, policy_version, success, trace, cost_sum, purpose, created_at) ",
     );
     let traces = rows
         .iter()
@@ -104,6 +104,7 @@ pub async fn insert_many(
                 .push_bind(ep.success)
                 .push_bind(trace)
                 .push_bind(cost_sum)
+                .push_bind(ep.purpose.as_str())
                 .push(NOW);
         },
     );
@@ -111,8 +112,13 @@ pub async fn insert_many(
     Ok(())
 }
 
-/// Most episodes [`insert_many`] takes (14 parameters each, far under SQLite's limit).
+/// Most episodes [`insert_many`] takes (15 parameters each, far under SQLite's limit).
 pub const EPISODES_PER_INSERT: usize = 64;
+
+fn purpose(r: &SqliteRow) -> anyhow::Result<Purpose> {
+    let name: String = r.try_get("purpose")?;
+    Purpose::parse(&name).ok_or_else(|| anyhow!("unknown stored purpose {name:?}"))
+}
 
 fn summary(r: &SqliteRow) -> anyhow::Result<EpisodeSummary> {
     let steps = r.try_get::<i64, _>("steps")? as u64;
@@ -125,6 +131,7 @@ fn summary(r: &SqliteRow) -> anyhow::Result<EpisodeSummary> {
         policy_version: r
             .try_get::<Option<i64>, _>("policy_version")?
             .map(|v| v as u64),
+        purpose: purpose(r)?,
         mean_cost: cost_sum / steps.max(1) as f64,
         success: r.try_get("success")?,
         created_at: r.try_get("created_at")?,
@@ -139,7 +146,7 @@ pub async fn list(
     before: Option<u64>,
 ) -> anyhow::Result<Vec<EpisodeSummary>> {
     let rows = sqlx::query(
-        "SELECT id, idx, steps, terminal, policy_version, cost_sum, success, created_at
+        "SELECT id, idx, steps, terminal, policy_version, cost_sum, success, purpose, created_at
          FROM episodes WHERE run_id = ? AND idx < ? ORDER BY idx DESC LIMIT ?",
     )
     .bind(run_id)
@@ -161,7 +168,8 @@ pub async fn detail(
     id: &str,
 ) -> anyhow::Result<Option<EpisodeDetail>> {
     let row = sqlx::query(
-        "SELECT id, idx, state_dim, states, actions, costs, terminal, policy_version, success, trace
+        "SELECT id, idx, state_dim, states, actions, costs, terminal, policy_version, success, trace,
+                purpose
          FROM episodes WHERE run_id = ? AND id = ?",
     )
     .bind(run_id)
@@ -185,6 +193,7 @@ pub async fn detail(
             .map(|v| v as u64),
         success: r.try_get("success")?,
         trace: trace.map(|t| serde_json::from_str(&t)).transpose()?,
+        purpose: purpose(&r)?,
     }))
 }
 
@@ -279,27 +288,43 @@ pub async fn collected_with(
 
 // ---- open (streamed) episodes ------------------------------------------------------------
 
+/// What a streamed episode was begun with.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Begun {
+    /// The version choosing its actions.
+    pub policy_version: Option<u64>,
+    /// Why it is run.
+    pub purpose: Purpose,
+}
+
 /// An open episode's row.
 #[derive(Debug, Clone)]
 pub struct OpenRow {
     /// The run.
     pub run_id: String,
-    /// The policy version given at `begin`.
-    pub policy_version: Option<u64>,
+    /// What it was begun with.
+    pub begun: Begun,
+}
+
+fn begun(r: &SqliteRow) -> anyhow::Result<Begun> {
+    Ok(Begun {
+        policy_version: r
+            .try_get::<Option<i64>, _>("policy_version")?
+            .map(|v| v as u64),
+        purpose: purpose(r)?,
+    })
 }
 
 /// The open episode with this id.
 pub async fn open_find(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option<OpenRow>> {
-    let row = sqlx::query("SELECT run_id, policy_version FROM open_episodes WHERE id = ?")
+    let row = sqlx::query("SELECT run_id, policy_version, purpose FROM open_episodes WHERE id = ?")
         .bind(id)
         .fetch_optional(e)
         .await?;
     row.map(|r| {
         Ok(OpenRow {
             run_id: r.try_get("run_id")?,
-            policy_version: r
-                .try_get::<Option<i64>, _>("policy_version")?
-                .map(|v| v as u64),
+            begun: begun(&r)?,
         })
     })
     .transpose()
@@ -317,16 +342,17 @@ pub async fn open_insert(
     id: &str,
     run_id: &str,
     agent: &str,
-    policy_version: Option<u64>,
+    begun: Begun,
 ) -> anyhow::Result<()> {
     sqlx::query(&format!(
-        "INSERT INTO open_episodes (id, run_id, agent, policy_version, created_at)
-         VALUES (?, ?, ?, ?, {NOW})"
+        "INSERT INTO open_episodes (id, run_id, agent, policy_version, purpose, created_at)
+         VALUES (?, ?, ?, ?, ?, {NOW})"
     ))
     .bind(id)
     .bind(run_id)
     .bind(agent)
-    .bind(policy_version.map(|v| v as i64))
+    .bind(begun.policy_version.map(|v| v as i64))
+    .bind(begun.purpose.as_str())
     .execute(e)
     .await?;
     Ok(())
@@ -403,7 +429,7 @@ pub async fn open_for_agent(
     agent: &str,
 ) -> anyhow::Result<Vec<OpenEpisode>> {
     let rows = sqlx::query(
-        "SELECT o.id, o.policy_version,
+        "SELECT o.id, o.policy_version, o.purpose,
                 (SELECT COUNT(*) FROM open_steps s WHERE s.episode_id = o.id) AS steps
          FROM open_episodes o WHERE o.run_id = ? AND o.agent = ? ORDER BY o.created_at, o.rowid",
     )
@@ -413,12 +439,12 @@ pub async fn open_for_agent(
     .await?;
     rows.iter()
         .map(|r| {
+            let begun = begun(r)?;
             Ok(OpenEpisode {
                 episode: r.try_get("id")?,
                 committed_steps: r.try_get::<i64, _>("steps")? as u32,
-                policy_version: r
-                    .try_get::<Option<i64>, _>("policy_version")?
-                    .map(|v| v as u64),
+                policy_version: begun.policy_version,
+                purpose: begun.purpose,
             })
         })
         .collect()
@@ -463,7 +489,7 @@ mod tests {
                 .collect();
             let actions: Vec<u32> = (0..70).map(|k| (k + i) % 3).collect();
             let ep = Episode::from_flat(&spec, states, actions, vec![0.01; 70], false).unwrap();
-            let ep = assemble(format!("e{i}"), ep, None, None, None, "").unwrap();
+            let ep = assemble(format!("e{i}"), ep, None, None, None, Purpose::Explore, "").unwrap();
             insert(&mut store.writer, "run", u64::from(i), &ep)
                 .await
                 .unwrap();
@@ -502,7 +528,7 @@ mod tests {
             false,
         )
         .unwrap();
-        let ep = assemble("e0".into(), ep, None, None, None, "").unwrap();
+        let ep = assemble("e0".into(), ep, None, None, None, Purpose::Explore, "").unwrap();
         insert(&mut store.writer, "held", 0, &ep).await.unwrap();
 
         let loaded = load_for_training(&store.readers, &spec, "held", 1)

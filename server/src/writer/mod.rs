@@ -22,6 +22,7 @@ use sqlx::SqliteConnection;
 use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
+use crate::db::episodes::Begun;
 use crate::db::runs;
 use crate::error::ApiError;
 use crate::hub::Hub;
@@ -220,8 +221,8 @@ pub enum Change {
         agent: String,
         /// The episode.
         episode_id: String,
-        /// The version choosing the actions.
-        policy_version: Option<u64>,
+        /// The version choosing the actions and the purpose.
+        begun: Begun,
         /// The answer.
         reply: Reply<u32>,
     },
@@ -408,14 +409,14 @@ impl Writer {
         run_id: String,
         agent: String,
         episode_id: String,
-        policy_version: Option<u64>,
+        begun: Begun,
     ) -> Result<u32, WriteError> {
         self.request(|reply| {
             Change::Begin {
                 run_id,
                 agent,
                 episode_id,
-                policy_version,
+                begun,
                 reply,
             }
             .into()

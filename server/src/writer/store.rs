@@ -321,6 +321,7 @@ mod tests {
             policy_version: None,
             success: None,
             trace: None,
+            purpose: Default::default(),
         };
         validate_upload(&presets::rotate(), upload, "").unwrap()
     }

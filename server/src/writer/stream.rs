@@ -15,7 +15,8 @@ use sqlx::SqliteConnection;
 
 use super::store::{check_version, db_err, episode_count};
 use super::{EndWrite, Reply, StepOutcome, StepWrite, WriteError};
-use crate::db::{episodes, runs};
+use crate::db::episodes::{self, Begun};
+use crate::db::runs;
 use crate::ingest;
 use crate::wire::EpisodeStatus;
 
@@ -47,23 +48,23 @@ impl Default for OpenEpisodes {
 #[derive(Debug, Default)]
 struct Kept {
     run_id: String,
-    policy_version: Option<u64>,
+    begun: Begun,
     states: Vec<f32>,
     actions: Vec<u32>,
     costs: Vec<f32>,
 }
 
 impl Kept {
-    fn new(run_id: &str, policy_version: Option<u64>) -> Self {
+    fn new(run_id: &str, begun: Begun) -> Self {
         Kept {
             run_id: run_id.to_string(),
-            policy_version,
+            begun,
             ..Kept::default()
         }
     }
 
-    fn read(run_id: &str, policy_version: Option<u64>, rows: Vec<episodes::StepRow>) -> Self {
-        let mut kept = Kept::new(run_id, policy_version);
+    fn read(run_id: &str, begun: Begun, rows: Vec<episodes::StepRow>) -> Self {
+        let mut kept = Kept::new(run_id, begun);
         for (state, action, cost) in rows {
             kept.push(&state, action, cost);
         }
@@ -155,7 +156,7 @@ async fn committed_steps(
     let rows = episodes::open_steps(&mut *conn, episode_id)
         .await
         .map_err(db_err)?;
-    Ok(Kept::read(&found.run_id, found.policy_version, rows))
+    Ok(Kept::read(&found.run_id, found.begun, rows))
 }
 
 /// Opens a streamed episode, or finds it open or stored; answers its committed step count.
@@ -165,7 +166,7 @@ pub(super) async fn begin(
     run_id: &str,
     agent: &str,
     episode_id: &str,
-    policy_version: Option<u64>,
+    begun: Begun,
 ) -> Result<u32, WriteError> {
     episode_count(conn, run_id).await?;
     if let Some(known) = episodes::find(&mut *conn, episode_id)
@@ -184,10 +185,16 @@ pub(super) async fn begin(
         if found.run_id != run_id {
             return Err(open_elsewhere());
         }
-        if found.policy_version != policy_version {
+        if found.begun.policy_version != begun.policy_version {
             return Err(WriteError::conflict(
                 "policy_version",
                 "the episode was begun with another policy version",
+            ));
+        }
+        if found.begun.purpose != begun.purpose {
+            return Err(WriteError::conflict(
+                "purpose",
+                "the episode was begun with another purpose",
             ));
         }
         let kept = committed_steps(conn, episode_id, found).await?;
@@ -195,11 +202,11 @@ pub(super) async fn begin(
         open.keep(episode_id, kept);
         return Ok(steps);
     }
-    check_version(conn, run_id, policy_version, "policy_version").await?;
-    episodes::open_insert(&mut *conn, episode_id, run_id, agent, policy_version)
+    check_version(conn, run_id, begun.policy_version, "policy_version").await?;
+    episodes::open_insert(&mut *conn, episode_id, run_id, agent, begun)
         .await
         .map_err(db_err)?;
-    open.keep(episode_id, Kept::new(run_id, policy_version));
+    open.keep(episode_id, Kept::new(run_id, begun));
     Ok(0)
 }
 
@@ -402,7 +409,7 @@ pub(super) async fn end_episode(
         mut states,
         actions,
         costs,
-        policy_version,
+        begun,
         ..
     } = kept;
     states.extend(&e.final_state);
@@ -415,9 +422,10 @@ pub(super) async fn end_episode(
     let new = ingest::assemble(
         e.episode_id.clone(),
         episode,
-        policy_version,
+        begun.policy_version,
         e.success,
         e.trace.clone(),
+        begun.purpose,
         "",
     )
     .map_err(|err| {
@@ -498,7 +506,7 @@ mod tests {
         .await
         .unwrap();
         assert_eq!(
-            w.begin("run".into(), "a".into(), "ep".into(), None)
+            w.begin("run".into(), "a".into(), "ep".into(), Begun::default())
                 .await
                 .unwrap(),
             0
@@ -573,7 +581,7 @@ mod tests {
     async fn steps_queued_together_are_checked_against_each_other_in_one_batch() {
         let dir = tempfile::tempdir().unwrap();
         let (w, stop, task) = stalled_writer_with_run(&dir.path().join("t.sqlite")).await;
-        w.begin("run".into(), "a".into(), "ep".into(), None)
+        w.begin("run".into(), "a".into(), "ep".into(), Begun::default())
             .await
             .unwrap();
         let sent = [
@@ -618,7 +626,7 @@ mod tests {
             ..OpenEpisodes::default()
         };
         let kept = |steps: u32| {
-            let mut k = Kept::new("run", None);
+            let mut k = Kept::new("run", Begun::default());
             for i in 0..steps {
                 k.push(&[0.0, 1.0], i, 0.01);
             }

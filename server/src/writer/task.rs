@@ -359,10 +359,10 @@ async fn apply(
             run_id,
             agent,
             episode_id,
-            policy_version,
+            begun,
             reply,
         } => {
-            let res = begin(conn, open, &run_id, &agent, &episode_id, policy_version).await;
+            let res = begin(conn, open, &run_id, &agent, &episode_id, begun).await;
             (res.as_ref().err().cloned(), finisher(reply, res))
         }
         Change::End(end, r) => {

@@ -221,3 +221,63 @@ async fn a_run_with_held_decisions_stores_every_cycle_and_refuses_a_decision_tha
     assert_eq!(body["field"], "episodes[0].actions", "{body}");
     assert_eq!(app.run(&run.id).await["episodes"], 1, "nothing else stored");
 }
+
+#[tokio::test]
+async fn an_episode_keeps_its_purpose_and_an_unknown_one_is_refused() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100}))
+        .await;
+    let plain = episode(3, 1);
+    let mut evaluate = episode(3, 2);
+    evaluate["purpose"] = json!("evaluate");
+    let mut baseline = episode(3, 3);
+    baseline["purpose"] = json!("baseline");
+    json_of(
+        app.upload(&run.id, &run.token, &[plain, evaluate.clone(), baseline])
+            .await,
+        200,
+    )
+    .await;
+    let list = json_of(app.episodes(&run.id, "").await, 200).await;
+    let purposes: Vec<&str> = list["episodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["purpose"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        purposes,
+        ["baseline", "evaluate", "explore"],
+        "newest first"
+    );
+    assert!(list["episodes"][0].get("policy_version").is_some());
+    let full = json_of(
+        app.episode(&run.id, evaluate["id"].as_str().unwrap()).await,
+        200,
+    )
+    .await;
+    assert_eq!(full["purpose"], "evaluate");
+
+    // The same id with another purpose is another episode.
+    let mut changed = evaluate.clone();
+    changed["purpose"] = json!("explore");
+    assert_error(
+        app.upload(&run.id, &run.token, &[changed]).await,
+        409,
+        "conflict",
+    )
+    .await;
+    let mut unknown = episode(3, 4);
+    unknown["purpose"] = json!("greedy");
+    let body = assert_error(
+        app.upload(&run.id, &run.token, &[unknown]).await,
+        400,
+        "invalid_json",
+    )
+    .await;
+    assert!(
+        body["detail"].as_str().unwrap().contains("purpose"),
+        "{body}"
+    );
+}

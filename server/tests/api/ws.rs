@@ -436,3 +436,45 @@ async fn a_streamed_episode_that_does_not_hold_its_decisions_is_refused_at_its_e
     assert_eq!(errors[0]["field"], "actions[1]", "{errors:?}");
     assert_eq!(app.run(&run.id).await["episodes"], 1, "nothing else stored");
 }
+
+#[tokio::test]
+async fn a_streamed_episode_keeps_the_purpose_given_at_begin() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100}))
+        .await;
+    let mut s = connect(&app, &run.id, Some(&run.token), None)
+        .await
+        .unwrap();
+    hello(&mut s, "robot-7").await;
+    let e = episode(4, 1);
+    let id = e["id"].as_str().unwrap();
+    send(
+        &mut s,
+        json!({"type": "begin", "seq": 1, "episode": id, "purpose": "baseline"}),
+    )
+    .await;
+    send(&mut s, step(2, id, 0, &e)).await;
+    wait_ack(&mut s, 2).await;
+    // Begun again with another purpose: refused, the open episode keeps its own.
+    send(
+        &mut s,
+        json!({"type": "begin", "seq": 3, "episode": id, "purpose": "evaluate"}),
+    )
+    .await;
+    let errors = errors_until(&mut s, 3).await;
+    assert_eq!(errors.len(), 1, "{errors:?}");
+    assert_eq!(errors[0]["field"], "purpose", "{errors:?}");
+    send(
+        &mut s,
+        json!({"type": "begin", "seq": 4, "episode": id, "purpose": "baseline"}),
+    )
+    .await;
+    for j in 1..4 {
+        send(&mut s, step(4 + j as u64, id, j, &e)).await;
+    }
+    send(&mut s, end(8, id, &e, 4)).await;
+    wait_ack(&mut s, 8).await;
+    let stored = json_of(app.episode(&run.id, id).await, 200).await;
+    assert_eq!(stored["purpose"], "baseline");
+}
