@@ -10,13 +10,11 @@
 //! - [`runs`]: creating, listing and showing runs.
 //! - [`episodes`]: whole-episode uploads and their answers, episode listings and details.
 //! - [`policies`]: the listing of a run's policy versions.
-//! - [`metrics`]: the learning curve.
-//! - [`deployment`]: per-version measurements, the champion and challenger, assignments.
+//! - [`metrics`]: the learning curve; [`versions`]: each version measured per purpose.
 //! - [`events`]: the Server-Sent Events.
 //! - [`ws`]: the WebSocket messages of both directions.
 //! - [`errors`]: the error envelope of every refusal and which of its kinds are transient.
 
-pub mod deployment;
 pub mod episodes;
 pub mod errors;
 pub mod events;
@@ -24,12 +22,9 @@ pub mod health;
 pub mod metrics;
 pub mod policies;
 pub mod runs;
+pub mod versions;
 pub mod ws;
 
-pub use deployment::{
-    AgentAssignment, Assignment, BaselineComparison, DeploymentAction, DeploymentEvent,
-    DeploymentView, VersionList, VersionPurposeStats, VersionStats,
-};
 pub use episodes::{
     EpisodeDetail, EpisodeList, EpisodeStatus, EpisodeSummary, EpisodeUpload, Purpose,
     UploadRequest, UploadResult,
@@ -40,6 +35,7 @@ pub use health::Health;
 pub use metrics::{MetricEntry, MetricList};
 pub use policies::{PolicyList, PolicySummary};
 pub use runs::{CreateRun, RunCreated, RunList, RunSummary, TrainerStatus};
+pub use versions::{VersionList, VersionPurposeStats, VersionStats};
 pub use ws::{
     AgentMessage, OpenEpisode, PolicyRef, ServerMessage, WS_PROTOCOL, WS_READ_BUFFER_BYTES,
 };

@@ -8,6 +8,7 @@
 //! | `GET /api/runs/{id}/ws` | [`ws`] | run's agent |
 //! | `GET /api/runs/{id}/policy`, `GET .../policies`, `GET .../policies/{version}` | [`policies`] | open reads |
 //! | `GET /api/runs/{id}/metrics` | [`metrics`] | open reads |
+//! | `GET /api/runs/{id}/versions` | [`versions`] | open reads |
 //! | `GET /api/events` | [`events`] | open reads |
 //! | `GET /api/openapi.json` | [`openapi`] | open |
 //! | everything else | the dashboard's static files | open |
@@ -19,6 +20,7 @@ pub mod metrics;
 pub mod openapi;
 pub mod policies;
 pub mod runs;
+pub mod versions;
 pub mod ws;
 
 use axum::Router;
@@ -38,6 +40,7 @@ pub fn router(state: AppState) -> Router {
         .merge(episodes::router())
         .merge(policies::router())
         .merge(metrics::router())
+        .merge(versions::router())
         .merge(ws::router())
         .merge(events::router())
         .merge(openapi::router())

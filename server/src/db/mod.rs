@@ -12,6 +12,7 @@ pub mod episodes;
 pub mod metrics;
 pub mod policies;
 pub mod runs;
+pub mod versions;
 
 use std::path::Path;
 use std::str::FromStr;

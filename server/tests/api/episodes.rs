@@ -281,3 +281,94 @@ async fn an_episode_keeps_its_purpose_and_an_unknown_one_is_refused() {
         "{body}"
     );
 }
+
+#[tokio::test]
+async fn every_version_is_measured_per_purpose_over_all_its_episodes() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100}))
+        .await;
+    // No policy yet: two explore episodes (salts 1 and 2: failed, succeeded) and one
+    // evaluate episode without a version, uploaded in two requests.
+    let (a, b) = (episode(5, 1), episode(5, 2));
+    let mut c = episode(5, 4);
+    c["purpose"] = json!("evaluate");
+    json_of(
+        app.upload(&run.id, &run.token, std::slice::from_ref(&a))
+            .await,
+        200,
+    )
+    .await;
+    json_of(
+        app.upload(&run.id, &run.token, &[b.clone(), c.clone()])
+            .await,
+        200,
+    )
+    .await;
+
+    let v = app.versions(&run.id).await;
+    let versions = v["versions"].as_array().unwrap();
+    assert_eq!(versions.len(), 1, "{v}");
+    assert_eq!(versions[0]["version"], serde_json::Value::Null);
+    let explore = &versions[0]["explore"];
+    assert_eq!(explore["episodes"], 2);
+    assert_eq!(explore["success_rate"], 0.5);
+    let per_cycle = |e: &serde_json::Value| f32s(&e["costs"]).iter().sum::<f32>() as f64 / 5.0;
+    let mean = (per_cycle(&a) + per_cycle(&b)) / 2.0;
+    let got = explore["mean_cost_per_cycle"].as_f64().unwrap();
+    assert!((got - mean).abs() < 1e-6, "{got} against {mean}");
+    assert_eq!(versions[0]["evaluate"]["episodes"], 1);
+    assert_eq!(versions[0]["evaluate"]["cost_sd"], serde_json::Value::Null);
+    assert_eq!(versions[0]["baseline"]["episodes"], 0);
+    assert_eq!(
+        versions[0]["baseline"]["mean_cost_per_cycle"],
+        serde_json::Value::Null
+    );
+
+    let missing = app
+        .request(
+            reqwest::Method::GET,
+            "/api/runs/00000000-0000-0000-0000-000000000000/versions",
+            None,
+            None,
+        )
+        .await;
+    assert_error(missing, 404, "not_found").await;
+}
+
+#[tokio::test]
+async fn a_published_version_is_listed_and_measured_from_episodes_arriving_later() {
+    let app = TestApp::spawn().await;
+    let run = app.new_run(&tiny_run()).await;
+    json_of(
+        app.upload(&run.id, &run.token, &[episode(4, 1), episode(4, 3)])
+            .await,
+        200,
+    )
+    .await;
+    app.wait_for_version(&run.id, 1, std::time::Duration::from_secs(30))
+        .await;
+    let v = app.versions(&run.id).await;
+    let listed = v["versions"].as_array().unwrap();
+    assert_eq!(listed.last().unwrap()["version"], 1, "{v}");
+    assert_eq!(listed.last().unwrap()["iteration"], 1, "{v}");
+    assert_eq!(listed.last().unwrap()["evaluate"]["episodes"], 0, "{v}");
+    // Greedy episodes of version 1, in separate uploads, all count.
+    for salt in [10, 12, 13] {
+        let mut e = episode(4, salt);
+        e["policy_version"] = json!(1);
+        e["purpose"] = json!("evaluate");
+        json_of(app.upload(&run.id, &run.token, &[e]).await, 200).await;
+    }
+    let v = app.versions(&run.id).await;
+    let one = v["versions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|x| x["version"] == 1)
+        .unwrap()
+        .clone();
+    assert_eq!(one["evaluate"]["episodes"], 3, "{v}");
+    assert!((one["evaluate"]["success_rate"].as_f64().unwrap() - 2.0 / 3.0).abs() < 1e-9);
+    assert!(one["evaluate"]["cost_sd"].as_f64().is_some());
+}

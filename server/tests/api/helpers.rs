@@ -265,6 +265,12 @@ impl TestApp {
         .await
     }
 
+    /// `GET /api/runs/{run}/versions`, expecting 200.
+    pub async fn versions(&self, run: &str) -> Value {
+        let path = format!("/api/runs/{run}/versions");
+        json_of(self.request(Method::GET, &path, None, None).await, 200).await
+    }
+
     pub async fn policies(&self, run: &str) -> Value {
         json_of(
             self.request(
