@@ -484,3 +484,73 @@ async fn an_agent_holds_its_decisions_in_a_run_that_asks_for_it_and_the_trainer_
     }
     assert!(learned >= 4, "episodes of learned versions: {learned}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_agent_pinned_to_a_version_runs_only_it_greedily_as_evaluation() {
+    let Setup {
+        _dir,
+        profile,
+        root,
+        server,
+        api,
+    } = Setup::start();
+    let (run, token) = api
+        .create_run(
+            json!({"task": "rotate", "seed": 3, "episodes_per_phase": 4, "loops": 2,
+                           "epochs": 30}),
+        )
+        .await;
+    let mut explorer = vec![start_agent(
+        &profile,
+        &root,
+        &server.base(),
+        &run,
+        &token,
+        1,
+        &["--episodes-per-version", "4"],
+    )];
+    let deadline = Instant::now() + Duration::from_secs(90);
+    while api.run(&run).await["policy_version"].as_u64().unwrap_or(0) < 2 {
+        assert!(
+            Instant::now() < deadline && explorer[0].child.is_running(),
+            "no second policy version within the bound (logs in {})",
+            root.display()
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    stop_agents(&mut explorer, Duration::from_secs(40));
+
+    // Pinned to version 1 although version 2 (or newer) is published.
+    let mut pinned = vec![start_agent(
+        &profile,
+        &root,
+        &server.base(),
+        &run,
+        &token,
+        2,
+        &["--version", "1", "--episodes", "3"],
+    )];
+    let status = pinned[0].child.wait_timeout(Duration::from_secs(60));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "the pinned agent did not finish its 3 episodes: {status:?} (logs in {})",
+        root.display()
+    );
+    let ids = recorded_ids(&pinned[0].dir);
+    assert_eq!(ids.len(), 3, "{ids:?}");
+    for id in &ids {
+        let e = api
+            .get_json(&format!("/api/runs/{run}/episodes/{id}"))
+            .await;
+        assert_eq!(e["policy_version"], 1, "{id}");
+        assert_eq!(e["purpose"], "evaluate", "{id}");
+    }
+    // Everything the unpinned agent recorded explored.
+    for id in recorded_ids(&explorer[0].dir) {
+        let e = api
+            .get_json(&format!("/api/runs/{run}/episodes/{id}"))
+            .await;
+        assert_eq!(e["purpose"], "explore", "{id}");
+    }
+    pinned.clear();
+}

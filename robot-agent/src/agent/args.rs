@@ -54,6 +54,10 @@ pub struct RunArgs {
     /// Seed of the start situations and the exploration (default: random).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Runs only this policy version, greedily (ε = 0), recording its episodes with purpose
+    /// `evaluate` (for tests on one robot); waits until the version is published.
+    #[arg(long)]
+    pub version: Option<u64>,
 }
 
 impl RunArgs {
@@ -75,6 +79,7 @@ impl RunArgs {
             poll_interval: 2.0,
             drain_timeout: 30.0,
             seed: None,
+            version: None,
         }
     }
 
@@ -94,6 +99,9 @@ impl RunArgs {
         }
         seconds("poll-interval", self.poll_interval, 0.05)?;
         seconds("drain-timeout", self.drain_timeout, 0.0)?;
+        if self.version == Some(0) {
+            anyhow::bail!("--version must be a published version, from 1");
+        }
         if self.run.trim().is_empty() {
             anyhow::bail!("--run (or QBATCH_RUN) must name a run");
         }

@@ -91,6 +91,7 @@ pub struct PolicySource {
     announcements: mpsc::Receiver<PolicyRef>,
     poll_interval: Duration,
     stats: Arc<AgentStats>,
+    pinned: Option<u64>,
 }
 
 impl PolicySource {
@@ -111,9 +112,17 @@ impl PolicySource {
                 announcements,
                 poll_interval,
                 stats,
+                pinned: None,
             },
             rx,
         )
+    }
+
+    /// Follows only `version` (`robot-agent run --version N`): announcements are ignored and
+    /// the version is fetched until it is verified.
+    pub fn pinned_to(mut self, version: Option<u64>) -> Self {
+        self.pinned = version;
+        self
     }
 
     fn current(&self) -> Option<(u64, String)> {
@@ -141,6 +150,12 @@ impl PolicySource {
                 },
             };
             let current = self.current();
+            if self.pinned.is_some() {
+                if current.is_none() {
+                    self.fetch(None, None).await;
+                }
+                continue;
+            }
             if let (Some(a), Some((v, _))) = (&wanted, &current)
                 && a.version <= *v
             {
@@ -152,7 +167,7 @@ impl PolicySource {
 
     async fn fetch(&mut self, wanted: Option<PolicyRef>, current: Option<(u64, String)>) {
         let if_none_match = current.as_ref().map(|c| c.1.as_str());
-        let version = wanted.as_ref().map(|w| w.version);
+        let version = self.pinned.or(wanted.as_ref().map(|w| w.version));
         let fetched = match self.client.policy(version, if_none_match).await {
             Ok(f) => f,
             Err(e) => {

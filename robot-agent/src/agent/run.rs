@@ -10,6 +10,7 @@ use std::time::Duration;
 use anyhow::Context;
 use qbatch_core::decisions::HeldDecision;
 use qbatch_core::greedy::Explorer;
+use qbatch_core::spec::Exploration;
 use qbatch_core::wire::Purpose;
 use qbatch_core::{GreedyPolicy, TaskSpec};
 use rand::{Rng, SeedableRng};
@@ -136,9 +137,13 @@ pub async fn run(
         )?),
     };
     check_robot_fits(robot.as_ref(), &spec)?;
-    let per_version = args
-        .episodes_per_version
-        .unwrap_or(u64::from(spec.episodes_per_phase));
+    // A pinned agent never waits for a newer version.
+    let per_version = if args.version.is_some() {
+        0
+    } else {
+        args.episodes_per_version
+            .unwrap_or(u64::from(spec.episodes_per_phase))
+    };
     tracing::info!(agent = %name, run = %args.run, task = %spec.name, realtime = args.realtime, per_version, "joined");
 
     let seed = args.seed.unwrap_or_else(|| rand::rng().random());
@@ -150,6 +155,7 @@ pub async fn run(
         Duration::from_secs_f64(args.poll_interval),
         stats.clone(),
     );
+    let source = source.pinned_to(args.version);
     let background = CancellationToken::new();
     let source_task = tokio::spawn(source.run(background.clone()));
     let (recorded_tx, recorded_rx) = watch::channel(0u64);
@@ -283,7 +289,9 @@ async fn record(
             stats.swapped(newest.document.version, newest.received_unix_ms);
             tracing::info!(version = newest.document.version, "policy in use");
         }
-        if per_version > 0 && with_this_version >= per_version {
+        // Pinned (`--version N`): nothing runs until that version is verified.
+        let waiting_for_pin = args.version.is_some() && policy.is_none();
+        if waiting_for_pin || (per_version > 0 && with_this_version >= per_version) {
             let wait_until = deadline.unwrap_or_else(|| Instant::now() + Duration::from_secs(3600));
             tokio::select! {
                 _ = shutdown.cancelled() => {}
@@ -293,12 +301,17 @@ async fn record(
             }
             continue;
         }
+        // Pinned: the version greedily, to measure it; else its ε-greedy exploration.
+        let (exploration, purpose) = match args.version {
+            Some(_) => (Exploration::epsilon_greedy(0.0), Purpose::Evaluate),
+            None => (spec.exploration, Purpose::Explore),
+        };
         let mut decider = Decider {
             policy: policy.as_mut(),
-            explorer: Explorer::new(spec.exploration),
+            explorer: Explorer::new(exploration),
             held: HeldDecision::new(spec.decision_cycles),
             rng: &mut rng,
-            purpose: Purpose::Explore,
+            purpose,
         };
         let start_seed = decider.rng.random::<u64>();
         let episode = run_episode(robot, &mut decider, start_seed, &mut pacer, stats).await;

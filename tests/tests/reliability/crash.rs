@@ -1,8 +1,9 @@
 //! Crash during ingest: 50 concurrent uploaders (half over HTTP, half over the WebSocket) of
-//! distinct episodes while the server is SIGKILLed at random moments and restarted, 5 rounds.
+//! distinct episodes of mixed purposes (explore, evaluate, baseline, or none given) while the
+//! server is SIGKILLed at random moments and restarted, 5 rounds.
 //! Every uploader records what the server acknowledged; afterwards, per episode id: no
 //! acknowledged episode is lost, none is stored twice, every stored one has the uploaded
-//! content, the database passes `PRAGMA integrity_check`, and every open episode's committed
+//! content and purpose, the database passes `PRAGMA integrity_check`, and every open episode's committed
 //! steps are contiguous from 0.
 //!
 //! The same harness against the failpoint build (`ack-before-commit`) must report a loss.
@@ -161,7 +162,8 @@ async fn harness(seed: u64, options: ServerOptions) -> Report {
                     (0..n)
                         .map(|_| {
                             let steps = rng.random_range(5..=60);
-                            support::episode(&mut rng, steps)
+                            let e = support::episode(&mut rng, steps);
+                            support::with_purpose(&mut rng, e)
                         })
                         .collect()
                 })
@@ -184,7 +186,8 @@ async fn harness(seed: u64, options: ServerOptions) -> Report {
             let eps: Vec<Value> = (0..40)
                 .map(|_| {
                     let steps = rng.random_range(5..=40);
-                    support::episode(&mut rng, steps)
+                    let e = support::episode(&mut rng, steps);
+                    support::with_purpose(&mut rng, e)
                 })
                 .collect();
             attempted.extend(

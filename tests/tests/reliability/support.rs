@@ -612,7 +612,11 @@ pub fn ws_messages(episode: &Value, from: usize, seq: &mut u64) -> Vec<Value> {
         *seq += 1;
         *seq
     };
-    out.push(json!({"type": "begin", "seq": next(), "episode": id, "policy_version": episode["policy_version"]}));
+    let mut begin = json!({"type": "begin", "seq": next(), "episode": id, "policy_version": episode["policy_version"]});
+    if let Some(purpose) = episode.get("purpose") {
+        begin["purpose"] = purpose.clone();
+    }
+    out.push(begin);
     for j in from..actions.len() {
         out.push(
             json!({"type": "step", "seq": next(), "episode": id, "index": j,
@@ -625,18 +629,31 @@ pub fn ws_messages(episode: &Value, from: usize, seq: &mut u64) -> Vec<Value> {
 }
 
 /// Whether a stored episode (`GET .../episodes/{id}`) has the uploaded content (numbers
-/// compared as the f32 the server stores).
+/// compared as the f32 the server stores) and purpose (`explore` when the upload has none).
 pub fn same_content(uploaded: &Value, stored: &Value) -> bool {
-    [
-        "states",
-        "actions",
-        "costs",
-        "terminal",
-        "policy_version",
-        "success",
-    ]
-    .iter()
-    .all(|k| as_f32(&uploaded[*k]) == as_f32(&stored[*k]))
+    let purpose = uploaded.get("purpose").unwrap_or(&json!("explore")).clone();
+    stored["purpose"] == purpose
+        && [
+            "states",
+            "actions",
+            "costs",
+            "terminal",
+            "policy_version",
+            "success",
+        ]
+        .iter()
+        .all(|k| as_f32(&uploaded[*k]) == as_f32(&stored[*k]))
+}
+
+/// Gives the episode a random purpose: absent (`explore`), `explore`, `evaluate` or `baseline`.
+pub fn with_purpose(rng: &mut impl Rng, mut episode: Value) -> Value {
+    match rng.random_range(0..4) {
+        0 => {}
+        1 => episode["purpose"] = json!("explore"),
+        2 => episode["purpose"] = json!("evaluate"),
+        _ => episode["purpose"] = json!("baseline"),
+    }
+    episode
 }
 
 /// The value with every number rounded to f32, so JSON written from f64 compares equal.
