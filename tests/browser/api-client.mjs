@@ -137,6 +137,10 @@ export class Api {
     return metrics.slice().sort((a, b) => a.iteration - b.iteration);
   }
 
+  async versions(id) {
+    return (await this.request('GET', `/api/runs/${id}/versions`)).versions;
+  }
+
   async policies(id) {
     const policies = (await this.request('GET', `/api/runs/${id}/policies`)).policies;
     return policies.slice().sort((a, b) => b.version - a.version);

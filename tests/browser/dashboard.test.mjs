@@ -183,6 +183,14 @@ test('the run page draws one point per stored iteration with the stored values',
     assert.deepEqual(series.x, metrics.map((m) => m.iteration), `${chart}: iterations`);
     assert.deepEqual(series.series[0].values, metrics.map((m) => m[key]), `${chart}: values`);
   }
+  // Every learned version with episodes is a point, measured over all of its episodes.
+  const versions = (await api.versions(runA.id))
+    .filter((v) => v.version != null && (v.evaluate.episodes > 0 || v.explore.episodes > 0));
+  assert.ok(versions.length >= 1, 'episodes of a learned version');
+  const perVersion = await plotted(page, 'version-curve');
+  assert.deepEqual(perVersion.x, versions.map((v) => v.version));
+  assert.deepEqual(perVersion.series.map((s) => s.label), ['greedy (evaluate)', 'exploring']);
+  assert.deepEqual(perVersion.series[1].values, versions.map((v) => v.explore.mean_cost_per_cycle));
   const policies = await api.policies(runA.id);
   assert.equal(await page.locator('[data-table="policies"] tbody tr').count(), policies.length);
   assert.ok(policies.length >= 1, 'a policy after the first phase');

@@ -52,6 +52,11 @@ export async function getMetrics(id) {
   return metrics.slice().sort((a, b) => a.iteration - b.iteration);
 }
 
+/** Every version of a run measured per purpose over all of its episodes, oldest first. */
+export async function getVersions(id) {
+  return (await getJson(`/api/runs/${enc(id)}/versions`)).versions ?? [];
+}
+
 /** A run's policy versions, newest first. */
 export async function getPolicies(id) {
   const policies = (await getJson(`/api/runs/${enc(id)}/policies`)).policies ?? [];

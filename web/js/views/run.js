@@ -1,7 +1,7 @@
 // A run's page: its learning curve (mean cost per cycle per iteration, the paper's Fig. 7
 // measure), the further training series, its policy versions, its spec and its recent episodes.
 
-import { getEpisodes, getMetrics, getPolicies, getRun } from '../api.js';
+import { getEpisodes, getMetrics, getPolicies, getRun, getVersions } from '../api.js';
 import { lineChart } from '../charts.js';
 import { h, replace, ruleBadge, trainerBadge } from '../dom.js';
 import { int, num, percent, ruleColour, ruleLabel, seconds, shortHash, time } from '../format.js';
@@ -24,6 +24,11 @@ function metricCharts(colour) {
       xLabel: 'iteration', yLabel: 'mean cost per cycle', zero: true, height: 300,
       series: [{ label: 'mean cost per cycle', colour }],
     }),
+    versions: lineChart({
+      name: 'version-curve', title: 'Per version: mean cost per cycle over all of its episodes',
+      xLabel: 'policy version', yLabel: 'mean cost per cycle', zero: true, height: 240,
+      series: [{ label: 'greedy (evaluate)', colour: '#1971c2' }, { label: 'exploring', colour, dash: [6, 4] }],
+    }),
     success: lineChart({
       name: 'success-rate', title: 'Success rate', xLabel: 'iteration', yLabel: 'success (%)', zero: true,
       yFormat: (v) => `${num(v * 100, 3)}`, height: 200, series: [{ label: 'success rate', colour: '#2f9e44' }],
@@ -45,6 +50,13 @@ function metricCharts(colour) {
       height: 200, series: [{ label: 'fit time', colour: '#0c8599' }],
     }),
   };
+}
+
+/** The per-version curve: one point per published version with episodes of either purpose. */
+function drawVersions(chart, versions) {
+  const measured = versions.filter((v) => v.version != null && (v.evaluate.episodes > 0 || v.explore.episodes > 0));
+  chart.update(measured.map((v) => v.version),
+    [measured.map((v) => v.evaluate.mean_cost_per_cycle), measured.map((v) => v.explore.mean_cost_per_cycle)]);
 }
 
 function drawMetrics(charts, metrics) {
@@ -108,8 +120,8 @@ function episodeRows(runId, episodes) {
 
 /** Renders run `id` into `root`; returns the function that stops its live updates. */
 export async function render(root, { id }) {
-  const [run, metrics, policies, episodes] = await Promise.all([
-    getRun(id), getMetrics(id), getPolicies(id), getEpisodes(id, { limit: EPISODES_PAGE }),
+  const [run, metrics, policies, episodes, versions] = await Promise.all([
+    getRun(id), getMetrics(id), getPolicies(id), getEpisodes(id, { limit: EPISODES_PAGE }), getVersions(id),
   ]);
   const colour = ruleColour(run.rule);
   const state = { run, metrics, policies, oldestIndex: null, allPolicies: false };
@@ -170,6 +182,7 @@ export async function render(root, { id }) {
       h('a', { class: 'button secondary', href: `#/compare?runs=${encodeURIComponent(id)}` }, 'Compare with…')),
     h('dl', { class: 'stats' }, Object.values(stats).map((s) => s.element)),
     h('section', { class: 'card' }, charts.cost.element),
+    h('section', { class: 'card' }, charts.versions.element),
     h('section', { class: 'grid' }, [charts.success, charts.episodes, charts.transitions, charts.loss, charts.fitTime]
       .map((c) => h('div', { class: 'card' }, c.element))),
     h('section', { class: 'card' }, h('h2', {}, 'Policy versions'), policiesHolder),
@@ -184,6 +197,7 @@ export async function render(root, { id }) {
   showMetrics();
   showPolicies();
   showEpisodes(episodes, { append: false });
+  drawVersions(charts.versions, versions);
   root.querySelector('[data-chart="learning-curve"]').dataset.runId = id;
 
   // Live: several events can arrive together; refetch episodes at most every second.
@@ -193,7 +207,9 @@ export async function render(root, { id }) {
     episodesTimer = setTimeout(async () => {
       episodesTimer = null;
       try {
-        showEpisodes(await getEpisodes(id, { limit: EPISODES_PAGE }), { append: false });
+        const [page, latest] = await Promise.all([getEpisodes(id, { limit: EPISODES_PAGE }), getVersions(id)]);
+        showEpisodes(page, { append: false });
+        drawVersions(charts.versions, latest);
       } catch (err) {
         console.warn(err);
       }
