@@ -10,7 +10,7 @@
 //! - [`runs`]: creating, listing and showing runs.
 //! - [`episodes`]: whole-episode uploads and their answers, episode listings and details.
 //! - [`policies`]: the listing of a run's policy versions.
-//! - [`metrics`]: the learning curve.
+//! - [`metrics`]: the learning curve; [`versions`]: each version measured per purpose.
 //! - [`events`]: the Server-Sent Events.
 //! - [`ws`]: the WebSocket messages of both directions.
 //! - [`errors`]: the error envelope of every refusal and which of its kinds are transient.
@@ -22,11 +22,12 @@ pub mod health;
 pub mod metrics;
 pub mod policies;
 pub mod runs;
+pub mod versions;
 pub mod ws;
 
 pub use episodes::{
-    EpisodeDetail, EpisodeList, EpisodeStatus, EpisodeSummary, EpisodeUpload, UploadRequest,
-    UploadResult,
+    EpisodeDetail, EpisodeList, EpisodeStatus, EpisodeSummary, EpisodeUpload, Purpose,
+    UploadRequest, UploadResult,
 };
 pub use errors::{ErrorBody, is_transient};
 pub use events::{MetricEvent, PolicyEvent};
@@ -34,6 +35,7 @@ pub use health::Health;
 pub use metrics::{MetricEntry, MetricList};
 pub use policies::{PolicyList, PolicySummary};
 pub use runs::{CreateRun, RunCreated, RunList, RunSummary, TrainerStatus};
+pub use versions::{VersionList, VersionPurposeStats, VersionStats};
 pub use ws::{
     AgentMessage, OpenEpisode, PolicyRef, ServerMessage, WS_PROTOCOL, WS_READ_BUFFER_BYTES,
 };
