@@ -11,7 +11,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::admin::{self, CreatedRun};
 use crate::args::DemoArgs;
-use crate::propagation;
+use crate::{learned, propagation};
 use robot_agent::agent::stats::StatsReport;
 
 /// How often progress is printed and the stop condition checked.
@@ -31,9 +31,8 @@ pub async fn run(
     settings.admin_token = admin_token.clone();
     settings.fit_threads = args.fit_threads.into();
     settings.max_concurrent_fits = args.max_concurrent_fits.into();
-    let app = Application::build(settings)
-        .await
-        .with_context(|| format!("starting the server on {}", args.bind))?;
+    // Its errors name the address or database and say what to do.
+    let app = Application::build(settings).await?;
     let base = format!("http://{}", app.local_addr());
     let server_stop = CancellationToken::new();
     let server_task = tokio::spawn(app.run_until(server_stop.clone().cancelled_owned()));
@@ -49,10 +48,15 @@ pub async fn run(
         "qbatch demo: server on {base} (database {})",
         args.db.display()
     );
-    println!("dashboard: {base}/");
+    println!("dashboard: {}", dashboard_url(&base, None));
     println!("admin token (this session only): {admin_token}");
     for r in &runs {
-        println!("run {} ({}): {base}/runs/{}", r.id, r.task, r.id);
+        println!(
+            "run {} ({}): {}",
+            r.id,
+            r.task,
+            dashboard_url(&base, Some(&r.id))
+        );
     }
 
     let agents_stop = CancellationToken::new();
@@ -97,6 +101,7 @@ pub async fn run(
     let started = Instant::now();
     let deadline = args.duration.map(|d| started + Duration::from_secs_f64(d));
     tokio::pin!(shutdown);
+    let mut evaluator = learned::Evaluator::default();
     let mut every = tokio::time::interval(PROGRESS_EVERY);
     every.tick().await;
     let reason = loop {
@@ -106,29 +111,36 @@ pub async fn run(
         }
         let mut all_done = args.iterations.is_some();
         let minutes = started.elapsed().as_secs_f64() / 60.0;
-        let mut line = format!("[{:>6.1} s]", started.elapsed().as_secs_f64());
+        let at = format!("[{:>6.1} s]", started.elapsed().as_secs_f64());
         for r in &runs {
-            match admin::summary(&http, &base, &r.id).await {
+            let line = match admin::summary(&http, &base, &r.id).await {
                 Ok(s) => {
-                    line.push_str(&format!(
-                        "  {}: iteration {} ({:.1}/min), {} episodes, policy v{}",
+                    if args.iterations.is_some_and(|n| s.iterations < n) {
+                        all_done = false;
+                    }
+                    let learned = match evaluator
+                        .learned(&http, &base, &r.id, &r.task, learned::LIVE_STARTS)
+                        .await
+                    {
+                        Ok(Some(l)) => l.short(),
+                        Ok(None) => "no policy yet".into(),
+                        Err(e) => format!("evaluation failed: {e:#}"),
+                    };
+                    format!(
+                        "{}: iteration {} ({:.1}/min), {} episodes; {learned}",
                         r.task,
                         s.iterations,
                         s.iterations as f64 / minutes,
                         s.episodes,
-                        s.policy_version.map_or("-".into(), |v| v.to_string())
-                    ));
-                    if args.iterations.is_some_and(|n| s.iterations < n) {
-                        all_done = false;
-                    }
+                    )
                 }
                 Err(e) => {
                     all_done = false;
-                    line.push_str(&format!("  {}: {e}", r.task));
+                    format!("{}: {e}", r.task)
                 }
-            }
+            };
+            println!("{at} {line}");
         }
-        println!("{line}");
         if all_done {
             break "every run reached the iterations asked for";
         }
@@ -163,6 +175,14 @@ pub async fn run(
             .map(|(_, s)| s)
             .collect();
         print_run_report(&http, &base, r, &mine, minutes).await;
+        match evaluator
+            .learned(&http, &base, &r.id, &r.task, learned::FINAL_STARTS)
+            .await
+        {
+            Ok(Some(l)) => l.report().iter().for_each(|line| println!("{line}")),
+            Ok(None) => println!("  what was learned: no policy was published"),
+            Err(e) => println!("  what was learned: the evaluation failed: {e:#}"),
+        }
     }
     server_stop.cancel();
     server_task.await.context("the server task")??;
@@ -171,6 +191,14 @@ pub async fn run(
         args.agents_dir.display()
     );
     Ok(())
+}
+
+/// The dashboard's page of a run, or its overview: the dashboard routes in the URL's fragment.
+pub fn dashboard_url(base: &str, run: Option<&str>) -> String {
+    match run {
+        Some(id) => format!("{base}/#/runs/{id}"),
+        None => format!("{base}/#/"),
+    }
 }
 
 fn fmt_us(v: Option<f64>) -> String {

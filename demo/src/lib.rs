@@ -3,16 +3,21 @@
 //! Starts the training server in-process on the embedded SQLite store, creates one run per
 //! built-in task, starts several simulated robot agents per run (each a real agent with its own
 //! outbox, talking to the server over loopback exactly as a robot would), prints the dashboard
-//! URL and runs until Ctrl-C or a stop condition.
+//! URL and runs until Ctrl-C or a stop condition, saying live and at the end what the robots
+//! learned.
 //!
 //! Layout:
 //! - [`args`]: the command line; [`admin`]: creating runs and reading their progress over the API;
 //! - [`launcher`]: the server, the runs and the agents, and the clean stop;
 //!   [`propagation`]: how long a published policy takes to reach every agent.
+//! - [`learned`]: the robots' policy and the best one against the hand-coded controller, on
+//!   fresh starts; [`comparison`]: the paired figures, intervals and verdict.
 
 pub mod admin;
 pub mod args;
+pub mod comparison;
 pub mod launcher;
+pub mod learned;
 pub mod propagation;
 
 pub use args::DemoArgs;

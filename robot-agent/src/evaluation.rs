@@ -73,8 +73,17 @@ pub fn evaluate_policy(
     policy: &mut GreedyPolicy,
     seeds: &[u64],
 ) -> Evaluation {
+    Evaluation::of(&policy_runs(task, policy, seeds))
+}
+
+/// The episodes of [`evaluate_policy`], one per start seed in order (for paired comparisons).
+pub fn policy_runs(
+    task: &mut dyn Task,
+    policy: &mut GreedyPolicy,
+    seeds: &[u64],
+) -> Vec<EpisodeRun> {
     let mut unused = ChaCha8Rng::seed_from_u64(0);
-    let runs: Vec<EpisodeRun> = seeds
+    seeds
         .iter()
         .map(|&s| {
             let mut controller = Controller::Policy {
@@ -84,15 +93,18 @@ pub fn evaluate_policy(
             };
             run_episode(task, s, &mut controller, false).run
         })
-        .collect();
-    Evaluation::of(&runs)
+        .collect()
 }
 
 /// Runs the task's hand-coded baseline from every start seed.
 pub fn evaluate_hand_coded(task: &mut dyn Task, seeds: &[u64]) -> Evaluation {
-    let runs: Vec<EpisodeRun> = seeds
+    Evaluation::of(&hand_coded_runs(task, seeds))
+}
+
+/// The episodes of [`evaluate_hand_coded`], one per start seed in order.
+pub fn hand_coded_runs(task: &mut dyn Task, seeds: &[u64]) -> Vec<EpisodeRun> {
+    seeds
         .iter()
         .map(|&s| runner::hand_coded(task, s, false))
-        .collect();
-    Evaluation::of(&runs)
+        .collect()
 }

@@ -1,3 +1,17 @@
-fn main() -> anyhow::Result<()> {
-    robot_agent::cli::main()
+use std::process::ExitCode;
+
+/// One line per failure (the error and its causes), or the full error with its backtrace when
+/// `RUST_BACKTRACE` is set.
+fn main() -> ExitCode {
+    match robot_agent::cli::main() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            if std::env::var_os("RUST_BACKTRACE").is_some_and(|v| v != "0") {
+                eprintln!("robot-agent: {e:?}");
+            } else {
+                eprintln!("robot-agent: {}", format!("{e:#}").replace('\n', " "));
+            }
+            ExitCode::FAILURE
+        }
+    }
 }

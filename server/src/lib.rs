@@ -7,7 +7,7 @@
 //! and the tests start the same application in-process.
 //!
 //! Layout:
-//! - [`settings`]: the configuration; [`error`]: the one API error type and its JSON envelope.
+//! - [`settings`]: the configuration; [`cli`]: how the command lines report a failure; [`error`]: the one API error type and its JSON envelope.
 //! - [`api`]: the routes, one module per resource; [`wire`]: their JSON types.
 //! - [`auth`]: bearer tokens (SHA-256 digests, constant-time) and per-token rate limits.
 //! - [`state`]: the handlers' shared state and access checks.
@@ -19,6 +19,7 @@
 
 pub mod api;
 pub mod auth;
+pub mod cli;
 pub mod db;
 pub mod error;
 pub mod hub;
@@ -62,9 +63,14 @@ impl Application {
             database = %settings.database.display(),
             "store open (WAL, synchronous=FULL)"
         );
-        let listener = TcpListener::bind(settings.bind)
-            .await
-            .with_context(|| format!("binding {}", settings.bind))?;
+        let listener = match TcpListener::bind(settings.bind).await {
+            Ok(listener) => listener,
+            Err(e) if e.kind() == std::io::ErrorKind::AddrInUse => anyhow::bail!(
+                "{} is already in use (another qbatch-server or demo?): pass --bind 127.0.0.1:0 for any free port, or --bind with another port",
+                settings.bind
+            ),
+            Err(e) => return Err(e).with_context(|| format!("binding {}", settings.bind)),
+        };
         let hub = hub::Hub::new();
         let writer_stop = CancellationToken::new();
         let (writer, writer_task) = writer::Writer::start_with_faults(

@@ -2,6 +2,7 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::process::ExitCode;
 
 use clap::Parser;
 use server::{Application, Settings};
@@ -19,9 +20,10 @@ struct Args {
     /// The admin token (creating runs); generated and printed once when absent.
     #[arg(long, env = "QBATCH_ADMIN_TOKEN", hide_env_values = true)]
     admin_token: Option<String>,
-    /// The dashboard's static files.
-    #[arg(long, env = "QBATCH_WEB_DIR", default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../web"))]
-    web_dir: PathBuf,
+    /// Serve the dashboard from this folder instead of the copy built into the binary (for
+    /// working on `web/` without rebuilding).
+    #[arg(long, env = "QBATCH_WEB_DIR")]
+    web_dir: Option<PathBuf>,
     /// Threads each fit may use.
     #[arg(long, env = "QBATCH_FIT_THREADS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=256))]
     fit_threads: u16,
@@ -48,8 +50,17 @@ struct Args {
     max_db_pages: Option<u64>,
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
+fn main() -> ExitCode {
+    let result = tokio::runtime::Runtime::new()
+        .map_err(anyhow::Error::from)
+        .and_then(|runtime| runtime.block_on(serve()));
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => server::cli::fail("qbatch-server", &e),
+    }
+}
+
+async fn serve() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

@@ -14,8 +14,9 @@ pub struct Settings {
     pub bind: SocketAddr,
     /// The admin token (creating runs). Kept only as a digest once the server is built.
     pub admin_token: String,
-    /// The dashboard's static files (`index.html` and assets).
-    pub web_dir: PathBuf,
+    /// A folder to serve the dashboard's files from instead of the copy embedded in the binary
+    /// (for working on the dashboard without rebuilding); `None`: the embedded files.
+    pub web_dir: Option<PathBuf>,
     /// Threads each fit may use for its batched passes; at least 1.
     pub fit_threads: usize,
     /// Fits that may run at the same time (across runs); at least 1.
@@ -200,7 +201,7 @@ impl Settings {
             database: database.into(),
             bind: SocketAddr::from(([127, 0, 0, 1], 0)),
             admin_token: String::new(),
-            web_dir: PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../web")),
+            web_dir: None,
             fit_threads: 1,
             max_concurrent_fits: 1,
             trainer_enabled: true,

@@ -19,7 +19,7 @@ use std::time::{Duration, Instant, SystemTime};
 const SERVER_START: Duration = Duration::from_secs(60);
 /// How long the whole browser test may take.
 const BROWSER_TEST: Duration = Duration::from_secs(240);
-const SETUP_HINT: &str = "run scripts/setup-browser-tests (or set QBATCH_SKIP_BROWSER_TESTS=1 to skip the browser tests on purpose)";
+const SETUP_HINT: &str = "run scripts/test, which installs them (or scripts/setup-browser-tests alone; or set QBATCH_SKIP_BROWSER_TESTS=1 to skip the browser tests on purpose)";
 
 /// The repository's root directory.
 fn repo_root() -> PathBuf {

@@ -3,7 +3,8 @@
 /**
  * Creates an element: `h('a', {href: '#/', class: 'x'}, 'text', child)`. Attributes whose value
  * is null, undefined or false are left out; `on*` function attributes become listeners; `dataset`
- * takes an object. Children may be strings, numbers, nodes, arrays or null.
+ * takes an object; `style` is set through the CSSOM (the page's CSP allows no style attributes).
+ * Children may be strings, numbers, nodes, arrays or null.
  */
 export function h(tag, attrs = {}, ...children) {
   const el = document.createElement(tag);
@@ -13,6 +14,9 @@ export function h(tag, attrs = {}, ...children) {
       el.addEventListener(key.slice(2).toLowerCase(), value);
     } else if (key === 'dataset') {
       Object.assign(el.dataset, value);
+    } else if (key === 'style') {
+      // Through the CSSOM: the server's Content-Security-Policy refuses style attributes.
+      el.style.cssText = String(value);
     } else if (value === true) {
       el.setAttribute(key, '');
     } else {

@@ -104,6 +104,23 @@ fn append_recorded_log(data_dir: &Path, id: uuid::Uuid) -> std::io::Result<()> {
     f.write_all(format!("{id}\n").as_bytes())
 }
 
+/// Creates the data directory when missing and checks it takes files, so a wrong `--data-dir`
+/// is refused at once with the fix, before anything is recorded.
+pub fn prepare_data_dir(dir: &Path) -> anyhow::Result<()> {
+    let check = || -> std::io::Result<()> {
+        std::fs::create_dir_all(dir)?;
+        let probe = dir.join(".write-check");
+        std::fs::write(&probe, b"")?;
+        std::fs::remove_file(probe)
+    };
+    check().map_err(|e| {
+        anyhow::anyhow!(
+            "cannot use {} as the agent's data directory ({e}): pass --data-dir with a directory this user can write (it is created when missing)",
+            dir.display()
+        )
+    })
+}
+
 /// Runs the agent until `shutdown`, `--episodes` or `--duration`; then sends the backlog (up
 /// to `--drain-timeout`) and returns the final statistics. `robot` defaults to the simulated
 /// task of the run.
@@ -114,8 +131,7 @@ pub async fn run(
 ) -> anyhow::Result<StatsReport> {
     args.validate()?;
     let started = Instant::now();
-    std::fs::create_dir_all(&args.data_dir)
-        .with_context(|| format!("creating {}", args.data_dir.display()))?;
+    prepare_data_dir(&args.data_dir)?;
     let name = agent_name(&args)?;
     let (outbox, recovery) = Outbox::open(&args.data_dir)
         .with_context(|| format!("opening the outbox in {}", args.data_dir.display()))?;

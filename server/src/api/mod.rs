@@ -10,7 +10,7 @@
 //! | `GET /api/runs/{id}/metrics` | [`metrics`] | open reads |
 //! | `GET /api/events` | [`events`] | open reads |
 //! | `GET /api/openapi.json` | [`openapi`] | open |
-//! | everything else | the dashboard's static files | open |
+//! | everything else | [`web`]: the dashboard's files (embedded, or `--web-dir`) | open |
 
 pub mod episodes;
 pub mod events;
@@ -19,11 +19,11 @@ pub mod metrics;
 pub mod openapi;
 pub mod policies;
 pub mod runs;
+pub mod web;
 pub mod ws;
 
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
-use tower_http::services::{ServeDir, ServeFile};
 use tower_http::trace::TraceLayer;
 
 use crate::error::ApiError;
@@ -31,8 +31,6 @@ use crate::state::AppState;
 
 /// The whole application router.
 pub fn router(state: AppState) -> Router {
-    let web = &state.settings.web_dir;
-    let statics = ServeDir::new(web).fallback(ServeFile::new(web.join("index.html")));
     let api = Router::new()
         .merge(runs::router())
         .merge(episodes::router())
@@ -46,7 +44,7 @@ pub fn router(state: AppState) -> Router {
     Router::new()
         .merge(health::router())
         .nest("/api", api)
-        .fallback_service(statics)
+        .fallback(web::serve)
         .layer(DefaultBodyLimit::max(body_limit))
         .layer(TraceLayer::new_for_http())
         .with_state(state)

@@ -72,8 +72,14 @@ fn options(path: &Path) -> anyhow::Result<SqliteConnectOptions> {
 
 /// Opens (creating if needed) and migrates the database, then opens the readers.
 ///
+/// An existing file is first checked, read-only, to be a qbatch database this build can use
+/// ([`check_is_ours`]), so another program's database is never migrated or switched to WAL.
+///
 /// `max_pages` caps the file size (SQLite `max_page_count`), to test a full disk.
 pub async fn open(path: &Path, max_pages: Option<u64>) -> anyhow::Result<Store> {
+    if path.exists() {
+        check_is_ours(path).await?;
+    }
     let mut writer = options(path)?
         .create_if_missing(true)
         .connect()
@@ -108,6 +114,62 @@ pub async fn open(path: &Path, max_pages: Option<u64>) -> anyhow::Result<Store> 
         readers,
         sqlite_version,
     })
+}
+
+/// The version of the first migration: every qbatch database has it applied.
+fn first_migration() -> i64 {
+    MIGRATOR.iter().map(|m| m.version).min().unwrap_or(0)
+}
+
+/// Refuses, with a message that says what to do, an existing file that is not an SQLite
+/// database, an SQLite database of another program, or a qbatch database with migrations newer
+/// than this build knows. Opens the file read-only and changes nothing.
+pub async fn check_is_ours(path: &Path) -> anyhow::Result<()> {
+    let shown = path.display();
+    let fix = "pass --db with a new file name or an existing qbatch database";
+    let mut probe = SqliteConnectOptions::new()
+        .filename(path)
+        .read_only(true)
+        .disable_statement_logging()
+        .connect()
+        .await
+        .with_context(|| format!("opening {shown}"))?;
+    let tables: Result<Vec<String>, sqlx::Error> = sqlx::query_scalar(
+        "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%'",
+    )
+    .fetch_all(&mut probe)
+    .await;
+    let tables = match tables {
+        Ok(t) => t,
+        Err(sqlx::Error::Database(e)) if e.code().as_deref() == Some("26") => {
+            anyhow::bail!("{shown} is not a qbatch database (not an SQLite file at all); {fix}")
+        }
+        Err(e) => return Err(e).with_context(|| format!("reading {shown}")),
+    };
+    if tables.is_empty() {
+        return Ok(());
+    }
+    let applied: Vec<i64> = if tables.iter().any(|t| t == "_sqlx_migrations") {
+        sqlx::query_scalar("SELECT version FROM _sqlx_migrations WHERE success")
+            .fetch_all(&mut probe)
+            .await
+            .with_context(|| format!("reading the schema version of {shown}"))?
+    } else {
+        Vec::new()
+    };
+    probe.close().await.ok();
+    if !applied.contains(&first_migration()) {
+        anyhow::bail!(
+            "{shown} is an SQLite database of another program, not a qbatch database (it has tables but not qbatch's schema); {fix}"
+        );
+    }
+    let known = MIGRATOR.iter().map(|m| m.version).max().unwrap_or(0);
+    if let Some(newer) = applied.iter().copied().filter(|v| *v > known).max() {
+        anyhow::bail!(
+            "{shown} was written by a newer qbatch (schema version {newer}; this build knows up to {known}): run a newer qbatch-server on it, or pass --db with another file"
+        );
+    }
+    Ok(())
 }
 
 /// The pragmas that matter for durability, as the connection reports them.

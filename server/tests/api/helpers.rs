@@ -92,7 +92,7 @@ impl TestApp {
     async fn start(dir: TempDir, configure: fn(&mut Settings)) -> Self {
         let mut settings = Settings::for_database(Self::database(&dir));
         settings.admin_token = ADMIN.into();
-        settings.web_dir = dir.path().join("web");
+        settings.web_dir = Some(dir.path().join("web"));
         configure(&mut settings);
         let app = Application::build(settings)
             .await
