@@ -194,3 +194,47 @@ async fn run_spec(http: &reqwest::Client, base: &str, run_id: &str) -> anyhow::R
     let summary = crate::admin::summary(http, base, run_id).await?;
     serde_json::from_value(summary.spec).context("the run's spec")
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use robot_agent::tasks::EpisodeMeasures;
+
+    fn runs(successes: usize, cost: f32) -> Vec<EpisodeRun> {
+        (0..10)
+            .map(|i| EpisodeRun {
+                costs: vec![cost; 20],
+                terminal: false,
+                measures: EpisodeMeasures {
+                    success: i < successes,
+                    values: Vec::new(),
+                },
+                trace: Vec::new(),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_report_gives_every_controllers_figures_and_the_verdicts() {
+        let hand = runs(5, 0.02);
+        let learned = Learned {
+            deployed: Comparison::of(9, &runs(10, 0.01), &hand),
+            best: Some(Comparison::of(4, &runs(2, 0.03), &hand)),
+        };
+        let report = learned.report().join("\n");
+        for figure in [
+            "(10 fresh starts, the same for every controller)",
+            "robots' policy v9      success 100.0 %, cost per cycle 0.0100",
+            "best policy v4         success  20.0 %, cost per cycle 0.0300",
+            "hand-coded controller  success  50.0 %, cost per cycle 0.0200",
+            "verdict: v9 is better than the hand-coded controller: success +50.0 points",
+            "best:    v4 is worse than the hand-coded controller: success -30.0 points",
+        ] {
+            assert!(report.contains(figure), "{figure:?} in\n{report}");
+        }
+        assert_eq!(
+            learned.short(),
+            "robots run v9 100 % 0.0100/cycle, best v4 20 % 0.0300/cycle, hand-coded 50 % 0.0200/cycle (10 starts): better"
+        );
+    }
+}
