@@ -26,8 +26,10 @@ pub struct SuccessorValues {
     values: Vec<f32>,
     /// An ensemble's per-action sums of Q̂ over the members, `actions × states` (empty until needed).
     sums: Vec<f32>,
-    /// One member's Q̂ of one action per packed state.
-    single: Vec<f32>,
+    /// The members evaluated by the last loop: their parameters and their Q̂ per action and
+    /// packed state (`actions × states`). The states never change within a phase and a rolling
+    /// ensemble replaces one member a loop, so the others' values are reused, not recomputed.
+    evaluated: Vec<(Vec<f32>, Vec<f32>)>,
     /// One episode's `V(s_{j+1})`, with 0 for a terminal last state.
     next: Vec<f32>,
     /// Stored transitions.
@@ -66,7 +68,7 @@ impl SuccessorValues {
             actions,
             values: vec![0.0; count],
             sums: Vec::new(),
-            single: Vec::new(),
+            evaluated: Vec::new(),
             next: Vec::with_capacity(longest),
             transitions: episodes.iter().map(Episode::len).sum(),
         }
@@ -131,27 +133,41 @@ impl SuccessorValues {
 
 impl SuccessorValues {
     /// `V(s') = min_b mean_m Q̂_m(s', b)`: each member's Q̂ of one action at a time (the
-    /// kernel's minimum over a single action is that action's value), summed per action in
-    /// member order, then the least sum divided by the number of members.
+    /// kernel's minimum over a single action is that action's value; a member the last loop
+    /// evaluated keeps its values), summed per action in member order, then the least sum
+    /// divided by the number of members.
     fn ensemble_values(&mut self, kernel: &mut TrainKernel, q: &QFunction) {
         let count = self.values.len();
         let features = kernel.input_dim() - self.states.dim();
         let action_count = self.actions.len() / features;
         self.sums.clear();
         self.sums.resize(action_count * count, 0.0);
-        self.single.resize(count, 0.0);
+        let mut evaluated = Vec::with_capacity(q.len());
         for member in q.members() {
-            for (action, sums) in self
-                .actions
-                .chunks_exact(features)
-                .zip(self.sums.chunks_exact_mut(count))
-            {
-                kernel.min_over_actions(member.params(), &self.states, action, &mut self.single);
-                for (sum, v) in sums.iter_mut().zip(&self.single) {
-                    *sum += v;
+            let known = self
+                .evaluated
+                .iter()
+                .position(|(p, _)| p == member.params());
+            let values = match known {
+                Some(i) => self.evaluated.swap_remove(i),
+                None => {
+                    let mut values = vec![0.0; action_count * count];
+                    for (action, out) in self
+                        .actions
+                        .chunks_exact(features)
+                        .zip(values.chunks_exact_mut(count))
+                    {
+                        kernel.min_over_actions(member.params(), &self.states, action, out);
+                    }
+                    (member.params().to_vec(), values)
                 }
+            };
+            for (sum, v) in self.sums.iter_mut().zip(&values.1) {
+                *sum += v;
             }
+            evaluated.push(values);
         }
+        self.evaluated = evaluated;
         let members = q.len() as f32;
         for (i, value) in self.values.iter_mut().enumerate() {
             let least = (0..action_count)
@@ -271,5 +287,40 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn reused_member_values_give_the_same_targets_as_evaluating_every_member() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let spec = presets::dribble();
+        let eps = episodes(&spec, &mut rng);
+        let scaling = InputScaling::for_spec(&spec);
+        let nets: Vec<Mlp> = (0..4)
+            .map(|_| {
+                Mlp::random(
+                    spec.layer_sizes(),
+                    network_activations(&spec),
+                    1.0,
+                    &mut rng,
+                )
+            })
+            .collect();
+        let before = QFunction::new(nets[..3].to_vec()).unwrap();
+        let after = QFunction::new(nets[1..].to_vec()).unwrap();
+        let mut kernel = TrainKernel::new(&spec.layer_sizes(), &network_activations(&spec), 1);
+        let rule = UpdateRule::QBatch;
+        let mut rolling = SuccessorValues::new(&spec, &scaling, &eps);
+        let mut out = vec![0.0; rolling.transitions()];
+        rolling.targets(&mut kernel, &before, rule, spec.gamma, &eps, &mut out);
+        rolling.targets(&mut kernel, &after, rule, spec.gamma, &eps, &mut out);
+        let mut fresh = SuccessorValues::new(&spec, &scaling, &eps);
+        let mut expected = vec![0.0; fresh.transitions()];
+        fresh.targets(&mut kernel, &after, rule, spec.gamma, &eps, &mut expected);
+        assert_eq!(out, expected, "bit for bit");
+        assert_eq!(
+            rolling.evaluated.len(),
+            3,
+            "only the current members are kept"
+        );
     }
 }
