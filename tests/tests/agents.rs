@@ -241,7 +241,9 @@ fn stop_agents(agents: &mut [Agent], limit: Duration) {
 fn evaluate(bytes: &[u8], seeds: &[u64]) -> f64 {
     let doc = PolicyDocument::decode(bytes).expect("the server serves valid documents");
     let mut task = robot_agent::tasks::by_name("rotate").expect("the rotate task");
-    doc.verify(task.spec(), None).expect("a rotate policy");
+    // The run trains in the default regime: its documents hold the ensemble's networks.
+    let spec = qbatch_core::presets::by_name("rotate").expect("the rotate preset");
+    doc.verify(&spec, None).expect("a rotate policy");
     let mut policy = GreedyPolicy::from_document(&doc).expect("a policy");
     robot_agent::evaluation::evaluate_policy(task.as_mut(), &mut policy, seeds).success_rate
 }
