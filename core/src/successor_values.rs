@@ -170,9 +170,18 @@ impl SuccessorValues {
         self.evaluated = evaluated;
         let members = q.len() as f32;
         for (i, value) in self.values.iter_mut().enumerate() {
-            let least = (0..action_count)
-                .map(|a| self.sums[a * count + i])
-                .fold(f32::INFINITY, f32::min);
+            // A NaN is kept, not skipped as `f32::min` would: a broken member must show up
+            // in the targets, where the fit's divergence check catches it.
+            let least = (0..action_count).map(|a| self.sums[a * count + i]).fold(
+                f32::INFINITY,
+                |least, q| {
+                    if q.is_nan() || least.is_nan() {
+                        f32::NAN
+                    } else {
+                        least.min(q)
+                    }
+                },
+            );
             *value = least / members;
         }
     }

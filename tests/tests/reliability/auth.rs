@@ -37,7 +37,7 @@ fn expected(method: &str, path: &str) -> Option<[u16; 6]> {
             | "/api/runs/{id}/policies"
             | "/api/runs/{id}/policies/{version}",
         ) => OPEN,
-        ("get", "/api/runs/{id}/metrics") => OPEN,
+        ("get", "/api/runs/{id}/metrics" | "/api/runs/{id}/versions") => OPEN,
         ("post", "/api/runs") => ADMIN_ONLY_CREATE,
         ("post", "/api/runs/{id}/token") => ADMIN_ONLY,
         ("post", "/api/runs/{id}/episodes") => AGENT_ONLY,

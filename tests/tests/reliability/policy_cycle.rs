@@ -13,7 +13,7 @@
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use qbatch_core::{PolicyDocument, presets};
+use qbatch_core::PolicyDocument;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::Value;
@@ -170,7 +170,10 @@ async fn the_agent_refuses_a_stream_of_bad_policies_and_keeps_its_33_ms_cycle_on
         .await
         .expect("a body")
         .to_vec();
-    let spec = presets::rotate();
+    // The documents are for the run's own spec (the default preset's ensemble).
+    let summary: serde_json::Value = serde_json::from_slice(&run_json).expect("a run summary");
+    let spec: qbatch_core::TaskSpec =
+        serde_json::from_value(summary["spec"].clone()).expect("the run's spec");
     let v1 = policy_verifier::document(&spec, 1, &mut rng);
     let good = policy_verifier::encode(&v1);
     let mutator = Mutator::new(&spec, v1.clone(), &mut rng);
