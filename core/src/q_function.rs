@@ -33,9 +33,9 @@ impl QFunction {
         &self.members[0]
     }
 
-    /// The first member, to change its parameters (its shape stays).
-    pub fn first_mut(&mut self) -> &mut Mlp {
-        &mut self.members[0]
+    /// Every member's flat parameter vector, to change (the shapes stay).
+    pub fn params_mut(&mut self) -> impl Iterator<Item = &mut [f32]> {
+        self.members.iter_mut().map(Mlp::params_mut)
     }
 
     /// The number of members (1 for a single network).

@@ -232,7 +232,7 @@ impl Trainer {
                 Some(doc) => doc.q_function(),
                 None => learner.fresh_network(&mut rng),
             };
-            poison_start(start.first_mut(), fault);
+            poison_start(&mut start, fault);
             learner.run_phase(&stored, &start, &mut rng, &|| cancel.is_cancelled())
         })
         .await
@@ -244,7 +244,7 @@ impl Trainer {
         }
         let mut network = outcome.network;
         if fault == Some(TrainerFaultKind::NanWeight)
-            && let Some(w) = network.first_mut().params_mut().first_mut()
+            && let Some(w) = network.params_mut().next().and_then(|p| p.first_mut())
         {
             *w = f32::NAN;
         }
@@ -330,18 +330,22 @@ fn poison_spec(spec: &mut qbatch_core::TaskSpec, fault: Option<TrainerFaultKind>
     }
 }
 
-/// `trainer-inf-gradient`: +∞ on the first output-layer weight of the phase's starting network,
-/// so the output saturates (the loss stays finite) and the back-propagated gradient is not
-/// finite; the fit's own gradient check stops it. Reaches the fit only with warm starts.
-fn poison_start(start: &mut qbatch_core::Mlp, fault: Option<TrainerFaultKind>) {
-    let sizes = start.sizes().to_vec();
-    let params = start.params_mut();
+/// `trainer-inf-gradient`: +∞ on the first output-layer weight of every network of the phase's
+/// starting Q-function, so the output saturates (the loss stays finite) and the
+/// back-propagated gradient is not finite; the fit's own gradient check stops it. Reaches the
+/// fit only with warm starts.
+fn poison_start(start: &mut qbatch_core::QFunction, fault: Option<TrainerFaultKind>) {
+    let sizes = start.first().sizes().to_vec();
     match fault {
         Some(TrainerFaultKind::InfGradient) => {
-            if let Some(output) = qbatch_core::mlp::layer_shapes(&sizes).last()
-                && let Some(w) = params.get_mut(output.weights)
-            {
-                *w = f32::INFINITY;
+            // Every member, so whichever one a warm fit continues from carries it.
+            let output = qbatch_core::mlp::layer_shapes(&sizes)
+                .last()
+                .map(|s| s.weights);
+            for params in start.params_mut() {
+                if let Some(w) = output.and_then(|i| params.get_mut(i)) {
+                    *w = f32::INFINITY;
+                }
             }
         }
         Some(TrainerFaultKind::NanWeight | TrainerFaultKind::NanLoss) | None => {}
@@ -377,7 +381,7 @@ mod tests {
             .collect();
         let mut learner = FittedQ::new(&spec, FitOptions { threads: 1 });
         let mut start = learner.fresh_network(&mut rng);
-        poison_start(start.first_mut(), fault);
+        poison_start(&mut start, fault);
         learner.run_phase(&episodes, &start, &mut rng, &|| false)
     }
 
