@@ -334,41 +334,25 @@ mod tests {
 
         // The reference: targets from the start's mean Q̂ one state at a time, then three
         // fresh networks drawn in order from the same generator, each fitted on its own.
+        let range = spec.target_range.unwrap();
+        let targets: Vec<f32> = crate::successor_values::tests::reference_targets(
+            &spec,
+            &start,
+            spec.rule,
+            spec.step_discount(),
+            &episodes,
+        )
+        .iter()
+        .map(|t| t.clamp(range.low, range.high))
+        .collect();
         let scaling = InputScaling::for_spec(&spec);
         let mut row = vec![0.0; spec.input_dim()];
         let mut inputs = Vec::new();
-        let mut targets = Vec::new();
         for episode in &episodes {
-            let t = episode.len();
-            let next: Vec<f32> = (1..=t)
-                .map(|j| {
-                    if j == t && episode.terminal() {
-                        return 0.0;
-                    }
-                    spec.actions
-                        .iter()
-                        .map(|a| {
-                            scaling.write(episode.state(j), a, &mut row);
-                            start.output(&row)
-                        })
-                        .fold(f32::INFINITY, f32::min)
-                })
-                .collect();
-            let mut out = vec![0.0; t];
-            crate::targets::episode_targets(
-                spec.rule,
-                spec.step_discount(),
-                episode.costs(),
-                &next,
-                episode.terminal(),
-                &mut out,
-            );
             for (j, &a) in episode.actions().iter().enumerate() {
                 scaling.write(episode.state(j), &spec.actions[a as usize], &mut row);
                 inputs.extend_from_slice(&row);
             }
-            let range = spec.target_range.unwrap();
-            targets.extend(out.iter().map(|t| t.clamp(range.low, range.high)));
         }
         let patterns = PackedPatterns::new(spec.input_dim(), &inputs, &targets);
         let mut kernel = TrainKernel::new(&spec.layer_sizes(), &network_activations(&spec), 1);

@@ -188,7 +188,7 @@ impl SuccessorValues {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::fitted_q::network_activations;
     use crate::mlp::Mlp;
@@ -217,11 +217,12 @@ mod tests {
 
     /// The straightforward version: every (successor state, action) through
     /// [`QFunction::output`] (the members' mean) one at a time, the minimum, then
-    /// [`episode_targets`].
-    fn reference_targets(
+    /// [`episode_targets`] with discount `gamma`.
+    pub(crate) fn reference_targets(
         spec: &TaskSpec,
         network: &QFunction,
         rule: UpdateRule,
+        gamma: f32,
         episodes: &[Episode],
     ) -> Vec<f32> {
         let scaling = InputScaling::for_spec(spec);
@@ -246,7 +247,7 @@ mod tests {
             let mut out = vec![0.0; t];
             episode_targets(
                 rule,
-                spec.gamma,
+                gamma,
                 episode.costs(),
                 &next,
                 episode.terminal(),
@@ -283,7 +284,7 @@ mod tests {
                     for rule in [UpdateRule::QLearning, UpdateRule::QBatch] {
                         let mut fast = vec![0.0; values.transitions()];
                         values.targets(&mut kernel, network, rule, spec.gamma, &eps, &mut fast);
-                        let slow = reference_targets(&spec, network, rule, &eps);
+                        let slow = reference_targets(&spec, network, rule, spec.gamma, &eps);
                         for (k, (f, r)) in fast.iter().zip(&slow).enumerate() {
                             assert!(
                                 (f - r).abs() < 1e-5,
