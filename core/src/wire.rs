@@ -10,11 +10,13 @@
 //! - [`runs`]: creating, listing and showing runs.
 //! - [`episodes`]: whole-episode uploads and their answers, episode listings and details.
 //! - [`policies`]: the listing of a run's policy versions.
+//! - [`deployment`]: champion, challenger and pin, each agent's assignment, deployment events.
 //! - [`metrics`]: the learning curve; [`versions`]: each version measured per purpose.
 //! - [`events`]: the Server-Sent Events.
 //! - [`ws`]: the WebSocket messages of both directions.
 //! - [`errors`]: the error envelope of every refusal and which of its kinds are transient.
 
+pub mod deployment;
 pub mod episodes;
 pub mod errors;
 pub mod events;
@@ -25,6 +27,11 @@ pub mod runs;
 pub mod versions;
 pub mod ws;
 
+pub use deployment::{
+    Assignment, AssignmentAnswer, BaselineComparison, Deployment, DeploymentConfig,
+    DeploymentEvent, DeploymentEventList, DeploymentStatus, EventKind, Interval, PinRequest, Role,
+    Serving, assign,
+};
 pub use episodes::{
     EpisodeDetail, EpisodeList, EpisodeStatus, EpisodeSummary, EpisodeUpload, Purpose,
     UploadRequest, UploadResult,

@@ -2,6 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::{DeploymentConfig, DeploymentStatus};
 use crate::TaskSpec;
 
 /// `POST /api/runs`: a built-in task with overrides, or a full spec.
@@ -25,6 +26,8 @@ pub struct CreateRun {
     pub spec: Option<serde_json::Value>,
     /// The trainer's RNG seed (default: random, and recorded).
     pub seed: Option<u64>,
+    /// Which version the robots run (default: the champion, with the default shares).
+    pub deployment: Option<DeploymentConfig>,
     /// Overrides of top-level spec fields (`episodes_per_phase`, `loops`, `epochs`, ...).
     #[serde(flatten)]
     #[cfg_attr(feature = "openapi", schema(value_type = Object))]
@@ -84,6 +87,12 @@ pub struct RunSummary {
     pub best_version: Option<u64>,
     /// The trainer's state.
     pub trainer: TrainerStatus,
+    /// The version deployed to the robots (the champion, or the pinned version).
+    #[serde(default)]
+    pub deployed_version: Option<u64>,
+    /// Champion, challenger, pin, settings, and the champion against the baseline.
+    #[serde(default)]
+    pub deployment: Option<DeploymentStatus>,
 }
 
 /// `GET /api/runs`.

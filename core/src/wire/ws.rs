@@ -122,6 +122,14 @@ pub enum ServerMessage {
         /// Its content hash.
         content_hash: String,
     },
+    /// The run's deployment, after `welcome` and whenever it changes: the agent's next
+    /// episode runs [`super::assign`]`(deployment, slot, its episode counter)`.
+    Deployment {
+        /// This agent's slot.
+        slot: u32,
+        /// The deployment now.
+        deployment: super::Deployment,
+    },
     /// A message was refused (with its `seq`, if it had one) or the session ends.
     Error {
         /// The refused message's sequence number.

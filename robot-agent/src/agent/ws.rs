@@ -293,6 +293,7 @@ where
                 ServerMessage::Welcome { .. } => {
                     return Err(SessionError::Refused("a second welcome".into()));
                 }
+                ServerMessage::Deployment { .. } => {}
             },
         }
     }

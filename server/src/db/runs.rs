@@ -233,5 +233,7 @@ pub async fn summary(conn: &mut SqliteConnection, id: &str) -> anyhow::Result<Op
             state: run.trainer_state,
             detail: run.trainer_detail,
         },
+        deployed_version: None,
+        deployment: None,
     }))
 }
