@@ -224,6 +224,7 @@ async fn write(
         spec: spec.clone(),
         seed,
         token_digest: [0; 32],
+        deployment: Default::default(),
     };
     runs::insert(&mut store.writer, &run).await?;
     let mut tx = store.writer.begin().await?;

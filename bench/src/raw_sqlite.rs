@@ -49,6 +49,7 @@ pub async fn insert(
         spec,
         seed: 1,
         token_digest: rand::random(),
+        deployment: Default::default(),
     };
     server::db::runs::insert(&mut *conn, &run).await?;
     // The blobs the server would store, packed once (the raw figure is SQLite's own cost).

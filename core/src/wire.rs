@@ -28,7 +28,7 @@ pub mod versions;
 pub mod ws;
 
 pub use deployment::{
-    Assignment, AssignmentAnswer, BaselineComparison, Deployment, DeploymentConfig,
+    AgentActivity, Assignment, AssignmentAnswer, BaselineComparison, Deployment, DeploymentConfig,
     DeploymentEvent, DeploymentEventList, DeploymentStatus, EventKind, Interval, PinRequest, Role,
     Serving, assign,
 };

@@ -12,7 +12,7 @@ use sqlx::SqlitePool;
 use tokio::sync::{Notify, broadcast};
 use tokio_util::sync::CancellationToken;
 
-use crate::wire::{MetricEvent, PolicyEvent, RunSummary};
+use crate::wire::{DeploymentEvent, MetricEvent, PolicyEvent, RunSummary};
 
 /// How often dirty runs' summaries are sent (so at most ~4 per second per run).
 pub const RUN_EVENT_PERIOD: Duration = Duration::from_millis(250);
@@ -26,6 +26,8 @@ pub enum ServerEvent {
     Metric(Box<MetricEvent>),
     /// A policy version was published.
     Policy(PolicyEvent),
+    /// A run's deployment changed (trial, promotion, retirement, pin, unpin, rollback).
+    Deployment(Box<DeploymentEvent>),
 }
 
 impl ServerEvent {
@@ -35,6 +37,7 @@ impl ServerEvent {
             Self::Run(_) => "run",
             Self::Metric(_) => "metric",
             Self::Policy(_) => "policy",
+            Self::Deployment(_) => "deployment",
         }
     }
 
@@ -44,6 +47,7 @@ impl ServerEvent {
             Self::Run(r) => serde_json::to_string(r),
             Self::Metric(m) => serde_json::to_string(m),
             Self::Policy(p) => serde_json::to_string(p),
+            Self::Deployment(d) => serde_json::to_string(d),
         };
         json.unwrap_or_else(|_| "{}".into())
     }
@@ -59,6 +63,7 @@ struct Inner {
     events: broadcast::Sender<ServerEvent>,
     // std Mutex: held only to insert or drain, never across an await.
     dirty: Mutex<HashSet<String>>,
+    reviews: Mutex<HashSet<String>>,
     wakes: Mutex<HashMap<String, Arc<Notify>>>,
 }
 
@@ -75,6 +80,7 @@ impl Hub {
             inner: Arc::new(Inner {
                 events: broadcast::channel(1024).0,
                 dirty: Mutex::new(HashSet::new()),
+                reviews: Mutex::new(HashSet::new()),
                 wakes: Mutex::new(HashMap::new()),
             }),
         }
@@ -90,10 +96,26 @@ impl Hub {
         let _ = self.inner.events.send(event);
     }
 
-    /// Marks a run's summary as changed.
+    /// Marks a run's summary as changed, and its deployment for review.
     pub fn run_changed(&self, run_id: &str) {
         if let Ok(mut d) = self.inner.dirty.lock() {
             d.insert(run_id.to_string());
+        }
+        self.review(run_id);
+    }
+
+    /// Marks a run's deployment for the referee's next review.
+    pub fn review(&self, run_id: &str) {
+        if let Ok(mut r) = self.inner.reviews.lock() {
+            r.insert(run_id.to_string());
+        }
+    }
+
+    /// The runs marked for review since the last call.
+    pub fn take_reviews(&self) -> Vec<String> {
+        match self.inner.reviews.lock() {
+            Ok(mut r) => r.drain().collect(),
+            Err(_) => Vec::new(),
         }
     }
 

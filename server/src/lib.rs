@@ -111,7 +111,14 @@ impl Application {
         );
         for id in db::runs::ids(&state.readers).await? {
             state.trainer.start_job(&id);
+            state.hub.review(&id);
         }
+        tokio::spawn(deployment::referee::run(
+            state.readers.clone(),
+            state.writer.clone(),
+            state.hub.clone(),
+            state.cancel.clone(),
+        ));
         tokio::spawn(
             state
                 .hub

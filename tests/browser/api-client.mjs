@@ -107,8 +107,8 @@ export class Api {
   }
 
   /** Creates a run from a full spec; returns `{id, agent_token, run}`. */
-  async createRun(name, spec, seed = 1) {
-    const created = await this.request('POST', '/api/runs', { token: this.adminToken, body: { name, spec, seed } });
+  async createRun(name, spec, seed = 1, deployment = undefined) {
+    const created = await this.request('POST', '/api/runs', { token: this.adminToken, body: { name, spec, seed, deployment } });
     if (!created?.id || !created?.agent_token) throw new Error(`POST /api/runs: no id or agent_token in ${JSON.stringify(created)}`);
     return created;
   }
@@ -122,6 +122,23 @@ export class Api {
     return this.request('POST', `/api/runs/${created.id}/episodes`, {
       token: created.agent_token, body: { episodes: [episode] },
     });
+  }
+
+  /**
+   * Stores rotation episode `n` run for `purpose` by `policyVersion`; `cost` (optional) makes
+   * every cycle cost that much, `success` (optional) overrides the reported success.
+   */
+  uploadPurposeEpisode(created, n, { policyVersion = null, purpose, cost, success }) {
+    const episode = { ...rotationEpisode(n), policy_version: policyVersion, purpose };
+    if (cost != null) episode.costs = episode.costs.map(() => cost);
+    if (success != null) episode.success = success;
+    return this.request('POST', `/api/runs/${created.id}/episodes`, {
+      token: created.agent_token, body: { episodes: [episode] },
+    });
+  }
+
+  async deploymentEvents(id) {
+    return (await this.request('GET', `/api/runs/${id}/deployment/events`)).events;
   }
 
   async runs() {

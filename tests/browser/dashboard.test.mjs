@@ -7,8 +7,9 @@
 // until each has a few iterations, and checks in headless Chromium that a tab without the admin
 // token is asked for it and then shows the runs, that the overview lists the runs, that the run
 // page's learning curve has exactly one point per stored iteration with the stored values, that
-// a newly stored iteration appears without a reload, that the compare view shows both runs, and
-// that an episode opens. Screenshots of every page go to QBATCH_ARTIFACTS
+// a newly stored iteration appears without a reload, that the compare view shows both runs, that
+// an episode opens, and that a third run, whose first version beats the baseline on evaluation
+// episodes, shows the baseline's band, the champion's curve, the trial and the deployment. Screenshots of every page go to QBATCH_ARTIFACTS
 // (default target/browser-artifacts).
 //
 // Environment: QBATCH_URL (required), QBATCH_ADMIN_TOKEN (required), QBATCH_ARTIFACTS,
@@ -46,6 +47,7 @@ let context;
 let userDataDir;
 let runA;
 let runB;
+let runC;
 const pageErrors = [];
 
 /**
@@ -100,6 +102,17 @@ before(async () => {
   runB = await api.createRun('dashboard test, Q-learning', tinySpec('q-learning'));
   for (let i = 0; i < ITERATIONS_A; i++) await addIteration(runA);
   for (let i = 0; i < ITERATIONS_B; i++) await addIteration(runB);
+  // Run C: v1 goes on trial, two baseline episodes (every cycle at 0.009 or 0.01, failing) and
+  // two greedy episodes of v1 (succeeding) promote it at the rule's minimum of 2 a side.
+  runC = await api.createRun('dashboard test, deployment', tinySpec('q-batch'), 1, { min_episodes: 2, max_episodes: 10 });
+  await api.uploadPurposeEpisode(runC, 0, { purpose: 'explore' });
+  await waitFor('version 1 of run C', 60_000, async () => (await api.run(runC.id)).policy_version != null);
+  await api.uploadPurposeEpisode(runC, 1, { purpose: 'baseline', cost: 0.01, success: false });
+  await api.uploadPurposeEpisode(runC, 2, { purpose: 'baseline', cost: 0.009, success: false });
+  await api.uploadPurposeEpisode(runC, 3, { policyVersion: 1, purpose: 'evaluate', success: true });
+  await api.uploadPurposeEpisode(runC, 4, { policyVersion: 1, purpose: 'evaluate', success: true });
+  await waitFor('the promotion of version 1 of run C', 60_000,
+    async () => (await api.deploymentEvents(runC.id)).some((e) => e.kind === 'promote'));
 
   userDataDir = await mkdtemp(path.join(tmpdir(), 'qbatch-chromium-'));
   context = await chromium.launchPersistentContext(userDataDir, {
@@ -172,7 +185,7 @@ test('the run page draws one point per stored iteration with the stored values',
   assert.equal(await curve.getAttribute('data-points'), String(metrics.length));
   const data = await plotted(page, 'learning-curve');
   assert.deepEqual(data.x, metrics.map((m) => m.iteration));
-  assert.deepEqual(data.series.map((s) => s.label), ['mean cost per cycle']);
+  assert.deepEqual(data.series.map((s) => s.label), ['mean cost per cycle', 'champion (greedy)', 'baseline']);
   assert.deepEqual(data.series[0].values, metrics.map((m) => m.mean_cost_per_cycle));
   // The hidden table holds the same numbers for screen readers.
   assert.equal(await curve.locator('[data-table="chart-data"] tbody tr').count(), metrics.length);
@@ -189,7 +202,7 @@ test('the run page draws one point per stored iteration with the stored values',
   assert.ok(versions.length >= 1, 'episodes of a learned version');
   const perVersion = await plotted(page, 'version-curve');
   assert.deepEqual(perVersion.x, versions.map((v) => v.version));
-  assert.deepEqual(perVersion.series.map((s) => s.label), ['greedy (evaluate)', 'exploring']);
+  assert.deepEqual(perVersion.series.map((s) => s.label), ['greedy (evaluate)', 'exploring', 'trialled']);
   assert.deepEqual(perVersion.series[1].values, versions.map((v) => v.explore.mean_cost_per_cycle));
   const policies = await api.policies(runA.id);
   assert.equal(await page.locator('[data-table="policies"] tbody tr').count(), policies.length);
@@ -202,6 +215,42 @@ test('the run page draws one point per stored iteration with the stored values',
   await shot(page, 'run');
   await page.setViewportSize({ width: 390, height: 844 });
   await shot(page, 'run-phone');
+  await page.close();
+});
+
+test('the run page draws the baseline band, the champion curve, the trials and the deployment', async () => {
+  const [metrics, versions, events, run] = await Promise.all([api.metrics(runC.id), api.versions(runC.id),
+    api.deploymentEvents(runC.id), api.run(runC.id)]);
+  assert.equal(run.deployed_version, 1, 'version 1 is the champion');
+  const baseline = versions.find((v) => v.version == null).baseline;
+  assert.equal(baseline.episodes, 2);
+  const page = await newPage();
+  await open(page, `#/runs/${runC.id}`);
+  const curve = await plotted(page, 'learning-curve');
+  assert.deepEqual(curve.x, metrics.map((m) => m.iteration));
+  const [, champion, band] = curve.series;
+  assert.equal(band.label, 'baseline');
+  assert.ok(band.values.every((v) => Math.abs(v - baseline.mean_cost_per_cycle) < 1e-12), JSON.stringify(band));
+  assert.ok(band.low.every((v, i) => v < band.values[i]) && band.high.every((v, i) => v > band.values[i]),
+    `the baseline is a band around its mean: ${JSON.stringify(band)}`);
+  // The champion's curve: from the promotion on, v1's greedy cost over all of its evaluation episodes.
+  const promoted = events.find((e) => e.kind === 'promote');
+  const v1 = versions.find((v) => v.version === 1).evaluate;
+  assert.equal(champion.label, 'champion (greedy)');
+  metrics.forEach((m, i) => {
+    assert.equal(champion.values[i], m.episodes >= promoted.episodes ? v1.mean_cost_per_cycle : null, `iteration ${m.iteration}`);
+  });
+  const success = await plotted(page, 'success-rate');
+  assert.equal(success.series[1].values.at(-1), 1, 'the champion succeeded in both evaluations');
+  assert.equal(success.series[2].values[0], 0, 'the baseline failed both');
+  const perVersion = await plotted(page, 'version-curve');
+  const trials = perVersion.series[2];
+  assert.equal(trials.label, 'trialled');
+  assert.equal(trials.values[perVersion.x.indexOf(1)], v1.mean_cost_per_cycle, 'v1 is marked as trialled');
+  assert.equal(await page.locator('[data-stat="deployed"]').textContent(), 'v1');
+  assert.match(await page.locator('[data-stat="vs-baseline"]').textContent(), /^better/);
+  assert.equal(await page.locator('[data-table="deployment-events"] tr[data-kind="promote"]').count(), 1);
+  await shot(page, 'run-deployment');
   await page.close();
 });
 

@@ -57,6 +57,11 @@ export async function getVersions(id) {
   return (await getJson(`/api/runs/${enc(id)}/versions`)).versions ?? [];
 }
 
+/** A run's deployment events (trials, promotions, retirements, pins, rollbacks), oldest first. */
+export async function getDeploymentEvents(id) {
+  return (await getJson(`/api/runs/${enc(id)}/deployment/events`)).events ?? [];
+}
+
 /** A run's policy versions, newest first. */
 export async function getPolicies(id) {
   const policies = (await getJson(`/api/runs/${enc(id)}/policies`)).policies ?? [];

@@ -43,7 +43,10 @@ function valuesFormatter(format) {
 
 /** Writes the numbers of a chart into its figure: the data-plot attribute and the hidden table. */
 function exposeData(figure, table, xLabel, x, series) {
-  figure.dataset.plot = JSON.stringify({ x, series: series.map((s) => ({ label: s.label, values: s.values })) });
+  figure.dataset.plot = JSON.stringify({
+    x,
+    series: series.map((s) => (s.low ? { label: s.label, values: s.values, low: s.low, high: s.high } : { label: s.label, values: s.values })),
+  });
   figure.dataset.points = String(x.length);
   table.replaceChildren(
     h('caption', {}, figure.querySelector('figcaption')?.textContent ?? ''),
@@ -68,7 +71,8 @@ function fitWidth(plot, host, height) {
  *
  * `options`: `name` (the figure's data-chart), `title`, `xLabel`, `yLabel` (with units),
  * `yFormat` (tick and legend format), `zero` (y axis from 0), `log` (log-scale y), `height`,
- * `series` ([{label, colour, dash?, width?, band?: {low, high}}]). Returns
+ * `series` ([{label, colour, dash?, width?, band?, pointsOnly?}]; `pointsOnly` draws marks without a
+ * line). Returns
  * `{element, update(x, values[][]), destroy()}`; `values[i]` belongs to `series[i]`, and a
  * series with a band takes `{mean, low, high}` instead of an array.
  */
@@ -104,9 +108,14 @@ export function lineChart(options) {
         width: s.width ?? 2,
         dash: s.dash,
         spanGaps: true,
-        points: { show: many, size: s.band ? 4 : 6, fill: '#fff', width: 1.5 },
+        points: { show: many || s.pointsOnly, size: s.band ? 4 : 6, fill: '#fff', width: 1.5 },
         value: (_u, val) => (val == null ? '–' : yFormat(val)),
       };
+      if (s.pointsOnly) {
+        line.spanGaps = false;
+        line.paths = () => null;
+        line.points = { show: true, size: 9, stroke: s.colour, fill: s.colour, width: 1 };
+      }
       if (s.band) {
         const base = uSeries.length;
         // The band's edges are series of their own; their legend rows are hidden (class u-band-edge).
@@ -164,7 +173,9 @@ export function lineChart(options) {
       const flat = values.flatMap((v) => (Array.isArray(v) ? v : [v.mean, v.low, v.high].flat()));
       useLog = flat.every((v) => v == null || v > 0);
     }
-    const exposed = series.map((s, i) => ({ label: s.label, values: s.band ? values[i].mean : values[i] }));
+    const exposed = series.map((s, i) => (s.band
+      ? { label: s.label, values: values[i].mean, low: values[i].low, high: values[i].high }
+      : { label: s.label, values: values[i] }));
     exposeData(figure, table, xLabel, x, exposed);
     build(x, values);
   }

@@ -1,13 +1,13 @@
 // Live updates: one event stream on /api/events for the whole page, fanned out to the views.
 //
 // Events (docs/protocol.md): `run` carries a run summary, `metric` {run_id, metric}, `policy`
-// {run_id, version, content_hash}. The stream is read with fetch rather than EventSource, which
+// {run_id, version, content_hash}, `deployment` a deployment event {run_id, seq, kind, ...}. The stream is read with fetch rather than EventSource, which
 // cannot send the bearer token a server with private reads needs; it reconnects after a second
 // when it ends or fails. The badge in the header shows whether the stream is open.
 
 import { authHeaders } from './token.js';
 
-const listeners = { run: new Set(), metric: new Set(), policy: new Set(), open: new Set() };
+const listeners = { run: new Set(), metric: new Set(), policy: new Set(), deployment: new Set(), open: new Set() };
 /** Aborts the current connection; null before `connect`. */
 let current = null;
 
@@ -111,7 +111,7 @@ export function connect() {
 }
 
 /**
- * Calls `fn(payload)` for every event of `kind` ('run', 'metric', 'policy', or 'open' for each
+ * Calls `fn(payload)` for every event of `kind` ('run', 'metric', 'policy', 'deployment', or 'open' for each
  * (re)connection) until the returned function is called.
  */
 export function on(kind, fn) {

@@ -356,6 +356,25 @@ pub struct DeploymentStatus {
     pub deployment: Deployment,
     /// The champion against the baseline, when both have at least 2 episodes.
     pub champion_vs_baseline: Option<BaselineComparison>,
+    /// The run's agents, by slot, with what each is running now.
+    #[serde(default)]
+    pub agents: Vec<AgentActivity>,
+}
+
+/// One agent of a run and the episode it is streaming, if any.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct AgentActivity {
+    /// The agent's name.
+    pub agent: String,
+    /// Its slot.
+    pub slot: u32,
+    /// Whether it is streaming an episode now.
+    pub running: bool,
+    /// That episode's version.
+    pub version: Option<u64>,
+    /// That episode's purpose.
+    pub purpose: Option<Purpose>,
 }
 
 #[cfg(test)]

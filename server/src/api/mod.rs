@@ -9,10 +9,14 @@
 //! | `GET /api/runs/{id}/policy`, `GET .../policies`, `GET .../policies/{version}` | [`policies`] | open reads |
 //! | `GET /api/runs/{id}/metrics` | [`metrics`] | open reads |
 //! | `GET /api/runs/{id}/versions` | [`versions`] | open reads |
+//! | `GET /api/runs/{id}/assignment` | [`deployment`] | run's agent |
+//! | `GET /api/runs/{id}/deployment/events` | [`deployment`] | open reads |
+//! | `POST /api/runs/{id}/deployment/pin`, `.../unpin`, `.../rollback` | [`deployment`] | admin |
 //! | `GET /api/events` | [`events`] | open reads |
 //! | `GET /api/openapi.json` | [`openapi`] | open |
 //! | everything else | [`web`]: the dashboard's files (embedded, or `--web-dir`) | open |
 
+pub mod deployment;
 pub mod episodes;
 pub mod events;
 pub mod health;
@@ -39,6 +43,7 @@ pub fn router(state: AppState) -> Router {
         .merge(policies::router())
         .merge(metrics::router())
         .merge(versions::router())
+        .merge(deployment::router())
         .merge(ws::router())
         .merge(events::router())
         .merge(openapi::router())

@@ -128,6 +128,15 @@ pub async fn create(
             "name: must be 1 to 128 characters",
         ));
     }
+    let deployment = req.deployment.unwrap_or_default();
+    deployment.validate().map_err(|detail| {
+        let field = detail.split(':').next().unwrap_or_default();
+        ApiError::invalid(
+            "invalid_request",
+            format!("deployment.{field}"),
+            format!("deployment.{detail}"),
+        )
+    })?;
     let token = auth::generate("qbatch_agent_");
     let run = NewRun {
         id: uuid::Uuid::new_v4().to_string(),
@@ -135,6 +144,7 @@ pub async fn create(
         spec,
         seed: req.seed.unwrap_or_else(|| rand::rng().next_u64()),
         token_digest: auth::digest(&token),
+        deployment,
     };
     let id = run.id.clone();
     state

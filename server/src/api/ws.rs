@@ -31,6 +31,7 @@ use tokio::sync::{Notify, broadcast};
 use tokio_util::sync::CancellationToken;
 use uuid::Uuid;
 
+use super::deployment::slot_and_deployment;
 use crate::db;
 use crate::db::episodes::Begun;
 use crate::error::{ApiError, ApiPath, ErrorBody};
@@ -287,6 +288,15 @@ impl Session {
                         if sink.send(text(&push)).await.is_err() {
                             return;
                         }
+                        // The newest version is part of the deployment.
+                        if !self.send_deployment(&mut sink, &conn).await {
+                            return;
+                        }
+                    }
+                    Ok(ServerEvent::Deployment(d)) if d.run_id == self.run_id && conn.agent.is_some() => {
+                        if !self.send_deployment(&mut sink, &conn).await {
+                            return;
+                        }
                     }
                     Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => {}
                     Err(broadcast::error::RecvError::Closed) => {}
@@ -302,9 +312,13 @@ impl Session {
                         Message::Close(_) => return,
                         Message::Ping(_) | Message::Pong(_) => None,
                     };
+                    let welcomed = matches!(reply, Some(ServerMessage::Welcome { .. }));
                     if let Some(reply) = reply
                         && sink.send(text(&reply)).await.is_err()
                     {
+                        return;
+                    }
+                    if welcomed && !self.send_deployment(&mut sink, &conn).await {
                         return;
                     }
                 }
@@ -324,6 +338,32 @@ impl Session {
         };
         let _ = tokio::time::timeout(DRAIN_TIMEOUT, drain).await;
         let _ = sink.send(Message::Close(None)).await;
+    }
+
+    /// Sends the run's deployment and the agent's slot; false if the socket is gone. A failure
+    /// to read them is logged and skipped (the agent also polls them over HTTP).
+    async fn send_deployment<S: Sink<Message> + Unpin>(
+        &self,
+        sink: &mut S,
+        conn: &Connection,
+    ) -> bool {
+        let Some(agent) = &conn.agent else {
+            return true;
+        };
+        let retry = Duration::from_secs(1);
+        match slot_and_deployment(&self.readers, &self.writer, &self.run_id, agent, retry).await {
+            Ok((slot, stored)) => {
+                let message = ServerMessage::Deployment {
+                    slot,
+                    deployment: stored.deployment,
+                };
+                sink.send(text(&message)).await.is_ok()
+            }
+            Err(e) => {
+                tracing::warn!(error = ?e, run = %self.run_id, "reading the deployment for an agent");
+                true
+            }
+        }
     }
 
     /// Handles one text frame; returns an immediate reply, if any (acks come later).
@@ -675,6 +715,7 @@ mod tests {
             spec: spec.clone(),
             seed: 1,
             token_digest: [1; 32],
+            deployment: Default::default(),
         };
         insert(&mut store.writer, &run).await.unwrap();
         let hub = Hub::new();

@@ -469,6 +469,7 @@ mod tests {
             spec: spec.clone(),
             seed: 1,
             token_digest: [0; 32],
+            deployment: Default::default(),
         };
         insert_run(&mut store.writer, &run).await.unwrap();
         (dir, store)

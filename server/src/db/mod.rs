@@ -4,10 +4,12 @@
 //! values for us): a committed transaction survives a power cut, and readers never block the
 //! writer. Schema changes are the plain SQL files in `migrations/`, applied at start.
 //!
-//! Layout: [`runs`], [`episodes`] (stored and open ones), [`policies`], [`metrics`]; [`codec`]
+//! Layout: [`runs`], [`episodes`] (stored and open ones), [`policies`], [`metrics`],
+//! [`versions`] (per-version measurements), [`deployments`] (champion, events, agent slots); [`codec`]
 //! packs f32/u32 arrays into little-endian BLOBs.
 
 pub mod codec;
+pub mod deployments;
 pub mod episodes;
 pub mod metrics;
 pub mod policies;

@@ -8,7 +8,8 @@ use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, SqliteConnection, SqliteExecutor};
 
 use super::{NOW, fetch_in};
-use crate::wire::{RunSummary, TrainerStatus};
+use crate::deployment::rule::versus_baseline;
+use crate::wire::{DeploymentConfig, DeploymentStatus, Purpose, RunSummary, TrainerStatus};
 
 /// A run to insert.
 #[derive(Debug, Clone)]
@@ -23,6 +24,8 @@ pub struct NewRun {
     pub seed: u64,
     /// SHA-256 of the agent token.
     pub token_digest: [u8; 32],
+    /// Which version its robots run.
+    pub deployment: DeploymentConfig,
 }
 
 /// A stored run.
@@ -216,6 +219,30 @@ pub async fn summary(conn: &mut SqliteConnection, id: &str) -> anyhow::Result<Op
         .await?;
     let policy_version = super::policies::latest_version(&mut *conn, id).await?;
     let best_version = super::policies::best_version(&mut *conn, id).await?;
+    let (deployed_version, deployment) = match super::deployments::get(&mut *conn, id).await? {
+        Some(stored) => {
+            let deployed = stored.deployed_version();
+            let comparison = match deployed {
+                Some(v) => {
+                    let champion =
+                        super::deployments::measured(&mut *conn, id, Some(v), Purpose::Evaluate)
+                            .await?;
+                    let baseline =
+                        super::deployments::measured(&mut *conn, id, None, Purpose::Baseline)
+                            .await?;
+                    versus_baseline(&champion, &baseline, stored.deployment.config.confidence)
+                }
+                None => None,
+            };
+            let status = DeploymentStatus {
+                deployment: stored.deployment,
+                champion_vs_baseline: comparison,
+                agents: super::deployments::agents(&mut *conn, id).await?,
+            };
+            (deployed, Some(status))
+        }
+        None => (None, None),
+    };
     Ok(Some(RunSummary {
         id: run.id,
         name: run.name,
@@ -233,7 +260,7 @@ pub async fn summary(conn: &mut SqliteConnection, id: &str) -> anyhow::Result<Op
             state: run.trainer_state,
             detail: run.trainer_detail,
         },
-        deployed_version: None,
-        deployment: None,
+        deployed_version,
+        deployment,
     }))
 }

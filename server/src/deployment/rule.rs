@@ -18,7 +18,9 @@
 use serde::{Deserialize, Serialize};
 use statrs::distribution::{ContinuousCDF, Normal, StudentsT};
 
-/// The rule's settings.
+use crate::wire::{BaselineComparison, DeploymentConfig, Interval};
+
+/// The rule's settings (a run's [`DeploymentConfig`] checks their ranges).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RuleConfig {
     /// Evaluation episodes each side needs before any verdict (default 20, at least 2).
@@ -32,36 +34,17 @@ pub struct RuleConfig {
 
 impl Default for RuleConfig {
     fn default() -> Self {
-        Self {
-            min_episodes: 20,
-            max_episodes: 100,
-            confidence: 0.95,
-        }
+        Self::from(&DeploymentConfig::default())
     }
 }
 
-impl RuleConfig {
-    /// Checks the ranges; the message names the setting, its range and the value.
-    pub fn validate(&self) -> Result<(), String> {
-        if self.min_episodes < 2 {
-            return Err(format!(
-                "min_episodes: must be at least 2, got {}",
-                self.min_episodes
-            ));
+impl From<&DeploymentConfig> for RuleConfig {
+    fn from(c: &DeploymentConfig) -> Self {
+        Self {
+            min_episodes: c.min_episodes,
+            max_episodes: c.max_episodes,
+            confidence: c.confidence,
         }
-        if self.max_episodes < self.min_episodes {
-            return Err(format!(
-                "max_episodes: must be at least min_episodes ({}), got {}",
-                self.min_episodes, self.max_episodes
-            ));
-        }
-        if !(self.confidence > 0.5 && self.confidence < 1.0) {
-            return Err(format!(
-                "confidence: must be in (0.5, 1), got {}",
-                self.confidence
-            ));
-        }
-        Ok(())
     }
 }
 
@@ -109,6 +92,25 @@ impl Measured {
             cost_variance: variance,
             reported: samples.iter().filter(|s| s.success.is_some()).count() as u64,
             succeeded: samples.iter().filter(|s| s.success == Some(true)).count() as u64,
+        }
+    }
+
+    /// Measures episodes from their sums: count, sum and sum of squares of the per-episode cost
+    /// per cycle, reported and succeeded counts.
+    pub fn from_sums(n: u64, cost: f64, cost_squared: f64, reported: u64, succeeded: u64) -> Self {
+        let mean = if n == 0 { 0.0 } else { cost / n as f64 };
+        let variance = if n < 2 {
+            0.0
+        } else {
+            // Clamped at 0 against rounding.
+            ((cost_squared - n as f64 * mean * mean) / (n - 1) as f64).max(0.0)
+        };
+        Self {
+            episodes: n,
+            mean_cost_per_cycle: mean,
+            cost_variance: variance,
+            reported,
+            succeeded,
         }
     }
 
@@ -204,23 +206,9 @@ pub fn judge_alone(challenger: &Measured, config: &RuleConfig) -> Decision {
     }
 }
 
-/// The difference `other − this` of mean cost per cycle, with its two-sided confidence
-/// interval (Welch): how much less `this` costs per cycle.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Difference {
-    /// `other − this`, cost per cycle (positive: `this` is cheaper).
-    pub estimate: f64,
-    /// Lower end of the interval.
-    pub low: f64,
-    /// Upper end of the interval.
-    pub high: f64,
-    /// The interval's confidence.
-    pub confidence: f64,
-}
-
 /// How much cheaper per cycle `this` is than `other`, with a two-sided interval at
 /// `confidence`; `None` with fewer than 2 episodes on a side.
-pub fn cost_advantage(this: &Measured, other: &Measured, confidence: f64) -> Option<Difference> {
+pub fn cost_advantage(this: &Measured, other: &Measured, confidence: f64) -> Option<Interval> {
     if this.episodes < 2 || other.episodes < 2 {
         return None;
     }
@@ -232,11 +220,61 @@ pub fn cost_advantage(this: &Measured, other: &Measured, confidence: f64) -> Opt
         let t = StudentsT::new(0.0, 1.0, df).ok()?;
         t.inverse_cdf(0.5 + confidence / 2.0) * se
     };
-    Some(Difference {
+    Some(Interval {
         estimate,
         low: estimate - half,
         high: estimate + half,
         confidence,
+    })
+}
+
+/// How much more often `this` succeeds than `other`, with a two-sided normal (Wald)
+/// interval at `confidence`; `None` without reports on a side.
+pub fn success_advantage(this: &Measured, other: &Measured, confidence: f64) -> Option<Interval> {
+    let (p, q) = (this.success_rate()?, other.success_rate()?);
+    let se = (p * (1.0 - p) / this.reported as f64 + q * (1.0 - q) / other.reported as f64).sqrt();
+    let z = Normal::new(0.0, 1.0)
+        .ok()?
+        .inverse_cdf(0.5 + confidence / 2.0);
+    Some(Interval {
+        estimate: p - q,
+        low: p - q - z * se,
+        high: p - q + z * se,
+        confidence,
+    })
+}
+
+/// Whether `champion` beats `baseline`: `better` when an interval (cost advantage or success
+/// advantage) lies above 0 and none below, `worse` when one lies below, else `level`; `None`
+/// with fewer than 2 episodes on a side.
+pub fn versus_baseline(
+    champion: &Measured,
+    baseline: &Measured,
+    confidence: f64,
+) -> Option<BaselineComparison> {
+    if champion.episodes < 2 || baseline.episodes < 2 {
+        return None;
+    }
+    let cost = cost_advantage(champion, baseline, confidence);
+    let success = success_advantage(champion, baseline, confidence);
+    let intervals = [cost, success];
+    let above = intervals.iter().flatten().any(|i| i.low > 0.0);
+    let below = intervals.iter().flatten().any(|i| i.high < 0.0);
+    Some(BaselineComparison {
+        champion_episodes: champion.episodes,
+        baseline_episodes: baseline.episodes,
+        champion_success: champion.success_rate(),
+        baseline_success: baseline.success_rate(),
+        cost_advantage: cost,
+        success_difference: success,
+        verdict: if below {
+            "worse"
+        } else if above {
+            "better"
+        } else {
+            "level"
+        }
+        .into(),
     })
 }
 
@@ -448,17 +486,40 @@ mod tests {
     }
 
     #[test]
-    fn settings_outside_their_ranges_are_refused_with_the_value() {
-        let bad = RuleConfig {
-            min_episodes: 1,
-            ..RuleConfig::default()
-        };
-        assert!(bad.validate().unwrap_err().contains("got 1"));
-        let bad = RuleConfig {
-            confidence: 1.0,
-            ..RuleConfig::default()
-        };
-        assert!(bad.validate().unwrap_err().contains("confidence"));
-        assert!(RuleConfig::default().validate().is_ok());
+    fn the_champion_against_the_baseline_says_better_worse_or_level() {
+        let baseline = episodes(200, 0.020, 0.004, 0.7, 21);
+        let better = versus_baseline(&episodes(200, 0.015, 0.004, 0.9, 22), &baseline, 0.95);
+        let better = better.unwrap();
+        assert_eq!(better.verdict, "better");
+        let success = better.success_difference.unwrap();
+        assert!(success.low > 0.0 && success.estimate < 0.3, "{success:?}");
+        let worse = versus_baseline(&episodes(200, 0.030, 0.004, 0.4, 23), &baseline, 0.95);
+        assert_eq!(worse.unwrap().verdict, "worse");
+        let level = versus_baseline(&episodes(200, 0.020, 0.004, 0.7, 24), &baseline, 0.95);
+        assert_eq!(level.unwrap().verdict, "level");
+        assert!(versus_baseline(&episodes(1, 0.01, 0.0, 1.0, 25), &baseline, 0.95).is_none());
+    }
+
+    #[test]
+    fn measuring_from_sums_matches_measuring_the_samples() {
+        let samples: Vec<Sample> = [0.3, 0.1, 0.7, 0.4]
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| Sample {
+                cost_per_cycle: c,
+                success: (i != 2).then_some(i % 2 == 0),
+            })
+            .collect();
+        let direct = Measured::of(&samples);
+        let sum: f64 = samples.iter().map(|s| s.cost_per_cycle).sum();
+        let sq: f64 = samples.iter().map(|s| s.cost_per_cycle.powi(2)).sum();
+        let from = Measured::from_sums(4, sum, sq, 3, 1);
+        assert_eq!(from.episodes, direct.episodes);
+        assert!((from.mean_cost_per_cycle - direct.mean_cost_per_cycle).abs() < 1e-12);
+        assert!((from.cost_variance - direct.cost_variance).abs() < 1e-12);
+        assert_eq!(
+            (from.reported, from.succeeded),
+            (direct.reported, direct.succeeded)
+        );
     }
 }

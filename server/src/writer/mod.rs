@@ -24,11 +24,13 @@ use tokio_util::sync::CancellationToken;
 
 use crate::db::episodes::Begun;
 use crate::db::runs;
+use crate::deployment::transition::{Action, Stored};
 use crate::error::ApiError;
 use crate::hub::Hub;
 use crate::ingest::NewEpisode;
-use crate::wire::{EpisodeStatus, MetricEntry};
+use crate::wire::{DeploymentEvent, EpisodeStatus, MetricEntry};
 
+mod deploy;
 mod store;
 mod stream;
 mod task;
@@ -234,6 +236,20 @@ pub enum Change {
     TrainerState(String, &'static str, Option<String>, Reply<()>),
     /// Replace a run's agent-token digest.
     SetToken(String, [u8; 32], Reply<bool>),
+    /// Change a run's deployment; answers the event, or `None` when `expected` is given and
+    /// the stored state is no longer that one.
+    Deploy {
+        /// The run.
+        run_id: String,
+        /// The state the action was decided on (the referee's), if it must still hold.
+        expected: Option<Stored>,
+        /// What to do.
+        action: Action,
+        /// The answer.
+        reply: Reply<Option<DeploymentEvent>>,
+    },
+    /// Give an agent name its slot in the run (once; later calls answer the same slot).
+    AgentSlot(String, String, Reply<u32>),
 }
 
 impl From<Change> for Command {
@@ -462,6 +478,31 @@ impl Writer {
             .await
     }
 
+    /// Changes a run's deployment (see [`Change::Deploy`]).
+    pub async fn deploy(
+        &self,
+        run_id: String,
+        expected: Option<Stored>,
+        action: Action,
+    ) -> Result<Option<DeploymentEvent>, WriteError> {
+        self.request(|reply| {
+            Change::Deploy {
+                run_id,
+                expected,
+                action,
+                reply,
+            }
+            .into()
+        })
+        .await
+    }
+
+    /// The agent's slot in the run, given now if it has none.
+    pub async fn agent_slot(&self, run_id: String, agent: String) -> Result<u32, WriteError> {
+        self.try_request(|r| Change::AgentSlot(run_id, agent, r).into())
+            .await
+    }
+
     /// Replaces a run's agent-token digest; false if the run does not exist.
     pub async fn set_token(&self, run_id: String, digest: [u8; 32]) -> Result<bool, WriteError> {
         self.try_request(|r| Change::SetToken(run_id, digest, r).into())
@@ -515,6 +556,7 @@ pub(crate) mod test_support {
             spec: presets::rotate(),
             seed: 1,
             token_digest: [0; 32],
+            deployment: Default::default(),
         })
         .await
         .unwrap();

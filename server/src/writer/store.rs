@@ -6,13 +6,24 @@ use std::collections::{HashMap, HashSet};
 use sqlx::SqliteConnection;
 
 use super::{Publication, WriteError};
-use crate::db::{episodes, metrics, policies, runs};
+use crate::db::{deployments, episodes, metrics, policies, runs};
 use crate::ingest::NewEpisode;
 use crate::wire::{EpisodeStatus, MetricEntry};
 
 /// A database failure as the writer reports it.
 pub(super) fn db_err(e: anyhow::Error) -> WriteError {
     WriteError::from_db(&e)
+}
+
+/// Inserts a run with its deployment row.
+pub(super) async fn create_run(
+    conn: &mut SqliteConnection,
+    run: &runs::NewRun,
+) -> Result<(), WriteError> {
+    runs::insert(&mut *conn, run).await.map_err(db_err)?;
+    deployments::insert(&mut *conn, &run.id, &run.deployment)
+        .await
+        .map_err(db_err)
 }
 
 /// The run's stored episode count; [`WriteError::UnknownRun`] if there is no such run.

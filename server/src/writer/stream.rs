@@ -502,6 +502,7 @@ mod tests {
             spec: spec.clone(),
             seed: 1,
             token_digest: [0; 32],
+            deployment: Default::default(),
         })
         .await
         .unwrap();

@@ -8,10 +8,11 @@ use sqlx::SqliteConnection;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
-use super::store::{Upload, publish, store_episodes, store_uploads};
+use super::deploy::deploy;
+use super::store::{Upload, create_run, publish, store_episodes, store_uploads};
 use super::stream::{OpenEpisodes, StepRequest, append_steps, begin, end_episode};
 use super::{Change, Command, Counters, MAX_GROUP, Reply, WriteError, WriterFaults, group_stats};
-use crate::db::{self, runs};
+use crate::db::{self, deployments, runs};
 use crate::hub::{Hub, ServerEvent};
 use crate::ingest::NewEpisode;
 use crate::wire::{EpisodeStatus, MetricEvent, PolicyEvent};
@@ -193,6 +194,8 @@ fn fail_change(change: Change, e: WriteError) {
         Change::Publish(_, r) => drop(r.send(Err(e))),
         Change::TrainerState(_, _, _, r) => drop(r.send(Err(e))),
         Change::SetToken(_, _, r) => drop(r.send(Err(e))),
+        Change::Deploy { reply, .. } => drop(reply.send(Err(e))),
+        Change::AgentSlot(_, _, r) => drop(r.send(Err(e))),
     }
 }
 
@@ -344,9 +347,7 @@ async fn apply(
     let mut fx = Vec::new();
     let (err, fin) = match change {
         Change::CreateRun(run, r) => {
-            let res = runs::insert(&mut *conn, &run)
-                .await
-                .map_err(|e| WriteError::from_db(&e));
+            let res = create_run(conn, &run).await;
             fx.push(Effect::RunChanged(run.id.clone()));
             (res.as_ref().err().cloned(), finisher(r, res))
         }
@@ -400,6 +401,27 @@ async fn apply(
         }
         Change::SetToken(run_id, digest, r) => {
             let res = runs::set_token_digest(&mut *conn, &run_id, &digest)
+                .await
+                .map_err(|e| WriteError::from_db(&e));
+            (res.as_ref().err().cloned(), finisher(r, res))
+        }
+        Change::Deploy {
+            run_id,
+            expected,
+            action,
+            reply,
+        } => {
+            let res = deploy(conn, &run_id, expected.as_ref(), &action).await;
+            if let Ok(Some(event)) = &res {
+                fx.push(Effect::RunChanged(run_id));
+                fx.push(Effect::Event(ServerEvent::Deployment(Box::new(
+                    event.clone(),
+                ))));
+            }
+            (res.as_ref().err().cloned(), finisher(reply, res))
+        }
+        Change::AgentSlot(run_id, agent, r) => {
+            let res = deployments::slot(conn, &run_id, &agent)
                 .await
                 .map_err(|e| WriteError::from_db(&e));
             (res.as_ref().err().cloned(), finisher(r, res))

@@ -1,6 +1,7 @@
 //! The server's API tests: the real application on 127.0.0.1 port 0 with a temporary database,
 //! driven over HTTP and WebSocket through [`helpers::TestApp`]. Quiet unless `TEST_LOG=1`.
 
+mod deployment;
 mod episodes;
 mod events;
 #[cfg(feature = "failpoints")]

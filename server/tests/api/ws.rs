@@ -9,9 +9,9 @@ use tokio_tungstenite::{MaybeTlsStream, WebSocketStream, connect_async};
 
 use crate::helpers::{TestApp, episode, f32_rows, f32s, json_of, tiny_run};
 
-type Socket = WebSocketStream<MaybeTlsStream<TcpStream>>;
+pub type Socket = WebSocketStream<MaybeTlsStream<TcpStream>>;
 
-async fn connect(
+pub async fn connect(
     app: &TestApp,
     run: &str,
     token: Option<&str>,
@@ -32,14 +32,24 @@ async fn connect(
     }
 }
 
-async fn send(s: &mut Socket, v: Value) {
+pub async fn send(s: &mut Socket, v: Value) {
     s.send(Message::text(v.to_string()))
         .await
         .expect("the frame is sent");
 }
 
-/// The next JSON message from the server (failing after 30 s).
+/// The next JSON message from the server other than a `deployment` push (failing after 30 s).
 async fn recv(s: &mut Socket) -> Value {
+    loop {
+        let m = recv_any(s).await;
+        if m["type"] != "deployment" {
+            return m;
+        }
+    }
+}
+
+/// The next JSON message from the server (failing after 30 s).
+pub async fn recv_any(s: &mut Socket) -> Value {
     loop {
         let frame = tokio::time::timeout(Duration::from_secs(30), s.next())
             .await
@@ -64,7 +74,7 @@ async fn wait_ack(s: &mut Socket, seq: u64) {
     }
 }
 
-async fn hello(s: &mut Socket, agent: &str) -> Value {
+pub async fn hello(s: &mut Socket, agent: &str) -> Value {
     send(s, json!({"type": "hello", "protocol": 1, "agent": agent})).await;
     let w = recv(s).await;
     assert_eq!(w["type"], "welcome", "{w}");

@@ -38,6 +38,11 @@ fn expected(method: &str, path: &str) -> Option<[u16; 6]> {
             | "/api/runs/{id}/policies/{version}",
         ) => OPEN,
         ("get", "/api/runs/{id}/metrics" | "/api/runs/{id}/versions") => OPEN,
+        ("get", "/api/runs/{id}/deployment/events") => OPEN,
+        ("get", "/api/runs/{id}/assignment") => AGENT_ONLY,
+        ("post", "/api/runs/{id}/deployment/pin" | "/api/runs/{id}/deployment/unpin") => ADMIN_ONLY,
+        // Run in path order after the pin: the fixture's run has no previous champion.
+        ("post", "/api/runs/{id}/deployment/rollback") => [401, 401, 401, 409, 403, 403],
         ("post", "/api/runs") => ADMIN_ONLY_CREATE,
         ("post", "/api/runs/{id}/token") => ADMIN_ONLY,
         ("post", "/api/runs/{id}/episodes") => AGENT_ONLY,
@@ -100,10 +105,15 @@ impl Fixture {
     }
 
     fn path(&self, template: &str) -> String {
-        template
+        let path = template
             .replace("{id}", &self.run)
             .replace("{episode_id}", &self.episode)
-            .replace("{version}", "1")
+            .replace("{version}", "1");
+        if template.ends_with("/assignment") {
+            path + "?agent=matrix&episode=0"
+        } else {
+            path
+        }
     }
 
     async fn status(
@@ -137,6 +147,7 @@ impl Fixture {
             ("post", "/api/runs/{id}/episodes") => {
                 Some(json!({"episodes": [support::episode(rng, 3)]}))
             }
+            ("post", "/api/runs/{id}/deployment/pin") => Some(json!({"version": 1})),
             ("post", _) => Some(json!({})),
             _ => None,
         };

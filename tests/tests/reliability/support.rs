@@ -564,7 +564,7 @@ impl WsClient {
         self.stream.send(msg).await.map_err(|e| e.to_string())
     }
 
-    /// The next JSON message from the server (skipping `policy` pushes), or `None` when the
+    /// The next JSON message from the server (skipping `policy` and `deployment` pushes), or `None` when the
     /// connection ends or nothing comes within `limit`.
     pub async fn recv(&mut self, limit: Duration) -> Option<Value> {
         loop {
@@ -574,7 +574,7 @@ impl WsClient {
             match next {
                 Ok(Message::Text(t)) => {
                     let v: Value = serde_json::from_str(t.as_str()).ok()?;
-                    if v["type"] != "policy" {
+                    if v["type"] != "policy" && v["type"] != "deployment" {
                         return Some(v);
                     }
                 }

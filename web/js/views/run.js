@@ -1,11 +1,14 @@
 // A run's page: its learning curve (mean cost per cycle per iteration, the paper's Fig. 7
-// measure), the further training series, its policy versions, its spec and its recent episodes.
+// measure) with the deployed champion's and the baseline's, the per-version curve with the
+// trials, the deployment, the further training series, its policy versions, its spec and its
+// recent episodes.
 
-import { getEpisodes, getMetrics, getPolicies, getRun, getVersions } from '../api.js';
+import { getDeploymentEvents, getEpisodes, getMetrics, getPolicies, getRun, getVersions } from '../api.js';
 import { lineChart } from '../charts.js';
 import { h, replace, ruleBadge, trainerBadge } from '../dom.js';
 import { int, num, percent, ruleColour, ruleLabel, seconds, shortHash, time } from '../format.js';
 import { on } from '../live.js';
+import { baselineBands, championSeries, deploymentSection, trialMarks } from './deployment.js';
 import { specSection } from './spec.js';
 
 const EPISODES_PAGE = 15;
@@ -17,21 +20,27 @@ function stat(label, field) {
   return { element: h('div', { class: 'stat' }, h('dt', {}, label), value), value };
 }
 
+/** The deployed champion's greedy measurement, and the baseline's band, on the iteration charts. */
+const CHAMPION = { label: 'champion (greedy)', colour: '#1971c2', width: 2.5 };
+const BASELINE = { label: 'baseline', colour: '#868e96', dash: [3, 3], band: true };
+
 function metricCharts(colour) {
   return {
     cost: lineChart({
-      name: 'learning-curve', title: 'Learning curve: mean cost per cycle of the collected episodes',
+      name: 'learning-curve', title: 'Learning curve: mean cost per cycle of the collected episodes, the deployed champion and the baseline',
       xLabel: 'iteration', yLabel: 'mean cost per cycle', zero: true, height: 300,
-      series: [{ label: 'mean cost per cycle', colour }],
+      series: [{ label: 'mean cost per cycle', colour }, CHAMPION, BASELINE],
     }),
     versions: lineChart({
-      name: 'version-curve', title: 'Per version: mean cost per cycle over all of its episodes',
+      name: 'version-curve', title: 'Per version: mean cost per cycle over all of its episodes, trials marked',
       xLabel: 'policy version', yLabel: 'mean cost per cycle', zero: true, height: 240,
-      series: [{ label: 'greedy (evaluate)', colour: '#1971c2' }, { label: 'exploring', colour, dash: [6, 4] }],
+      series: [{ label: 'greedy (evaluate)', colour: '#1971c2' }, { label: 'exploring', colour, dash: [6, 4] },
+        { label: 'trialled', colour: '#e8590c', pointsOnly: true }],
     }),
     success: lineChart({
       name: 'success-rate', title: 'Success rate', xLabel: 'iteration', yLabel: 'success (%)', zero: true,
-      yFormat: (v) => `${num(v * 100, 3)}`, height: 200, series: [{ label: 'success rate', colour: '#2f9e44' }],
+      yFormat: (v) => `${num(v * 100, 3)}`, height: 200,
+      series: [{ label: 'success rate', colour: '#2f9e44' }, CHAMPION, BASELINE],
     }),
     episodes: lineChart({
       name: 'episodes', title: 'Episodes trained on', xLabel: 'iteration', yLabel: 'episodes', zero: true,
@@ -53,17 +62,20 @@ function metricCharts(colour) {
 }
 
 /** The per-version curve: one point per published version with episodes of either purpose. */
-function drawVersions(chart, versions) {
+function drawVersions(chart, versions, events) {
   const measured = versions.filter((v) => v.version != null && (v.evaluate.episodes > 0 || v.explore.episodes > 0));
   chart.update(measured.map((v) => v.version),
-    [measured.map((v) => v.evaluate.mean_cost_per_cycle), measured.map((v) => v.explore.mean_cost_per_cycle)]);
+    [measured.map((v) => v.evaluate.mean_cost_per_cycle), measured.map((v) => v.explore.mean_cost_per_cycle),
+      trialMarks(measured, events)]);
 }
 
-function drawMetrics(charts, metrics) {
+function drawMetrics(charts, { metrics, versions, events }) {
   const x = metrics.map((m) => m.iteration);
   const col = (key) => metrics.map((m) => (m[key] == null ? null : Number(m[key])));
-  charts.cost.update(x, [col('mean_cost_per_cycle')]);
-  charts.success.update(x, [col('success_rate')]);
+  const champion = championSeries(metrics, events, versions);
+  const baseline = baselineBands(versions, metrics.length);
+  charts.cost.update(x, [col('mean_cost_per_cycle'), champion.cost, baseline.cost]);
+  charts.success.update(x, [col('success_rate'), champion.success, baseline.success]);
   charts.episodes.update(x, [col('episodes')]);
   charts.transitions.update(x, [col('transitions')]);
   charts.loss.update(x, [col('fit_loss')]);
@@ -120,11 +132,13 @@ function episodeRows(runId, episodes) {
 
 /** Renders run `id` into `root`; returns the function that stops its live updates. */
 export async function render(root, { id }) {
-  const [run, metrics, policies, episodes, versions] = await Promise.all([
+  const [run, metrics, policies, episodes, versions, events] = await Promise.all([
     getRun(id), getMetrics(id), getPolicies(id), getEpisodes(id, { limit: EPISODES_PAGE }), getVersions(id),
+    getDeploymentEvents(id),
   ]);
   const colour = ruleColour(run.rule);
-  const state = { run, metrics, policies, oldestIndex: null, allPolicies: false };
+  const state = { run, metrics, policies, versions, events, oldestIndex: null, allPolicies: false };
+  const deployment = deploymentSection();
 
   const title = h('h1', {});
   const badges = h('div', { class: 'badges' });
@@ -150,9 +164,10 @@ export async function render(root, { id }) {
     replace(stats.transitions.value, int(r.transitions));
     replace(stats.policy.value, r.policy_version == null ? '–' : `v${r.policy_version}`);
     replace(stats.best.value, r.best_version == null ? '–' : `v${r.best_version}`);
+    deployment.update(r, state.events);
   };
   const showMetrics = () => {
-    drawMetrics(charts, state.metrics);
+    drawMetrics(charts, state);
     const last = [...state.metrics].reverse().find((m) => m.mean_cost_per_cycle != null);
     replace(stats.cost.value, num(last?.mean_cost_per_cycle, 3));
     replace(metricsHolder, state.metrics.length ? metricsTable(state.metrics) : h('p', { class: 'muted' }, 'No iterations yet.'));
@@ -182,6 +197,7 @@ export async function render(root, { id }) {
       h('a', { class: 'button secondary', href: `#/compare?runs=${encodeURIComponent(id)}` }, 'Compare with…')),
     h('dl', { class: 'stats' }, Object.values(stats).map((s) => s.element)),
     h('section', { class: 'card' }, charts.cost.element),
+    deployment.element,
     h('section', { class: 'card' }, charts.versions.element),
     h('section', { class: 'grid' }, [charts.success, charts.episodes, charts.transitions, charts.loss, charts.fitTime]
       .map((c) => h('div', { class: 'card' }, c.element))),
@@ -197,7 +213,7 @@ export async function render(root, { id }) {
   showMetrics();
   showPolicies();
   showEpisodes(episodes, { append: false });
-  drawVersions(charts.versions, versions);
+  drawVersions(charts.versions, versions, events);
   root.querySelector('[data-chart="learning-curve"]').dataset.runId = id;
 
   // Live: several events can arrive together; refetch episodes at most every second.
@@ -207,9 +223,14 @@ export async function render(root, { id }) {
     episodesTimer = setTimeout(async () => {
       episodesTimer = null;
       try {
-        const [page, latest] = await Promise.all([getEpisodes(id, { limit: EPISODES_PAGE }), getVersions(id)]);
+        const [page, latest, events] = await Promise.all([getEpisodes(id, { limit: EPISODES_PAGE }), getVersions(id),
+          getDeploymentEvents(id)]);
         showEpisodes(page, { append: false });
-        drawVersions(charts.versions, latest);
+        state.versions = latest;
+        state.events = events;
+        drawVersions(charts.versions, latest, events);
+        showMetrics();
+        deployment.update(state.run, events);
       } catch (err) {
         console.warn(err);
       }
@@ -242,6 +263,9 @@ export async function render(root, { id }) {
     }),
     on('policy', ({ run_id: runId }) => {
       if (runId === id) refreshPolicies();
+    }),
+    on('deployment', ({ run_id: runId }) => {
+      if (runId === id) refreshEpisodes();
     }),
     on('open', async () => {
       try {

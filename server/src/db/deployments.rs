@@ -1,0 +1,253 @@
+//! Deployments: each run's champion, challenger and pin, its deployment events, its agents'
+//! slots, and the measurements the promotion rule reads.
+
+use sqlx::{Row, SqliteConnection, SqliteExecutor};
+
+use super::NOW;
+use crate::deployment::rule::Measured;
+use crate::deployment::transition::{EventDraft, Stored};
+use crate::wire::{
+    AgentActivity, Deployment, DeploymentConfig, DeploymentEvent, EventKind, Purpose,
+};
+
+/// Adds a new run's deployment row (no champion yet).
+pub async fn insert(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+    config: &DeploymentConfig,
+) -> anyhow::Result<()> {
+    sqlx::query("INSERT INTO deployments (run_id, config) VALUES (?, ?)")
+        .bind(run_id)
+        .bind(serde_json::to_string(config)?)
+        .execute(e)
+        .await?;
+    Ok(())
+}
+
+fn version(row: &sqlx::sqlite::SqliteRow, column: &str) -> anyhow::Result<Option<u64>> {
+    Ok(row.try_get::<Option<i64>, _>(column)?.map(|v| v as u64))
+}
+
+/// The run's deployment as stored, with its newest published version; `None` for no run.
+pub async fn get(conn: &mut SqliteConnection, run_id: &str) -> anyhow::Result<Option<Stored>> {
+    let row = sqlx::query(
+        "SELECT d.config, d.champion, d.challenger, d.pinned, d.last_trialled,
+                (SELECT MAX(version) FROM policies WHERE run_id = d.run_id) AS newest
+         FROM deployments d WHERE d.run_id = ?",
+    )
+    .bind(run_id)
+    .fetch_optional(&mut *conn)
+    .await?;
+    let Some(row) = row else { return Ok(None) };
+    let config: String = row.try_get("config")?;
+    Ok(Some(Stored {
+        deployment: Deployment {
+            champion: version(&row, "champion")?,
+            challenger: version(&row, "challenger")?,
+            pinned: version(&row, "pinned")?,
+            newest: version(&row, "newest")?,
+            config: serde_json::from_str(&config)?,
+        },
+        last_trialled: row.try_get::<i64, _>("last_trialled")? as u64,
+    }))
+}
+
+/// Writes the state of `stored` (its settings and newest version are not stored here).
+pub async fn set(e: impl SqliteExecutor<'_>, run_id: &str, stored: &Stored) -> anyhow::Result<()> {
+    let d = &stored.deployment;
+    let as_i64 = |v: Option<u64>| v.map(|v| v as i64);
+    sqlx::query(
+        "UPDATE deployments SET champion = ?, challenger = ?, pinned = ?, last_trialled = ?
+         WHERE run_id = ?",
+    )
+    .bind(as_i64(d.champion))
+    .bind(as_i64(d.challenger))
+    .bind(as_i64(d.pinned))
+    .bind(stored.last_trialled as i64)
+    .bind(run_id)
+    .execute(e)
+    .await?;
+    Ok(())
+}
+
+const EVENT_COLUMNS: &str = "run_id, seq, kind, version, previous_champion, champion, actor,
+    figures, episodes, created_at";
+
+fn event(row: &sqlx::sqlite::SqliteRow) -> anyhow::Result<DeploymentEvent> {
+    let kind: String = row.try_get("kind")?;
+    let figures: Option<String> = row.try_get("figures")?;
+    Ok(DeploymentEvent {
+        run_id: row.try_get("run_id")?,
+        seq: row.try_get::<i64, _>("seq")? as u64,
+        kind: EventKind::parse(&kind)
+            .ok_or_else(|| anyhow::anyhow!("unknown stored event kind {kind:?}"))?,
+        version: version(row, "version")?,
+        previous_champion: version(row, "previous_champion")?,
+        champion: version(row, "champion")?,
+        actor: row.try_get("actor")?,
+        figures: figures.map(|f| serde_json::from_str(&f)).transpose()?,
+        episodes: row.try_get::<i64, _>("episodes")? as u64,
+        time: row.try_get("created_at")?,
+    })
+}
+
+/// Appends an event (numbered after the run's last one, with its stored episode count).
+pub async fn append_event(
+    conn: &mut SqliteConnection,
+    run_id: &str,
+    draft: &EventDraft,
+) -> anyhow::Result<DeploymentEvent> {
+    let figures = draft
+        .figures
+        .as_ref()
+        .map(serde_json::to_string)
+        .transpose()?;
+    let as_i64 = |v: Option<u64>| v.map(|v| v as i64);
+    let row = sqlx::query(&format!(
+        "INSERT INTO deployment_events ({EVENT_COLUMNS})
+         VALUES (?1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM deployment_events WHERE run_id = ?1),
+                 ?2, ?3, ?4, ?5, ?6, ?7,
+                 (SELECT episode_count FROM runs WHERE id = ?1), {NOW})
+         RETURNING {EVENT_COLUMNS}"
+    ))
+    .bind(run_id)
+    .bind(draft.kind.as_str())
+    .bind(as_i64(draft.version))
+    .bind(as_i64(draft.previous_champion))
+    .bind(as_i64(draft.champion))
+    .bind(draft.actor)
+    .bind(figures)
+    .fetch_one(&mut *conn)
+    .await?;
+    event(&row)
+}
+
+/// The run's events, oldest first.
+pub async fn events(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+) -> anyhow::Result<Vec<DeploymentEvent>> {
+    let rows = sqlx::query(&format!(
+        "SELECT {EVENT_COLUMNS} FROM deployment_events WHERE run_id = ? ORDER BY seq"
+    ))
+    .bind(run_id)
+    .fetch_all(e)
+    .await?;
+    rows.iter().map(event).collect()
+}
+
+/// The champions in the order they took over, with rollbacks undone: the last is the
+/// champion, the one before it the version a rollback restores.
+pub async fn champion_history(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+) -> anyhow::Result<Vec<u64>> {
+    let rows = sqlx::query(
+        "SELECT kind, champion FROM deployment_events
+         WHERE run_id = ? AND kind IN ('promote', 'rollback') ORDER BY seq",
+    )
+    .bind(run_id)
+    .fetch_all(e)
+    .await?;
+    let mut history = Vec::new();
+    for r in &rows {
+        match r.try_get::<String, _>("kind")?.as_str() {
+            "promote" => history.extend(version(r, "champion")?),
+            _ => {
+                history.pop();
+            }
+        }
+    }
+    Ok(history)
+}
+
+/// The agent's slot, if it has one.
+pub async fn find_slot(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+    agent: &str,
+) -> anyhow::Result<Option<u32>> {
+    let slot: Option<i64> =
+        sqlx::query_scalar("SELECT slot FROM agent_slots WHERE run_id = ? AND agent = ?")
+            .bind(run_id)
+            .bind(agent)
+            .fetch_optional(e)
+            .await?;
+    Ok(slot.map(|s| s as u32))
+}
+
+/// The agent's slot, given now (the next free number) if it has none.
+pub async fn slot(conn: &mut SqliteConnection, run_id: &str, agent: &str) -> anyhow::Result<u32> {
+    sqlx::query(
+        "INSERT OR IGNORE INTO agent_slots (run_id, agent, slot)
+         VALUES (?1, ?2, (SELECT COUNT(*) FROM agent_slots WHERE run_id = ?1))",
+    )
+    .bind(run_id)
+    .bind(agent)
+    .execute(&mut *conn)
+    .await?;
+    find_slot(&mut *conn, run_id, agent)
+        .await?
+        .ok_or_else(|| anyhow::anyhow!("the slot of agent {agent} was not stored"))
+}
+
+/// What the run's episodes of `purpose` measured (of `version` only, when given).
+pub async fn measured(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+    version: Option<u64>,
+    purpose: Purpose,
+) -> anyhow::Result<Measured> {
+    let row = sqlx::query(
+        "SELECT COUNT(*) AS n,
+                COALESCE(SUM(cost_sum / steps), 0.0) AS cost,
+                COALESCE(SUM((cost_sum / steps) * (cost_sum / steps)), 0.0) AS cost2,
+                COUNT(success) AS reported, COALESCE(SUM(success), 0) AS succeeded
+         FROM episodes
+         WHERE run_id = ?1 AND purpose = ?2 AND (?3 IS NULL OR policy_version = ?3)",
+    )
+    .bind(run_id)
+    .bind(purpose.as_str())
+    .bind(version.map(|v| v as i64))
+    .fetch_one(e)
+    .await?;
+    let n = row.try_get::<i64, _>("n")? as u64;
+    let (cost, cost2): (f64, f64) = (row.try_get("cost")?, row.try_get("cost2")?);
+    Ok(Measured::from_sums(
+        n,
+        cost,
+        cost2,
+        row.try_get::<i64, _>("reported")? as u64,
+        row.try_get::<i64, _>("succeeded")? as u64,
+    ))
+}
+
+/// The run's agents (by slot) with the version and purpose of the episode each is streaming.
+pub async fn agents(
+    e: impl SqliteExecutor<'_>,
+    run_id: &str,
+) -> anyhow::Result<Vec<AgentActivity>> {
+    let rows = sqlx::query(
+        "SELECT s.agent, s.slot, o.policy_version, o.purpose
+         FROM agent_slots s
+         LEFT JOIN open_episodes o ON o.run_id = s.run_id AND o.agent = s.agent
+         WHERE s.run_id = ?
+         GROUP BY s.agent
+         ORDER BY s.slot",
+    )
+    .bind(run_id)
+    .fetch_all(e)
+    .await?;
+    rows.iter()
+        .map(|r| {
+            let purpose: Option<String> = r.try_get("purpose")?;
+            Ok(AgentActivity {
+                agent: r.try_get("agent")?,
+                slot: r.try_get::<i64, _>("slot")? as u32,
+                running: purpose.is_some(),
+                version: version(r, "policy_version")?,
+                purpose: purpose.as_deref().and_then(Purpose::parse),
+            })
+        })
+        .collect()
+}

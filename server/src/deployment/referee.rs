@@ -1,0 +1,221 @@
+//! The referee: applies the promotion rule to each run's trial as episodes arrive, and opens
+//! the next trial.
+//!
+//! A run is reviewed when its episodes or policies change (the hub's review set, drained every
+//! [`REVIEW_PERIOD`]). The review reads the deployment and the measurements from a reader, and
+//! sends its action to the writer together with the state it saw: the writer applies it only
+//! if the state is still that one, so an admin's change in between is never overwritten.
+
+use std::time::Duration;
+
+use sqlx::SqlitePool;
+use tokio_util::sync::CancellationToken;
+
+use super::rule::{Measured, RuleConfig, Verdict, judge, judge_alone};
+use super::transition::{Action, Stored};
+use crate::db;
+use crate::hub::Hub;
+use crate::wire::{Purpose, Serving};
+use crate::writer::Writer;
+
+/// How often the runs to review are drained.
+pub const REVIEW_PERIOD: Duration = Duration::from_millis(200);
+
+/// What a review needs besides the deployment.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Measurements {
+    /// The challenger's evaluation episodes.
+    pub challenger: Measured,
+    /// The champion's evaluation episodes.
+    pub champion: Option<Measured>,
+    /// The run's baseline episodes.
+    pub baseline: Measured,
+}
+
+/// The referee's next action for the run, if any.
+///
+/// With a trial open: against the champion when there is one; for a first version against
+/// the baseline once it has `min_episodes` episodes, or alone when the run has no baseline
+/// share (promoted after `min_episodes`) or the baseline never got its minimum by the time the
+/// challenger has `max_episodes`. Without a trial: the newest version, when it is newer than
+/// every version trialled so far. Nothing while pinned, or under newest serving.
+pub fn review(stored: &Stored, m: &Measurements) -> Option<Action> {
+    let d = &stored.deployment;
+    if d.config.serving == Serving::Newest || d.pinned.is_some() {
+        return None;
+    }
+    let rule = RuleConfig::from(&d.config);
+    if d.challenger.is_some() {
+        let decision = match m.champion {
+            Some(champion) => judge(&m.challenger, &champion, &rule),
+            None if d.config.baseline_share > 0.0 && m.baseline.episodes >= rule.min_episodes => {
+                judge(&m.challenger, &m.baseline, &rule)
+            }
+            None if d.config.baseline_share > 0.0 && m.challenger.episodes < rule.max_episodes => {
+                return None;
+            }
+            None => judge_alone(&m.challenger, &rule),
+        };
+        return (decision.verdict != Verdict::Wait).then(|| Action::Judge(Box::new(decision)));
+    }
+    let newest = d.newest?;
+    (newest > stored.last_trialled && Some(newest) > d.champion)
+        .then_some(Action::StartTrial(newest))
+}
+
+/// Reads what [`review`] needs for the run.
+pub async fn measure(
+    readers: &SqlitePool,
+    run_id: &str,
+    stored: &Stored,
+) -> anyhow::Result<Measurements> {
+    let d = &stored.deployment;
+    let evaluated = |v: u64| db::deployments::measured(readers, run_id, Some(v), Purpose::Evaluate);
+    Ok(Measurements {
+        challenger: match d.challenger {
+            Some(v) => evaluated(v).await?,
+            None => Measured::default(),
+        },
+        champion: match d.champion {
+            Some(v) => Some(evaluated(v).await?),
+            None => None,
+        },
+        baseline: db::deployments::measured(readers, run_id, None, Purpose::Baseline).await?,
+    })
+}
+
+/// Reviews one run until it needs nothing more (a verdict may open the next trial at once).
+async fn review_run(readers: &SqlitePool, writer: &Writer, run_id: &str) -> anyhow::Result<()> {
+    for _ in 0..4 {
+        let mut conn = readers.acquire().await?;
+        let Some(stored) = db::deployments::get(&mut conn, run_id).await? else {
+            return Ok(());
+        };
+        drop(conn);
+        let measured = measure(readers, run_id, &stored).await?;
+        let Some(action) = review(&stored, &measured) else {
+            return Ok(());
+        };
+        if writer
+            .deploy(run_id.to_string(), Some(stored), action)
+            .await?
+            .is_none()
+        {
+            return Ok(()); // the state changed meanwhile; the next review sees it
+        }
+    }
+    Ok(())
+}
+
+/// Reviews the runs the hub marks, every [`REVIEW_PERIOD`], until cancelled.
+pub async fn run(readers: SqlitePool, writer: Writer, hub: Hub, cancel: CancellationToken) {
+    let mut tick = tokio::time::interval(REVIEW_PERIOD);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = cancel.cancelled() => return,
+            _ = tick.tick() => {}
+        }
+        for run_id in hub.take_reviews() {
+            if let Err(e) = review_run(&readers, &writer, &run_id).await {
+                tracing::warn!(error = %e, run = %run_id, "deployment review");
+                hub.review(&run_id); // retried at the next tick
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::deployment::rule::{Measured, Sample};
+    use crate::wire::{Deployment, DeploymentConfig};
+
+    fn stored(champion: Option<u64>, challenger: Option<u64>, newest: Option<u64>) -> Stored {
+        Stored {
+            deployment: Deployment {
+                champion,
+                challenger,
+                pinned: None,
+                newest,
+                config: DeploymentConfig::default(),
+            },
+            last_trialled: challenger.or(champion).unwrap_or(0),
+        }
+    }
+
+    fn episodes(n: usize, cost: f64, success: f64) -> Measured {
+        let samples: Vec<Sample> = (0..n)
+            .map(|i| Sample {
+                cost_per_cycle: cost + 0.001 * ((i % 5) as f64 - 2.0),
+                success: Some((i as f64 + 0.5) / (n as f64) < success),
+            })
+            .collect();
+        Measured::of(&samples)
+    }
+
+    #[test]
+    fn the_newest_version_goes_on_trial_when_it_is_new() {
+        let m = Measurements::default();
+        assert_eq!(
+            review(&stored(None, None, Some(1)), &m),
+            Some(Action::StartTrial(1))
+        );
+        assert_eq!(review(&stored(Some(3), None, Some(3)), &m), None);
+        let mut retired = stored(Some(3), None, Some(5));
+        retired.last_trialled = 5;
+        assert_eq!(review(&retired, &m), None, "5 was already trialled");
+        assert_eq!(review(&stored(None, None, None), &m), None);
+    }
+
+    #[test]
+    fn a_first_version_is_judged_against_the_baseline_once_it_has_its_minimum() {
+        let s = stored(None, Some(1), Some(1));
+        let thin = Measurements {
+            challenger: episodes(30, 0.010, 0.9),
+            champion: None,
+            baseline: episodes(5, 0.020, 0.5),
+        };
+        assert_eq!(review(&s, &thin), None, "the baseline has 5 episodes");
+        let enough = Measurements {
+            baseline: episodes(30, 0.020, 0.5),
+            ..thin
+        };
+        let Some(Action::Judge(d)) = review(&s, &enough) else {
+            panic!("no verdict")
+        };
+        assert_eq!(d.verdict, Verdict::Promote);
+        assert!(d.incumbent.is_some());
+    }
+
+    #[test]
+    fn a_run_without_a_baseline_promotes_its_first_version_after_the_minimum() {
+        let mut s = stored(None, Some(1), Some(1));
+        s.deployment.config.baseline_share = 0.0;
+        let m = Measurements {
+            challenger: episodes(20, 0.010, 0.9),
+            ..Measurements::default()
+        };
+        let Some(Action::Judge(d)) = review(&s, &m) else {
+            panic!("no verdict")
+        };
+        assert_eq!((d.verdict, d.incumbent), (Verdict::Promote, None));
+    }
+
+    #[test]
+    fn a_worse_challenger_is_retired_and_a_pin_pauses_the_referee() {
+        let s = stored(Some(1), Some(2), Some(2));
+        let m = Measurements {
+            challenger: episodes(25, 0.030, 0.3),
+            champion: Some(episodes(40, 0.010, 0.95)),
+            baseline: Measured::default(),
+        };
+        let Some(Action::Judge(d)) = review(&s, &m) else {
+            panic!("no verdict")
+        };
+        assert_eq!(d.verdict, Verdict::Retire);
+        let mut pinned = s;
+        pinned.deployment.pinned = Some(1);
+        assert_eq!(review(&pinned, &m), None);
+    }
+}

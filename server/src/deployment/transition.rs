@@ -1,0 +1,260 @@
+//! The deployment's transitions: what the referee and the admin controls do to a run's
+//! champion, challenger and pin, and the event each leaves. Pure; the writer stores the result.
+
+use serde_json::Value;
+
+use super::rule::{Decision, Verdict};
+use crate::wire::{Deployment, EventKind};
+
+/// A run's deployment as stored.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Stored {
+    /// Champion, challenger, pin, newest version and settings.
+    pub deployment: Deployment,
+    /// The newest version that was ever on trial (0: none): trials only go to newer ones.
+    pub last_trialled: u64,
+}
+
+impl Stored {
+    /// The version the robots run greedily: the pin, else the champion (newest serving: the
+    /// newest version).
+    pub fn deployed_version(&self) -> Option<u64> {
+        let d = &self.deployment;
+        match d.config.serving {
+            crate::wire::Serving::Newest => d.newest,
+            crate::wire::Serving::Champion => d.pinned.or(d.champion),
+        }
+    }
+
+    /// The same state as `other`, ignoring the newest version (which publishing changes).
+    pub fn same_state(&self, other: &Stored) -> bool {
+        let (a, b) = (&self.deployment, &other.deployment);
+        (a.champion, a.challenger, a.pinned, self.last_trialled)
+            == (b.champion, b.challenger, b.pinned, other.last_trialled)
+    }
+}
+
+/// A change of the deployment.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Action {
+    /// The referee opens a trial of this version.
+    StartTrial(u64),
+    /// The referee ends the trial with the rule's decision (promote or retire).
+    Judge(Box<Decision>),
+    /// An admin pins a version.
+    Pin(u64),
+    /// An admin removes the pin.
+    Unpin,
+    /// An admin restores the previous champion.
+    Rollback,
+}
+
+impl Action {
+    /// Who takes it: `referee` or `admin`.
+    pub fn actor(&self) -> &'static str {
+        match self {
+            Self::StartTrial(_) | Self::Judge(_) => "referee",
+            Self::Pin(_) | Self::Unpin | Self::Rollback => "admin",
+        }
+    }
+}
+
+/// An event to store (the store numbers and dates it).
+#[derive(Debug, Clone, PartialEq)]
+pub struct EventDraft {
+    /// What happened.
+    pub kind: EventKind,
+    /// The version it concerns.
+    pub version: Option<u64>,
+    /// The champion before.
+    pub previous_champion: Option<u64>,
+    /// The champion after.
+    pub champion: Option<u64>,
+    /// `referee` or `admin`.
+    pub actor: &'static str,
+    /// The decision's figures, for promotions and retirements.
+    pub figures: Option<Value>,
+}
+
+/// Why an action is refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Refusal {
+    /// The action names something that does not exist (`400`).
+    #[error("{0}")]
+    Invalid(String),
+    /// The action does not fit the current state (`409`).
+    #[error("{0}")]
+    Conflict(String),
+}
+
+/// Applies `action` to `before`. `history` is the champions in the order they took over
+/// (the last is the champion), for a rollback.
+pub fn apply(
+    before: &Stored,
+    action: &Action,
+    history: &[u64],
+) -> Result<(Stored, EventDraft), Refusal> {
+    let mut after = *before;
+    let d = &mut after.deployment;
+    let previous = before.deployment.champion;
+    let (kind, version, figures) = match action {
+        Action::StartTrial(v) => {
+            if d.challenger.is_some() {
+                return Err(Refusal::Conflict(format!(
+                    "version {} is already on trial",
+                    d.challenger.unwrap_or_default()
+                )));
+            }
+            d.challenger = Some(*v);
+            after.last_trialled = after.last_trialled.max(*v);
+            (EventKind::Trial, Some(*v), None)
+        }
+        Action::Judge(decision) => {
+            let Some(challenger) = d.challenger.take() else {
+                return Err(Refusal::Conflict("no version is on trial".into()));
+            };
+            let figures = serde_json::to_value(decision.as_ref()).ok();
+            match decision.verdict {
+                Verdict::Promote => {
+                    d.champion = Some(challenger);
+                    (EventKind::Promote, Some(challenger), figures)
+                }
+                Verdict::Retire => (EventKind::Retire, Some(challenger), figures),
+                Verdict::Wait => {
+                    return Err(Refusal::Conflict("a waiting trial is not ended".into()));
+                }
+            }
+        }
+        Action::Pin(v) => {
+            if d.newest.is_none_or(|newest| *v == 0 || *v > newest) {
+                return Err(Refusal::Invalid(format!(
+                    "version: no policy version {v} in this run (newest: {})",
+                    d.newest.map_or("none".into(), |n| n.to_string())
+                )));
+            }
+            d.pinned = Some(*v);
+            (EventKind::Pin, Some(*v), None)
+        }
+        Action::Unpin => {
+            let Some(v) = d.pinned.take() else {
+                return Err(Refusal::Conflict("no version is pinned".into()));
+            };
+            (EventKind::Unpin, Some(v), None)
+        }
+        Action::Rollback => {
+            let [.., restored, _current] = history else {
+                return Err(Refusal::Conflict(
+                    "there is no previous champion to roll back to".into(),
+                ));
+            };
+            d.champion = Some(*restored);
+            (EventKind::Rollback, Some(*restored), None)
+        }
+    };
+    let draft = EventDraft {
+        kind,
+        version,
+        previous_champion: previous,
+        champion: after.deployment.champion,
+        actor: action.actor(),
+        figures,
+    };
+    Ok((after, draft))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::deployment::rule::{Measured, RuleConfig, judge_alone};
+    use crate::wire::DeploymentConfig;
+
+    fn stored(champion: Option<u64>, challenger: Option<u64>, newest: u64) -> Stored {
+        Stored {
+            deployment: Deployment {
+                champion,
+                challenger,
+                pinned: None,
+                newest: Some(newest),
+                config: DeploymentConfig::default(),
+            },
+            last_trialled: challenger.or(champion).unwrap_or(0),
+        }
+    }
+
+    fn decision(verdict: Verdict) -> Box<Decision> {
+        let mut d = judge_alone(&Measured::default(), &RuleConfig::default());
+        d.verdict = verdict;
+        Box::new(d)
+    }
+
+    #[test]
+    fn a_promotion_makes_the_challenger_champion_and_records_the_figures() {
+        let (after, event) = apply(
+            &stored(Some(2), Some(4), 5),
+            &Action::Judge(decision(Verdict::Promote)),
+            &[2],
+        )
+        .unwrap();
+        assert_eq!(after.deployment.champion, Some(4));
+        assert_eq!(after.deployment.challenger, None);
+        assert_eq!(event.kind, EventKind::Promote);
+        assert_eq!(
+            (event.previous_champion, event.champion),
+            (Some(2), Some(4))
+        );
+        assert_eq!(event.figures.unwrap()["verdict"], "promote");
+        assert_eq!(event.actor, "referee");
+    }
+
+    #[test]
+    fn a_retirement_keeps_the_champion() {
+        let (after, event) = apply(
+            &stored(Some(2), Some(4), 5),
+            &Action::Judge(decision(Verdict::Retire)),
+            &[2],
+        )
+        .unwrap();
+        assert_eq!(after.deployment.champion, Some(2));
+        assert_eq!(after.deployment.challenger, None);
+        assert_eq!((event.kind, event.version), (EventKind::Retire, Some(4)));
+    }
+
+    #[test]
+    fn a_trial_moves_the_last_trialled_version_forward() {
+        let (after, event) =
+            apply(&stored(Some(2), None, 5), &Action::StartTrial(5), &[2]).unwrap();
+        assert_eq!(after.deployment.challenger, Some(5));
+        assert_eq!(after.last_trialled, 5);
+        assert_eq!(event.kind, EventKind::Trial);
+        let busy = apply(&after, &Action::StartTrial(6), &[2]).unwrap_err();
+        assert!(matches!(busy, Refusal::Conflict(_)));
+    }
+
+    #[test]
+    fn pin_unpin_and_rollback_check_what_they_need() {
+        let s = stored(Some(4), None, 5);
+        assert!(matches!(
+            apply(&s, &Action::Pin(9), &[]).unwrap_err(),
+            Refusal::Invalid(m) if m.contains("no policy version 9")
+        ));
+        let (pinned, event) = apply(&s, &Action::Pin(3), &[]).unwrap();
+        assert_eq!(pinned.deployed_version(), Some(3));
+        assert_eq!(event.actor, "admin");
+        let (unpinned, _) = apply(&pinned, &Action::Unpin, &[]).unwrap();
+        assert_eq!(unpinned.deployed_version(), Some(4));
+        assert!(matches!(
+            apply(&unpinned, &Action::Unpin, &[]),
+            Err(Refusal::Conflict(_))
+        ));
+        assert!(matches!(
+            apply(&s, &Action::Rollback, &[4]),
+            Err(Refusal::Conflict(_))
+        ));
+        let (rolled, event) = apply(&s, &Action::Rollback, &[1, 4]).unwrap();
+        assert_eq!(rolled.deployment.champion, Some(1));
+        assert_eq!(
+            (event.previous_champion, event.champion),
+            (Some(4), Some(1))
+        );
+    }
+}

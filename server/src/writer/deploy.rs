@@ -1,0 +1,44 @@
+//! Deployment writes: a referee's or an admin's action applied to the stored state, with its
+//! event, in the writer's transaction.
+
+use sqlx::SqliteConnection;
+
+use super::WriteError;
+use super::store::db_err;
+use crate::db::deployments;
+use crate::deployment::transition::{self, Action, Refusal, Stored};
+use crate::wire::DeploymentEvent;
+
+/// Applies `action` to the run's deployment and stores its event. With `expected`, nothing is
+/// done (`Ok(None)`) unless the stored state is still that one.
+pub(super) async fn deploy(
+    conn: &mut SqliteConnection,
+    run_id: &str,
+    expected: Option<&Stored>,
+    action: &Action,
+) -> Result<Option<DeploymentEvent>, WriteError> {
+    let before = deployments::get(&mut *conn, run_id)
+        .await
+        .map_err(db_err)?
+        .ok_or(WriteError::UnknownRun)?;
+    if expected.is_some_and(|e| !e.same_state(&before)) {
+        return Ok(None);
+    }
+    let history = deployments::champion_history(&mut *conn, run_id)
+        .await
+        .map_err(db_err)?;
+    let (after, draft) = transition::apply(&before, action, &history).map_err(|r| match r {
+        Refusal::Invalid(detail) => WriteError::invalid("invalid_request", "version", detail),
+        Refusal::Conflict(detail) => WriteError::Conflict {
+            field: None,
+            detail,
+        },
+    })?;
+    deployments::set(&mut *conn, run_id, &after)
+        .await
+        .map_err(db_err)?;
+    let event = deployments::append_event(conn, run_id, &draft)
+        .await
+        .map_err(db_err)?;
+    Ok(Some(event))
+}
