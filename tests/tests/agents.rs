@@ -5,6 +5,10 @@
 //!   50 starts, until one succeeds on at least 90 % of them. To stay within a few minutes on 2
 //!   cores the run uses fewer policy-evaluation loops and epochs than the paper
 //!   (`loops = 5`, `epochs = 150`, instead of 10 and 300) and at most 30 iterations.
+//! - `agents_follow_the_deployment_and_a_pin_reaches_them_between_episodes`: two agents follow
+//!   the server's assignments (exploration, evaluation, the baseline controller) until the first
+//!   version's trial is decided; after an admin pins version 1, every episode an agent starts
+//!   after the one it was running runs version 1 greedily.
 //! - `a_server_killed_mid_run_loses_and_duplicates_no_recorded_episode`: agents pace their
 //!   cycles in real time while the server is SIGKILLed and restarted on the same port; after
 //!   they stopped, the set of episode ids the agents wrote to their outboxes equals the set the
@@ -555,4 +559,115 @@ async fn an_agent_pinned_to_a_version_runs_only_it_greedily_as_evaluation() {
         assert_eq!(e["purpose"], "explore", "{id}");
     }
     pinned.clear();
+}
+
+/// An episode's (purpose, version) as stored.
+async fn purpose_and_version(api: &Api, run: &str, id: &str) -> (String, Option<u64>) {
+    let e = api
+        .get_json(&format!("/api/runs/{run}/episodes/{id}"))
+        .await;
+    (
+        e["purpose"].as_str().expect("a purpose").to_string(),
+        e["policy_version"].as_u64(),
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn agents_follow_the_deployment_and_a_pin_reaches_them_between_episodes() {
+    let Setup {
+        _dir,
+        profile,
+        root,
+        server,
+        api,
+    } = Setup::start();
+    let (run, token) = api
+        .create_run(json!({"task": "rotate", "seed": 3, "episodes_per_phase": 6, "loops": 2,
+            "epochs": 30, "deployment": {"min_episodes": 3, "max_episodes": 12}}))
+        .await;
+    let mut agents: Vec<Agent> = (1..=2)
+        .map(|k| {
+            start_agent(
+                &profile,
+                &root,
+                &server.base(),
+                &run,
+                &token,
+                k,
+                &["--episodes-per-version", "6", "--realtime"],
+            )
+        })
+        .collect();
+    // The first version is trialled against the baseline's episodes and decided on.
+    let deadline = Instant::now() + Duration::from_secs(180);
+    loop {
+        let events = api
+            .get_json(&format!("/api/runs/{run}/deployment/events"))
+            .await;
+        let decided = events["events"]
+            .as_array()
+            .expect("an event list")
+            .iter()
+            .any(|e| e["kind"] == "promote" || e["kind"] == "retire");
+        if decided {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline && agents.iter().all(|a| a.child.is_running()),
+            "no trial was decided within the bound (logs in {})",
+            root.display()
+        );
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+    let pin = reqwest::Client::new()
+        .post(format!("{}/api/runs/{run}/deployment/pin", server.base()))
+        .bearer_auth(ADMIN)
+        .json(&json!({"version": 1}))
+        .send()
+        .await
+        .expect("POST pin");
+    assert!(pin.status().is_success(), "pin: {}", pin.status());
+    // Each agent runs a few episodes under the pin (real-time episodes last seconds, so the
+    // pushed change reaches an agent during the episode it is running).
+    let recorded_at_pin: Vec<usize> = agents.iter().map(|a| recorded_ids(&a.dir).len()).collect();
+    let deadline = Instant::now() + Duration::from_secs(90);
+    while agents
+        .iter()
+        .zip(&recorded_at_pin)
+        .any(|(a, n)| recorded_ids(&a.dir).len() < n + 3)
+    {
+        assert!(
+            Instant::now() < deadline,
+            "the agents did not record 4 episodes each after the pin (logs in {})",
+            root.display()
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    stop_agents(&mut agents, Duration::from_secs(40));
+
+    let mut purposes = BTreeSet::new();
+    for (a, &at_pin) in agents.iter().zip(&recorded_at_pin) {
+        for (i, id) in recorded_ids(&a.dir).iter().enumerate() {
+            let (purpose, version) = purpose_and_version(&api, &run, id).await;
+            purposes.insert(purpose.clone());
+            if purpose == "baseline" {
+                assert_eq!(version, None, "a baseline episode runs no version: {id}");
+            }
+            // Episode `at_pin` was running when the pin was made and keeps its assignment; every
+            // episode started after it runs the pinned version greedily.
+            if i > at_pin {
+                assert_eq!(
+                    (purpose.as_str(), version),
+                    ("evaluate", Some(1)),
+                    "{}: episode {i}, started after the pin",
+                    a.dir.display()
+                );
+            }
+        }
+    }
+    for p in ["explore", "evaluate", "baseline"] {
+        assert!(purposes.contains(p), "no {p} episode in {purposes:?}");
+    }
+    let summary = api.run(&run).await;
+    assert_eq!(summary["deployed_version"], 1, "{summary}");
 }

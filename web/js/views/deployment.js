@@ -87,11 +87,13 @@ function comparisonText(vs) {
 /** The deployment card: `{element, update(run, events)}`. */
 export function deploymentSection() {
   const summary = h('dl', { class: 'stats', 'data-section': 'deployment' });
+  const versus = h('span', { 'data-stat': 'vs-baseline' });
   const agents = h('div', {});
   const log = h('div', {});
   const element = h('section', { class: 'card' }, h('h2', {}, 'Deployment'), summary,
+    h('p', {}, h('strong', {}, 'Champion against the baseline: '), versus),
     h('h3', {}, 'Agents'), agents,
-    h('details', {}, h('summary', {}, h('h3', {}, 'Deployment events')), h('div', { class: 'table-wrap' }, log)));
+    h('details', {}, h('summary', {}, h('h2', {}, 'Deployment events')), h('div', { class: 'table-wrap' }, log)));
   const stat = (label, field, value) => h('div', { class: 'stat' }, h('dt', {}, label), h('dd', { 'data-stat': field }, value));
 
   function update(run, events) {
@@ -101,8 +103,8 @@ export function deploymentSection() {
     replace(summary,
       stat('Robots run', 'deployed', versionTag(run.deployed_version)),
       stat(serving === 'newest' ? 'Serving' : 'Challenger', 'challenger', serving === 'newest' ? 'newest version' : versionTag(d?.challenger)),
-      stat('Pinned', 'pinned', versionTag(d?.pinned)),
-      stat('Against the baseline', 'vs-baseline', comparisonText(status?.champion_vs_baseline)));
+      stat('Pinned', 'pinned', versionTag(d?.pinned)));
+    replace(versus, comparisonText(status?.champion_vs_baseline));
     const list = status?.agents ?? [];
     replace(agents, list.length === 0 ? h('p', { class: 'muted' }, 'No agent has asked for an assignment yet.')
       : h('table', { class: 'data', 'data-table': 'agents' },
