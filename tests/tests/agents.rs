@@ -503,7 +503,7 @@ async fn an_agent_pinned_to_a_version_runs_only_it_greedily_as_evaluation() {
     let (run, token) = api
         .create_run(
             json!({"task": "rotate", "seed": 3, "episodes_per_phase": 4, "loops": 2,
-                           "epochs": 30}),
+                           "epochs": 30, "deployment": {"serving": "newest"}}),
         )
         .await;
     let mut explorer = vec![start_agent(
