@@ -583,7 +583,7 @@ async fn agents_follow_the_deployment_and_a_pin_reaches_them_between_episodes() 
     } = Setup::start();
     let (run, token) = api
         .create_run(json!({"task": "rotate", "seed": 3, "episodes_per_phase": 6, "loops": 2,
-            "epochs": 30, "deployment": {"min_episodes": 3, "max_episodes": 12}}))
+            "epochs": 30, "deployment": {"min_episodes": 3, "retire_episodes": 3, "max_episodes": 12}}))
         .await;
     let mut agents: Vec<Agent> = (1..=2)
         .map(|k| {

@@ -41,8 +41,11 @@ pub struct DeploymentConfig {
     pub explore_share: f64,
     /// Share of episodes run by the baseline controller (default 0.1; 0 for robots without one).
     pub baseline_share: f64,
-    /// Evaluation episodes each side needs before a verdict (default 20, at least 2).
+    /// Evaluation episodes each side needs before a promotion (default 20, at least 2).
     pub min_episodes: u64,
+    /// Challenger evaluation episodes after which a clearly worse one is retired (default 6,
+    /// from 2 to `min_episodes`).
+    pub retire_episodes: u64,
     /// Challenger evaluation episodes after which a trial without a verdict ends (default 100).
     pub max_episodes: u64,
     /// Confidence of each one-sided test of the promotion rule, in (0.5, 1) (default 0.95).
@@ -57,6 +60,7 @@ impl Default for DeploymentConfig {
             explore_share: 1.0 / 3.0,
             baseline_share: 0.1,
             min_episodes: 20,
+            retire_episodes: 6,
             max_episodes: 100,
             confidence: 0.95,
         }
@@ -86,6 +90,12 @@ impl DeploymentConfig {
             return Err(format!(
                 "min_episodes: must be at least 2, got {}",
                 self.min_episodes
+            ));
+        }
+        if !(2..=self.min_episodes).contains(&self.retire_episodes) {
+            return Err(format!(
+                "retire_episodes: must be from 2 to min_episodes ({}), got {}",
+                self.min_episodes, self.retire_episodes
             ));
         }
         if self.max_episodes < self.min_episodes {
@@ -525,6 +535,7 @@ mod tests {
         assert!(bad(|c| c.baseline_share = 0.5).contains("add up"));
         assert!(bad(|c| c.min_episodes = 1).starts_with("min_episodes"));
         assert!(bad(|c| c.max_episodes = 5).starts_with("max_episodes"));
+        assert!(bad(|c| c.retire_episodes = 21).starts_with("retire_episodes"));
         assert!(bad(|c| c.confidence = 1.0).starts_with("confidence"));
         assert!(DeploymentConfig::default().validate().is_ok());
         let json: DeploymentConfig =

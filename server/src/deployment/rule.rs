@@ -8,7 +8,8 @@
 //! - **success**: the two-proportion z-test on the reported successes (pooled variance).
 //!
 //! With at least `min_episodes` evaluation episodes on each side, the challenger is
-//! **retired** when either test says it is worse, **promoted** when either says it is better
+//! **retired** when either test says it is worse (already from `retire_episodes` challenger
+//! episodes: failing fast costs only a skipped version), **promoted** when either says it is better
 //! and neither says it is worse, retired as well when it has `max_episodes` without a verdict
 //! (no gain worth a trial slot), and otherwise the trial **waits** for more episodes. The rule
 //! is applied after every new evaluation episode; looking repeatedly makes the real chance of
@@ -23,8 +24,12 @@ use crate::wire::{BaselineComparison, DeploymentConfig, Interval};
 /// The rule's settings (a run's [`DeploymentConfig`] checks their ranges).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RuleConfig {
-    /// Evaluation episodes each side needs before any verdict (default 20, at least 2).
+    /// Evaluation episodes each side needs before a promotion (default 20, at least 2).
     pub min_episodes: u64,
+    /// Challenger evaluation episodes after which a clearly worse challenger is retired
+    /// (default 6, from 2 to `min_episodes`): a wrong retirement only skips a version, a
+    /// wrong promotion deploys a worse one, so retiring needs less evidence.
+    pub retire_episodes: u64,
     /// Challenger evaluation episodes after which a trial without a verdict ends in
     /// retirement (default 100, at least `min_episodes`).
     pub max_episodes: u64,
@@ -42,6 +47,7 @@ impl From<&DeploymentConfig> for RuleConfig {
     fn from(c: &DeploymentConfig) -> Self {
         Self {
             min_episodes: c.min_episodes,
+            retire_episodes: c.retire_episodes,
             max_episodes: c.max_episodes,
             confidence: c.confidence,
         }
@@ -169,7 +175,7 @@ pub fn judge(challenger: &Measured, incumbent: &Measured, config: &RuleConfig) -
         p_less_success: success.map(|p| 1.0 - p),
         confidence: config.confidence,
     };
-    if challenger.episodes < config.min_episodes || incumbent.episodes < config.min_episodes {
+    if incumbent.episodes < config.min_episodes || challenger.episodes < config.retire_episodes {
         return decision;
     }
     let clear = |p: Option<f64>| p.is_some_and(|p| p < alpha);
@@ -177,6 +183,8 @@ pub fn judge(challenger: &Measured, incumbent: &Measured, config: &RuleConfig) -
     let better = clear(decision.p_lower_cost) || clear(decision.p_more_success);
     decision.verdict = if worse {
         Verdict::Retire
+    } else if challenger.episodes < config.min_episodes {
+        Verdict::Wait
     } else if better {
         Verdict::Promote
     } else if challenger.episodes >= config.max_episodes {
@@ -419,6 +427,26 @@ mod tests {
         let d = judge(&fails, &champion, &config);
         assert_eq!(d.verdict, Verdict::Retire, "{d:?}");
         assert!(d.p_less_success.unwrap() < 0.05);
+    }
+
+    #[test]
+    fn a_clearly_worse_challenger_is_retired_early_but_promotion_waits_for_the_minimum() {
+        let config = RuleConfig::default();
+        let champion = episodes(60, 0.010, 0.002, 0.95, 31);
+        let bad = episodes(6, 0.030, 0.002, 0.2, 32);
+        assert_eq!(judge(&bad, &champion, &config).verdict, Verdict::Retire);
+        let five = episodes(5, 0.030, 0.002, 0.2, 33);
+        assert_eq!(
+            judge(&five, &champion, &config).verdict,
+            Verdict::Wait,
+            "below retire_episodes"
+        );
+        let good = episodes(6, 0.005, 0.002, 1.0, 34);
+        assert_eq!(
+            judge(&good, &champion, &config).verdict,
+            Verdict::Wait,
+            "a promotion needs min_episodes"
+        );
     }
 
     #[test]

@@ -15,7 +15,7 @@ const LIMIT: Duration = Duration::from_secs(30);
 fn run_body() -> Value {
     json!({"task": "rotate", "rule": "q-batch", "episodes_per_phase": 10, "loops": 2,
         "epochs": 20, "seed": 7,
-        "deployment": {"min_episodes": 5, "max_episodes": 30}})
+        "deployment": {"min_episodes": 5, "retire_episodes": 5, "max_episodes": 30}})
 }
 
 /// An episode run for `purpose` by `version`, costing about `cost` per cycle.
