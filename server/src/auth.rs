@@ -6,11 +6,12 @@
 //! `Authorization: Bearer` header counts. Requests are rate-limited per token, not per address
 //! (a whole team may share one venue NAT).
 
-use std::collections::HashMap;
-use std::sync::Mutex;
-use std::time::{Duration, Instant};
+use std::num::NonZeroU32;
+use std::time::Duration;
 
 use axum::http::{HeaderMap, header};
+use governor::clock::{Clock, DefaultClock};
+use governor::{DefaultKeyedRateLimiter, Quota, RateLimiter as GovernorLimiter};
 use rand::RngCore;
 use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
@@ -60,55 +61,39 @@ pub fn bearer(headers: &HeaderMap) -> Result<&str, ApiError> {
     Ok(token)
 }
 
-/// A token-bucket limiter keyed by token digest.
+/// A rate limiter keyed by token digest (`governor`'s generic cell rate algorithm, which is a
+/// token bucket without a timer): `rate` requests per second with bursts of `burst`.
 pub struct RateLimiter {
-    rate: f64,
-    burst: f64,
-    // std Mutex: the critical section is a few arithmetic operations, never an await.
-    buckets: Mutex<HashMap<[u8; 32], Bucket>>,
+    limiter: DefaultKeyedRateLimiter<[u8; 32]>,
 }
 
-struct Bucket {
-    tokens: f64,
-    at: Instant,
-}
-
-/// Buckets kept before idle ones are dropped.
-const MAX_BUCKETS: usize = 10_000;
+/// Keys kept before the idle ones (whose bucket is full again) are dropped.
+const MAX_KEYS: usize = 10_000;
 
 impl RateLimiter {
     /// `rate` requests per second, bursts of `burst`.
     pub fn new(rate: f64, burst: f64) -> Self {
+        let period = Duration::from_secs_f64(1.0 / rate.max(1e-9)).max(Duration::from_nanos(1));
+        let burst = NonZeroU32::new(burst.max(1.0).min(f64::from(u32::MAX)) as u32)
+            .unwrap_or(NonZeroU32::MIN);
+        let quota = Quota::with_period(period)
+            .unwrap_or_else(|| Quota::per_second(NonZeroU32::MAX))
+            .allow_burst(burst);
         Self {
-            rate: rate.max(f64::MIN_POSITIVE),
-            burst: burst.max(1.0),
-            buckets: Mutex::new(HashMap::new()),
+            limiter: GovernorLimiter::keyed(quota),
         }
     }
 
-    /// Takes one request from the token's bucket; `429` with the wait when empty.
+    /// Takes one request from the token's allowance; `429` with the wait (at least 1 s) when
+    /// it is used up.
     pub fn check(&self, key: &[u8; 32]) -> Result<(), ApiError> {
-        let now = Instant::now();
-        let mut buckets = self.buckets.lock().unwrap_or_else(|p| p.into_inner());
-        if buckets.len() >= MAX_BUCKETS && !buckets.contains_key(key) {
-            let full = Duration::from_secs_f64(self.burst / self.rate);
-            buckets.retain(|_, b| now.duration_since(b.at) < full);
+        if self.limiter.len() >= MAX_KEYS {
+            self.limiter.retain_recent();
         }
-        let b = buckets.entry(*key).or_insert(Bucket {
-            tokens: self.burst,
-            at: now,
-        });
-        b.tokens = (b.tokens + now.duration_since(b.at).as_secs_f64() * self.rate).min(self.burst);
-        b.at = now;
-        if b.tokens >= 1.0 {
-            b.tokens -= 1.0;
-            Ok(())
-        } else {
-            let wait = (1.0 - b.tokens) / self.rate;
-            Err(ApiError::RateLimited(Duration::from_secs_f64(
-                wait.max(1.0),
-            )))
-        }
+        self.limiter.check_key(key).map_err(|not_until| {
+            let wait = not_until.wait_time_from(DefaultClock::default().now());
+            ApiError::RateLimited(wait.max(Duration::from_secs(1)))
+        })
     }
 }
 
