@@ -69,7 +69,7 @@ pub enum ApiError {
 }
 
 /// The JSON error envelope, defined with the other wire types.
-pub use crate::wire::ErrorBody;
+pub use qbatch_core::wire::ErrorBody;
 
 impl ApiError {
     /// A `400` with a field.

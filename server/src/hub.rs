@@ -12,7 +12,7 @@ use sqlx::SqlitePool;
 use tokio::sync::{Notify, broadcast};
 use tokio_util::sync::CancellationToken;
 
-use crate::wire::{DeploymentEvent, MetricEvent, PolicyEvent, RunSummary};
+use qbatch_core::wire::{DeploymentEvent, MetricEvent, PolicyEvent, RunSummary};
 
 /// How often dirty runs' summaries are sent (so at most ~4 per second per run).
 pub const RUN_EVENT_PERIOD: Duration = Duration::from_millis(250);

@@ -12,7 +12,7 @@ use qbatch_core::{Episode, TaskSpec};
 use sha2::{Digest, Sha256};
 
 use crate::error::ApiError;
-use crate::wire::{EpisodeUpload, Purpose};
+use qbatch_core::wire::{EpisodeUpload, Purpose};
 
 /// Most numbers in one trace row.
 pub const MAX_TRACE_WIDTH: usize = 16;

@@ -8,7 +8,8 @@
 //!
 //! Layout:
 //! - [`settings`]: the configuration; [`cli`]: how the command lines report a failure; [`error`]: the one API error type and its JSON envelope.
-//! - [`api`]: the routes, one module per resource; [`wire`]: their JSON types.
+//! - [`api`]: the routes, one module per resource; their JSON types are [`qbatch_core::wire`]
+//!   (the robot agent uses the same ones; the `openapi` feature derives their schemas).
 //! - [`auth`]: bearer tokens (SHA-256 digests, constant-time) and per-token rate limits.
 //! - [`state`]: the handlers' shared state and access checks.
 //! - [`db`]: the SQLite store (WAL, `synchronous=FULL`), one module per table group.
@@ -29,7 +30,6 @@ pub mod ingest;
 pub mod settings;
 pub mod state;
 pub mod trainer;
-pub mod wire;
 pub mod writer;
 
 use std::future::Future;

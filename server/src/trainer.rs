@@ -27,8 +27,8 @@ use tokio_util::task::TaskTracker;
 use crate::db::{episodes, metrics, policies, runs};
 use crate::hub::Hub;
 use crate::settings::{Failpoints, TrainerFaultKind};
-use crate::wire::MetricEntry;
 use crate::writer::{Publication, Writer};
+use qbatch_core::wire::MetricEntry;
 
 /// What one [`Trainer::run_once`] did.
 #[derive(Debug, Clone, PartialEq)]

@@ -613,7 +613,7 @@ async fn agents_follow_the_deployment_and_a_pin_reaches_them_between_episodes() 
             break;
         }
         assert!(
-            Instant::now() < deadline && agents.iter().all(|a| a.child.is_running()),
+            Instant::now() < deadline && agents.iter_mut().all(|a| a.child.is_running()),
             "no trial was decided within the bound (logs in {})",
             root.display()
         );

@@ -16,8 +16,10 @@ use crate::deployment::transition::{Action, Stored};
 use crate::error::{ApiError, ApiJson, ApiPath, ApiQuery, ErrorBody};
 use crate::ingest::valid_agent_name;
 use crate::state::AppState;
-use crate::wire::{AssignmentAnswer, DeploymentEvent, DeploymentEventList, PinRequest, assign};
 use crate::writer::Writer;
+use qbatch_core::wire::{
+    AssignmentAnswer, DeploymentEvent, DeploymentEventList, PinRequest, assign,
+};
 
 /// The routes of this module.
 pub fn router() -> Router<AppState> {

@@ -11,7 +11,7 @@ use crate::db;
 use crate::error::{ApiError, ApiJson, ApiPath, ApiQuery, ErrorBody};
 use crate::ingest;
 use crate::state::AppState;
-use crate::wire::{EpisodeDetail, EpisodeList, UploadRequest, UploadResult};
+use qbatch_core::wire::{EpisodeDetail, EpisodeList, UploadRequest, UploadResult};
 
 /// Most episodes in one listing page.
 pub const MAX_PAGE: u32 = 1000;

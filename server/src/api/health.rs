@@ -6,7 +6,7 @@ use axum::{Json, Router};
 
 use crate::error::ApiError;
 use crate::state::AppState;
-use crate::wire::Health;
+use qbatch_core::wire::Health;
 
 /// The routes of this module.
 pub fn router() -> Router<AppState> {

@@ -8,7 +8,7 @@ use axum::{Json, Router};
 use crate::db;
 use crate::error::{ApiError, ApiPath, ErrorBody};
 use crate::state::AppState;
-use crate::wire::MetricList;
+use qbatch_core::wire::MetricList;
 
 /// The routes of this module.
 pub fn router() -> Router<AppState> {

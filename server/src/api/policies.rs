@@ -14,7 +14,7 @@ use utoipa::IntoParams;
 use crate::db::{self, policies::StoredPolicy};
 use crate::error::{ApiError, ApiPath, ApiQuery, ErrorBody};
 use crate::state::AppState;
-use crate::wire::PolicyList;
+use qbatch_core::wire::PolicyList;
 
 /// The routes of this module.
 pub fn router() -> Router<AppState> {

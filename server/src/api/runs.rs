@@ -14,7 +14,7 @@ use crate::auth;
 use crate::db::{self, runs::NewRun};
 use crate::error::{ApiError, ApiJson, ApiPath, ErrorBody};
 use crate::state::AppState;
-use crate::wire::{CreateRun, RunCreated, RunList, RunSummary};
+use qbatch_core::wire::{CreateRun, RunCreated, RunList, RunSummary};
 
 /// The routes of this module.
 pub fn router() -> Router<AppState> {

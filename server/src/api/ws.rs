@@ -38,8 +38,8 @@ use crate::error::{ApiError, ApiPath, ErrorBody};
 use crate::hub::ServerEvent;
 use crate::ingest::{check_state, check_step, valid_agent_name};
 use crate::state::AppState;
-use crate::wire::{AgentMessage, PolicyRef, ServerMessage, WS_PROTOCOL};
 use crate::writer::{Change, Command, EndWrite, StepWrite, WriteError, Writer};
+use qbatch_core::wire::{AgentMessage, PolicyRef, ServerMessage, WS_PROTOCOL};
 
 /// Commands a connection may have waiting for their commit before it stops reading.
 const MAX_IN_FLIGHT: usize = 1024;
@@ -102,7 +102,7 @@ pub async fn upgrade(
     let limit = state.settings.limits.max_ws_message_bytes;
     let tracker = state.tracker.clone();
     Ok(ws
-        .read_buffer_size(crate::wire::WS_READ_BUFFER_BYTES)
+        .read_buffer_size(qbatch_core::wire::WS_READ_BUFFER_BYTES)
         .max_message_size(limit)
         .max_frame_size(limit)
         .on_upgrade(move |socket| {

@@ -6,7 +6,7 @@ use sqlx::{Row, SqliteConnection, SqliteExecutor};
 use super::NOW;
 use crate::deployment::rule::Measured;
 use crate::deployment::transition::{EventDraft, Stored};
-use crate::wire::{
+use qbatch_core::wire::{
     AgentActivity, Deployment, DeploymentConfig, DeploymentEvent, EventKind, Purpose,
 };
 

@@ -12,7 +12,7 @@ use sqlx::{Row, SqliteConnection, SqliteExecutor};
 use super::codec::{pack_f32, pack_u32, unpack_f32, unpack_u32};
 use super::{NOW, fetch_in};
 use crate::ingest::NewEpisode;
-use crate::wire::{EpisodeDetail, EpisodeSummary, OpenEpisode, Purpose};
+use qbatch_core::wire::{EpisodeDetail, EpisodeSummary, OpenEpisode, Purpose};
 
 /// What is known of a stored episode id.
 #[derive(Debug, Clone)]

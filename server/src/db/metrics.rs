@@ -3,7 +3,7 @@
 use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, SqliteExecutor};
 
-use crate::wire::MetricEntry;
+use qbatch_core::wire::MetricEntry;
 
 /// Inserts an iteration's entry; `time` is set by the database.
 pub async fn insert(

@@ -3,7 +3,7 @@
 use sqlx::{Row, SqliteExecutor};
 
 use super::NOW;
-use crate::wire::PolicySummary;
+use qbatch_core::wire::PolicySummary;
 
 /// A stored policy document.
 #[derive(Debug, Clone)]

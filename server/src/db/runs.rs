@@ -9,7 +9,7 @@ use sqlx::{Row, SqliteConnection, SqliteExecutor};
 
 use super::{NOW, fetch_in};
 use crate::deployment::rule::versus_baseline;
-use crate::wire::{DeploymentConfig, DeploymentStatus, Purpose, RunSummary, TrainerStatus};
+use qbatch_core::wire::{DeploymentConfig, DeploymentStatus, Purpose, RunSummary, TrainerStatus};
 
 /// A run to insert.
 #[derive(Debug, Clone)]

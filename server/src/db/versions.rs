@@ -2,7 +2,7 @@
 
 use sqlx::{Row, SqliteExecutor};
 
-use crate::wire::{Purpose, VersionPurposeStats, VersionStats};
+use qbatch_core::wire::{Purpose, VersionPurposeStats, VersionStats};
 
 /// Sums of one (version, purpose) group.
 #[derive(Debug, Clone, Copy, Default)]

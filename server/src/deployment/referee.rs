@@ -15,8 +15,8 @@ use super::rule::{Measured, RuleConfig, Verdict, judge, judge_alone};
 use super::transition::{Action, Stored};
 use crate::db;
 use crate::hub::Hub;
-use crate::wire::{Purpose, Serving};
 use crate::writer::Writer;
+use qbatch_core::wire::{Purpose, Serving};
 
 /// How often the runs to review are drained.
 pub const REVIEW_PERIOD: Duration = Duration::from_millis(200);
@@ -129,7 +129,7 @@ pub async fn run(readers: SqlitePool, writer: Writer, hub: Hub, cancel: Cancella
 mod tests {
     use super::*;
     use crate::deployment::rule::{Measured, Sample};
-    use crate::wire::{Deployment, DeploymentConfig};
+    use qbatch_core::wire::{Deployment, DeploymentConfig};
 
     fn stored(champion: Option<u64>, challenger: Option<u64>, newest: Option<u64>) -> Stored {
         Stored {

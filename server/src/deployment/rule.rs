@@ -19,7 +19,7 @@
 use serde::{Deserialize, Serialize};
 use statrs::distribution::{ContinuousCDF, Normal, StudentsT};
 
-use crate::wire::{BaselineComparison, DeploymentConfig, Interval};
+use qbatch_core::wire::{BaselineComparison, DeploymentConfig, Interval};
 
 /// The rule's settings (a run's [`DeploymentConfig`] checks their ranges).
 #[derive(Debug, Clone, Copy, PartialEq)]

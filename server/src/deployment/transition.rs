@@ -4,7 +4,7 @@
 use serde_json::Value;
 
 use super::rule::{Decision, Verdict};
-use crate::wire::{Deployment, EventKind};
+use qbatch_core::wire::{Deployment, EventKind};
 
 /// A run's deployment as stored.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -21,8 +21,8 @@ impl Stored {
     pub fn deployed_version(&self) -> Option<u64> {
         let d = &self.deployment;
         match d.config.serving {
-            crate::wire::Serving::Newest => d.newest,
-            crate::wire::Serving::Champion => d.pinned.or(d.champion),
+            qbatch_core::wire::Serving::Newest => d.newest,
+            qbatch_core::wire::Serving::Champion => d.pinned.or(d.champion),
         }
     }
 
@@ -166,7 +166,7 @@ pub fn apply(
 mod tests {
     use super::*;
     use crate::deployment::rule::{Measured, RuleConfig, judge_alone};
-    use crate::wire::DeploymentConfig;
+    use qbatch_core::wire::DeploymentConfig;
 
     fn stored(champion: Option<u64>, challenger: Option<u64>, newest: u64) -> Stored {
         Stored {

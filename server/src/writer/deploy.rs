@@ -7,7 +7,7 @@ use super::WriteError;
 use super::store::db_err;
 use crate::db::deployments;
 use crate::deployment::transition::{self, Action, Refusal, Stored};
-use crate::wire::DeploymentEvent;
+use qbatch_core::wire::DeploymentEvent;
 
 /// Applies `action` to the run's deployment and stores its event. With `expected`, nothing is
 /// done (`Ok(None)`) unless the stored state is still that one.

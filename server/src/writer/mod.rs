@@ -28,7 +28,7 @@ use crate::deployment::transition::{Action, Stored};
 use crate::error::ApiError;
 use crate::hub::Hub;
 use crate::ingest::NewEpisode;
-use crate::wire::{DeploymentEvent, EpisodeStatus, MetricEntry};
+use qbatch_core::wire::{DeploymentEvent, EpisodeStatus, MetricEntry};
 
 mod deploy;
 mod store;

@@ -8,7 +8,7 @@ use sqlx::SqliteConnection;
 use super::{Publication, WriteError};
 use crate::db::{deployments, episodes, metrics, policies, runs};
 use crate::ingest::NewEpisode;
-use crate::wire::{EpisodeStatus, MetricEntry};
+use qbatch_core::wire::{EpisodeStatus, MetricEntry};
 
 /// A database failure as the writer reports it.
 pub(super) fn db_err(e: anyhow::Error) -> WriteError {
@@ -318,9 +318,9 @@ mod tests {
 
     use super::*;
     use crate::ingest::validate_upload;
-    use crate::wire::EpisodeUpload;
     use crate::writer::test_support::stalled_writer_with_run;
     use crate::writer::{Change, Command};
+    use qbatch_core::wire::EpisodeUpload;
 
     fn episode(id: u128, cost: f32) -> NewEpisode {
         let upload = EpisodeUpload {

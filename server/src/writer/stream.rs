@@ -18,7 +18,7 @@ use super::{EndWrite, Reply, StepOutcome, StepWrite, WriteError};
 use crate::db::episodes::{self, Begun};
 use crate::db::runs;
 use crate::ingest;
-use crate::wire::EpisodeStatus;
+use qbatch_core::wire::EpisodeStatus;
 
 /// Most numbers kept in memory (4 bytes each; a step of a 5-dimensional state is 7): 16 MiB.
 /// Past it the writer forgets every open episode (each is read again on its next message), so

@@ -15,7 +15,7 @@ use super::{Change, Command, Counters, MAX_GROUP, Reply, WriteError, WriterFault
 use crate::db::{self, deployments, runs};
 use crate::hub::{Hub, ServerEvent};
 use crate::ingest::NewEpisode;
-use crate::wire::{EpisodeStatus, MetricEvent, PolicyEvent};
+use qbatch_core::wire::{EpisodeStatus, MetricEvent, PolicyEvent};
 
 /// Something to do once the transaction is committed.
 enum Effect {
