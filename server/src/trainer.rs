@@ -24,6 +24,7 @@ use tokio::sync::Semaphore;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
+use crate::db::runs::TrainerState;
 use crate::db::{episodes, metrics, policies, runs};
 use crate::hub::Hub;
 use crate::settings::{Failpoints, TrainerFaultKind};
@@ -146,7 +147,7 @@ impl Trainer {
                     let _ = self
                         .inner
                         .writer
-                        .trainer_state(&run_id, "error", detail)
+                        .trainer_state(&run_id, TrainerState::Error, detail)
                         .await;
                     Some(Duration::from_secs(5))
                 }
@@ -182,7 +183,7 @@ impl Trainer {
         };
         inner
             .writer
-            .trainer_state(run_id, "training", None)
+            .trainer_state(run_id, TrainerState::Training, None)
             .await
             .map_err(|e| anyhow!("{e}"))?;
 
@@ -239,7 +240,10 @@ impl Trainer {
         .context("the fit panicked")?;
         let fit_seconds = began.elapsed().as_secs_f64();
         if outcome.cancelled {
-            let _ = inner.writer.trainer_state(run_id, "idle", None).await;
+            let _ = inner
+                .writer
+                .trainer_state(run_id, TrainerState::Idle, None)
+                .await;
             return Ok(Step::Cancelled);
         }
         let mut network = outcome.network;
@@ -294,7 +298,7 @@ impl Trainer {
             tokio::select! {
                 _ = tokio::time::sleep(delay) => {}
                 _ = inner.cancel.cancelled() => {
-                    let _ = inner.writer.trainer_state(run_id, "idle", None).await;
+                    let _ = inner.writer.trainer_state(run_id, TrainerState::Idle, None).await;
                     return Ok(Step::Cancelled);
                 }
             }
@@ -306,7 +310,11 @@ impl Trainer {
                 metric,
                 policy,
                 trained_episodes: upto,
-                trainer_state: if diverged { "error" } else { "idle" },
+                trainer_state: if diverged {
+                    TrainerState::Error
+                } else {
+                    TrainerState::Idle
+                },
                 trainer_detail: detail,
             })
             .await

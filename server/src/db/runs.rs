@@ -143,15 +143,37 @@ pub async fn set_token_digest(
     Ok(done.rows_affected() == 1)
 }
 
+/// What a run's trainer is doing, as stored in `runs.trainer_state`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TrainerState {
+    /// Waiting for episodes.
+    Idle,
+    /// A phase is running.
+    Training,
+    /// The last phase diverged or failed (the detail says why).
+    Error,
+}
+
+impl TrainerState {
+    /// The stored and served name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Idle => "idle",
+            Self::Training => "training",
+            Self::Error => "error",
+        }
+    }
+}
+
 /// Sets the trainer's state and detail.
 pub async fn set_trainer_state(
     e: impl SqliteExecutor<'_>,
     id: &str,
-    state: &str,
+    state: TrainerState,
     detail: Option<&str>,
 ) -> anyhow::Result<()> {
     sqlx::query("UPDATE runs SET trainer_state = ?, trainer_detail = ? WHERE id = ?")
-        .bind(state)
+        .bind(state.as_str())
         .bind(detail)
         .bind(id)
         .execute(e)

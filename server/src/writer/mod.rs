@@ -23,7 +23,7 @@ use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
 use crate::db::episodes::Begun;
-use crate::db::runs;
+use crate::db::runs::{self, TrainerState};
 use crate::deployment::transition::{Action, Stored};
 use crate::error::ApiError;
 use crate::hub::Hub;
@@ -148,7 +148,7 @@ pub struct Publication {
     /// Episodes the phase used (the next phase waits for `episodes_per_phase` more).
     pub trained_episodes: u64,
     /// The trainer state to leave: `idle`, or `error` with a detail.
-    pub trainer_state: &'static str,
+    pub trainer_state: TrainerState,
     /// Why, for `error`.
     pub trainer_detail: Option<String>,
 }
@@ -233,7 +233,7 @@ pub enum Change {
     /// Record an iteration and publish its policy.
     Publish(Box<Publication>, Reply<MetricEntry>),
     /// Set a run's trainer state.
-    TrainerState(String, &'static str, Option<String>, Reply<()>),
+    TrainerState(String, TrainerState, Option<String>, Reply<()>),
     /// Replace a run's agent-token digest.
     SetToken(String, [u8; 32], Reply<bool>),
     /// Change a run's deployment; answers the event, or `None` when `expected` is given and
@@ -470,7 +470,7 @@ impl Writer {
     pub async fn trainer_state(
         &self,
         run_id: &str,
-        state: &'static str,
+        state: TrainerState,
         detail: Option<String>,
     ) -> Result<(), WriteError> {
         let run_id = run_id.to_string();
