@@ -1,6 +1,11 @@
 //! The demo's use of the server's API: create runs (admin token) and read their progress.
 
+use qbatch_core::wire::{
+    DeploymentConfig, DeploymentEvent, DeploymentEventList, DeploymentStatus, EpisodeList,
+    EpisodeSummary, MetricEntry, MetricList, VersionList, VersionStats,
+};
 use serde::Deserialize;
+use serde::de::DeserializeOwned;
 use serde_json::json;
 
 /// A run the demo created.
@@ -26,28 +31,54 @@ struct Created {
 /// The part of a run summary the demo shows.
 #[derive(Clone, Debug, Deserialize)]
 pub struct Summary {
+    /// The run's id.
+    pub id: String,
     /// Training iterations done.
     pub iterations: u64,
     /// Stored episodes.
     pub episodes: u64,
     /// The newest policy version.
     pub policy_version: Option<u64>,
-    /// The run's spec (only `episodes_per_phase` is read).
+    /// The version the robots run greedily (the champion or a pinned version).
+    #[serde(default)]
+    pub deployed_version: Option<u64>,
+    /// Champion, challenger, pin, settings and the champion against the baseline.
+    #[serde(default)]
+    pub deployment: Option<DeploymentStatus>,
+    /// The run's spec.
     pub spec: serde_json::Value,
 }
 
-/// Creates a run of the built-in `task` with these spec overrides.
+/// What the demo asks of a new run besides its task.
+#[derive(Clone, Debug)]
+pub struct RunRequest<'a> {
+    /// Spec overrides.
+    pub overrides: &'a serde_json::Map<String, serde_json::Value>,
+    /// The deployment settings.
+    pub deployment: DeploymentConfig,
+    /// The trainer's seed (default: the server draws one).
+    pub seed: Option<u64>,
+}
+
+/// Creates a run of the built-in `task` as `request` says.
 pub async fn create_run(
     http: &reqwest::Client,
     base: &str,
     admin_token: &str,
     task: &str,
-    overrides: &serde_json::Map<String, serde_json::Value>,
+    request: &RunRequest<'_>,
 ) -> anyhow::Result<CreatedRun> {
-    let mut body = json!({ "task": task, "name": format!("{task} (demo)") });
+    let mut body = json!({
+        "task": task,
+        "name": format!("{task} (demo)"),
+        "deployment": request.deployment,
+    });
+    if let Some(seed) = request.seed {
+        body["seed"] = seed.into();
+    }
     body.as_object_mut()
         .expect("an object")
-        .extend(overrides.clone());
+        .extend(request.overrides.clone());
     let response = http
         .post(format!("{base}/api/runs"))
         .bearer_auth(admin_token)
@@ -72,12 +103,76 @@ pub async fn create_run(
 
 /// `GET /api/runs/{id}`.
 pub async fn summary(http: &reqwest::Client, base: &str, id: &str) -> anyhow::Result<Summary> {
-    let response = http.get(format!("{base}/api/runs/{id}")).send().await?;
+    get_json(http, &format!("{base}/api/runs/{id}")).await
+}
+
+/// A JSON answer of `GET url`; an error status is an error naming the URL.
+async fn get_json<T: DeserializeOwned>(http: &reqwest::Client, url: &str) -> anyhow::Result<T> {
+    let response = http.get(url).send().await?;
     let status = response.status();
     if !status.is_success() {
-        anyhow::bail!("reading run {id}: {status}");
+        anyhow::bail!("GET {url}: {status}");
     }
     Ok(response.json().await?)
+}
+
+/// Episodes per page of `GET /api/runs/{id}/episodes` (the server's maximum).
+const EPISODE_PAGE: u32 = 1000;
+
+/// Every stored episode of the run (all pages of `GET /api/runs/{id}/episodes`), oldest first.
+pub async fn episodes(
+    http: &reqwest::Client,
+    base: &str,
+    id: &str,
+) -> anyhow::Result<Vec<EpisodeSummary>> {
+    let mut all = Vec::new();
+    let mut before: Option<u64> = None;
+    loop {
+        let mut url = format!("{base}/api/runs/{id}/episodes?limit={EPISODE_PAGE}");
+        if let Some(b) = before {
+            url.push_str(&format!("&before={b}"));
+        }
+        let page: EpisodeList = get_json(http, &url).await?;
+        let (n, last) = (page.episodes.len(), page.episodes.last().map(|e| e.index));
+        all.extend(page.episodes);
+        match last {
+            Some(i) if n == EPISODE_PAGE as usize && i > 0 => before = Some(i),
+            _ => break,
+        }
+    }
+    all.reverse();
+    Ok(all)
+}
+
+/// `GET /api/runs/{id}/versions`: every version measured per purpose.
+pub async fn versions(
+    http: &reqwest::Client,
+    base: &str,
+    id: &str,
+) -> anyhow::Result<Vec<VersionStats>> {
+    let list: VersionList = get_json(http, &format!("{base}/api/runs/{id}/versions")).await?;
+    Ok(list.versions)
+}
+
+/// `GET /api/runs/{id}/metrics`: one entry per training iteration.
+pub async fn metrics(
+    http: &reqwest::Client,
+    base: &str,
+    id: &str,
+) -> anyhow::Result<Vec<MetricEntry>> {
+    let list: MetricList = get_json(http, &format!("{base}/api/runs/{id}/metrics")).await?;
+    Ok(list.metrics)
+}
+
+/// `GET /api/runs/{id}/deployment/events`, oldest first.
+pub async fn deployment_events(
+    http: &reqwest::Client,
+    base: &str,
+    id: &str,
+) -> anyhow::Result<Vec<DeploymentEvent>> {
+    let list: DeploymentEventList =
+        get_json(http, &format!("{base}/api/runs/{id}/deployment/events")).await?;
+    Ok(list.events)
 }
 
 #[derive(Deserialize)]

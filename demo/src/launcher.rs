@@ -4,6 +4,7 @@ use std::future::Future;
 use std::time::Duration;
 
 use anyhow::Context;
+use qbatch_core::wire::Serving;
 use robot_agent::agent::RunArgs;
 use server::{Application, Settings};
 use tokio::time::Instant;
@@ -11,7 +12,8 @@ use tokio_util::sync::CancellationToken;
 
 use crate::admin::{self, CreatedRun};
 use crate::args::DemoArgs;
-use crate::{learned, propagation};
+use crate::deployment_report::{self, Measurement, Report, RunRecord};
+use crate::{baseline, learned, propagation};
 use robot_agent::agent::stats::StatsReport;
 
 /// How often progress is printed and the stop condition checked.
@@ -40,8 +42,13 @@ pub async fn run(
     let http = reqwest::Client::new();
     let overrides = args.override_map();
     let mut runs: Vec<CreatedRun> = Vec::new();
-    for task in &args.tasks {
-        runs.push(admin::create_run(&http, &base, &admin_token, task, &overrides).await?);
+    for (i, task) in args.tasks.iter().enumerate() {
+        let request = admin::RunRequest {
+            overrides: &overrides,
+            deployment: args.deployment(),
+            seed: args.run_seed(i),
+        };
+        runs.push(admin::create_run(&http, &base, &admin_token, task, &request).await?);
     }
 
     println!(
@@ -50,6 +57,14 @@ pub async fn run(
     );
     println!("dashboard: {}", dashboard_url(&base, None));
     println!("admin token (this session only): {admin_token}");
+    println!(
+        "robots run {}{}",
+        match args.serving {
+            Serving::Champion => "the measured champion (challengers evaluated before promotion)",
+            Serving::Newest => "the newest version (every episode explores)",
+        },
+        args.seed.map_or(String::new(), |s| format!("; seed {s}"))
+    );
     for r in &runs {
         println!(
             "run {} ({}): {}",
@@ -61,7 +76,7 @@ pub async fn run(
 
     let agents_stop = CancellationToken::new();
     let mut agents = Vec::new();
-    for r in &runs {
+    for (i, r) in runs.iter().enumerate() {
         let per_version = r
             .episodes_per_phase
             .div_ceil(u64::from(args.agents_per_run));
@@ -74,6 +89,7 @@ pub async fn run(
             agent.realtime = args.realtime;
             agent.episodes_per_version = Some(per_version);
             agent.drain_timeout = AGENT_DRAIN;
+            agent.seed = args.agent_seed(i, k);
             let stop = agents_stop.clone();
             let label = format!("{}-{k}", r.task);
             agents.push((
@@ -119,11 +135,11 @@ pub async fn run(
                         all_done = false;
                     }
                     let learned = match evaluator
-                        .learned(&http, &base, &r.id, &r.task, learned::LIVE_STARTS)
+                        .learned(&http, &base, &s, &r.task, learned::LIVE_STARTS)
                         .await
                     {
                         Ok(Some(l)) => l.short(),
-                        Ok(None) => "no policy yet".into(),
+                        Ok(None) => nothing_yet(&s),
                         Err(e) => format!("evaluation failed: {e:#}"),
                     };
                     format!(
@@ -168,6 +184,13 @@ pub async fn run(
         }
     }
     let minutes = started.elapsed().as_secs_f64() / 60.0;
+    let mut report = Report {
+        serving: args.serving,
+        seed: args.seed,
+        iterations: args.iterations,
+        tasks: Vec::new(),
+        errors: Vec::new(),
+    };
     for r in &runs {
         let mine: Vec<&StatsReport> = reports
             .iter()
@@ -175,14 +198,41 @@ pub async fn run(
             .map(|(_, s)| s)
             .collect();
         print_run_report(&http, &base, r, &mine, minutes).await;
+        let summary = match admin::summary(&http, &base, &r.id).await {
+            Ok(s) => s,
+            Err(e) => {
+                println!("  what was learned: {e:#}");
+                report.errors.push(format!("{}: {e:#}", r.task));
+                continue;
+            }
+        };
         match evaluator
-            .learned(&http, &base, &r.id, &r.task, learned::FINAL_STARTS)
+            .learned(&http, &base, &summary, &r.task, learned::FINAL_STARTS)
             .await
         {
             Ok(Some(l)) => l.report().iter().for_each(|line| println!("{line}")),
-            Ok(None) => println!("  what was learned: no policy was published"),
+            Ok(None) => println!("  what was learned: {}", nothing_yet(&summary)),
             Err(e) => println!("  what was learned: the evaluation failed: {e:#}"),
         }
+        baseline::lines(&summary)
+            .iter()
+            .for_each(|line| println!("{line}"));
+        match measure_run(&http, &base, r, args.serving, &mut evaluator).await {
+            Ok(m) => {
+                m.lines().iter().for_each(|line| println!("{line}"));
+                report.tasks.push(m);
+            }
+            Err(e) => {
+                println!("  deployment: the measurement failed: {e:#}");
+                report.errors.push(format!("{}: {e:#}", r.task));
+            }
+        }
+    }
+    if let Some(path) = &args.report_json {
+        let json = serde_json::to_string_pretty(&report)?;
+        std::fs::write(path, json + "\n")
+            .with_context(|| format!("writing --report-json {}", path.display()))?;
+        println!("deployment measurement written to {}", path.display());
     }
     server_stop.cancel();
     server_task.await.context("the server task")??;
@@ -191,6 +241,43 @@ pub async fn run(
         args.agents_dir.display()
     );
     Ok(())
+}
+
+/// What the progress and final lines say while the robots run no version.
+fn nothing_yet(summary: &admin::Summary) -> String {
+    match learned::robots(summary) {
+        learned::Robots::Nothing(why) => why.into(),
+        learned::Robots::Run(v, role) => format!("{role} v{v}"),
+    }
+}
+
+/// Reads what the run's API serves and measures its deployment at the task's level.
+async fn measure_run(
+    http: &reqwest::Client,
+    base: &str,
+    run: &CreatedRun,
+    serving: Serving,
+    evaluator: &mut learned::Evaluator,
+) -> anyhow::Result<Measurement> {
+    let episodes = admin::episodes(http, base, &run.id).await?;
+    let versions = admin::versions(http, base, &run.id).await?;
+    let metrics = admin::metrics(http, base, &run.id).await?;
+    let events = admin::deployment_events(http, base, &run.id).await?;
+    let hand_coded = evaluator
+        .hand_coded_success(&run.task, learned::FINAL_STARTS)
+        .await?;
+    let level = deployment_report::level(&run.task, hand_coded);
+    Ok(deployment_report::measure(
+        &run.task,
+        serving,
+        level,
+        RunRecord {
+            episodes: &episodes,
+            versions: &versions,
+            metrics: &metrics,
+            events: &events,
+        },
+    ))
 }
 
 /// The dashboard's page of a run, or its overview: the dashboard routes in the URL's fragment.

@@ -1,4 +1,5 @@
-//! What the robots learned: the policy they run, and the run's best one, each evaluated
+//! What the robots learned: the version they run (the run summary's deployed version, or the
+//! newest under newest serving), and the run's best one, each evaluated
 //! in-process against the task's hand-coded controller on the same fresh starts (starts no
 //! agent trained on). The simulations run off the async runtime (`spawn_blocking`); the
 //! hand-coded controller's episodes and every version's comparison are computed once.
@@ -7,10 +8,12 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use anyhow::Context;
+use qbatch_core::wire::Serving;
 use qbatch_core::{PolicyDocument, TaskSpec};
 use robot_agent::evaluation::{hand_coded_runs, policy_from_document, policy_runs, start_seeds};
 use robot_agent::tasks::runner::EpisodeRun;
 
+use crate::admin::Summary;
 use crate::comparison::Comparison;
 
 /// Starts per comparison in the progress lines.
@@ -20,14 +23,46 @@ pub const FINAL_STARTS: usize = 200;
 /// The seed of the evaluation starts; the agents draw theirs at random, so these are fresh.
 const START_SEED: u64 = 0x0051_EA7C_5EED;
 
-/// The policy a run's robots run: for now the newest published version, which every agent
-/// takes as soon as it has verified it. `None` while nothing is published.
-pub async fn deployed_policy(
+/// What a run's robots run greedily, from its summary.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Robots {
+    /// This version, in this role (`champion`, `pinned` or, under newest serving, `newest`).
+    Run(u64, &'static str),
+    /// Nothing yet, and what runs instead.
+    Nothing(&'static str),
+}
+
+/// What the robots of the run with `summary` run: the deployed version (the champion or a pin)
+/// under champion serving, the newest under newest serving.
+pub fn robots(summary: &Summary) -> Robots {
+    let deployment = summary.deployment.as_ref().map(|d| &d.deployment);
+    let serving = deployment.map_or(Serving::Champion, |d| d.config.serving);
+    match serving {
+        Serving::Newest => summary
+            .policy_version
+            .map_or(Robots::Nothing("no policy yet"), |v| {
+                Robots::Run(v, "newest")
+            }),
+        Serving::Champion => match summary.deployed_version {
+            Some(v) if deployment.is_some_and(|d| d.pinned == Some(v)) => Robots::Run(v, "pinned"),
+            Some(v) => Robots::Run(v, "champion"),
+            None => Robots::Nothing("no version deployed yet (the baseline runs)"),
+        },
+    }
+}
+
+/// Version `version` of the run, `None` on `404`.
+async fn version_policy(
     http: &reqwest::Client,
     base: &str,
     run_id: &str,
+    version: u64,
 ) -> anyhow::Result<Option<PolicyDocument>> {
-    fetch_document(http, &format!("{base}/api/runs/{run_id}/policy")).await
+    fetch_document(
+        http,
+        &format!("{base}/api/runs/{run_id}/policies/{version}"),
+    )
+    .await
 }
 
 /// The run's best-measured version (the server's pick), `None` while nothing is published.
@@ -44,6 +79,8 @@ async fn best_policy(
 pub struct Learned {
     /// The version the robots run.
     pub deployed: Comparison,
+    /// Its role: `champion`, `pinned` or `newest`.
+    pub role: &'static str,
     /// The best-measured version (the server's pick), when it is another one.
     pub best: Option<Comparison>,
 }
@@ -56,8 +93,8 @@ pub struct Evaluator {
 }
 
 impl Learned {
-    /// `robots run v5 80 % 0.0123/cycle, best v4 ..., hand-coded 95 % 0.0100/cycle (40 starts):
-    /// worse`: the short form for the progress lines.
+    /// `robots run champion v5 80 % 0.0123/cycle, best v4 ..., hand-coded 95 % 0.0100/cycle
+    /// (40 starts): worse`: the short form for the progress lines.
     pub fn short(&self) -> String {
         let d = &self.deployed;
         let best = self
@@ -66,7 +103,8 @@ impl Learned {
             .map(|b| format!(", best {}", b.short()))
             .unwrap_or_default();
         format!(
-            "robots run {}{best}, hand-coded {:.0} % {:.4}/cycle ({} starts): {}",
+            "robots run {} {}{best}, hand-coded {:.0} % {:.4}/cycle ({} starts): {}",
+            self.role,
             d.short(),
             100.0 * d.hand_coded.success_rate,
             d.hand_coded.cost_per_cycle,
@@ -89,7 +127,10 @@ impl Learned {
             "  what was learned ({} fresh starts, the same for every controller):",
             d.starts
         )];
-        lines.push(row(format!("robots' policy v{}", d.version), &d.policy));
+        lines.push(row(
+            format!("robots' v{} ({})", d.version, self.role),
+            &d.policy,
+        ));
         if let Some(b) = &self.best {
             lines.push(row(format!("best policy v{}", b.version), &b.policy));
         }
@@ -103,21 +144,26 @@ impl Learned {
 }
 
 impl Evaluator {
-    /// The robots' and the best policy of run `run_id` (task `task`) on `starts` starts; `None`
-    /// while the run has no policy.
+    /// The robots' ([`robots`]) and the best policy of the run with `summary` (task `task`) on
+    /// `starts` starts; `None` while the robots run no version.
     pub async fn learned(
         &mut self,
         http: &reqwest::Client,
         base: &str,
-        run_id: &str,
+        summary: &Summary,
         task: &str,
         starts: usize,
     ) -> anyhow::Result<Option<Learned>> {
-        let Some(deployed) = deployed_policy(http, base, run_id).await? else {
+        let run_id = summary.id.as_str();
+        let Robots::Run(version, role) = robots(summary) else {
             return Ok(None);
         };
+        let deployed = version_policy(http, base, run_id, version)
+            .await?
+            .with_context(|| format!("version {version} of run {run_id} is not served"))?;
         let best = best_policy(http, base, run_id).await?;
-        let spec = run_spec(http, base, run_id).await?;
+        let spec: TaskSpec =
+            serde_json::from_value(summary.spec.clone()).context("the run's spec")?;
         let deployed = self.compare(run_id, task, &spec, deployed, starts).await?;
         let best = match best {
             Some(doc) if doc.version != deployed.version => {
@@ -125,7 +171,41 @@ impl Evaluator {
             }
             _ => None,
         };
-        Ok(Some(Learned { deployed, best }))
+        Ok(Some(Learned {
+            deployed,
+            role,
+            best,
+        }))
+    }
+
+    /// The hand-coded controller's success on `task`'s first `starts` evaluation starts.
+    pub async fn hand_coded_success(&mut self, task: &str, starts: usize) -> anyhow::Result<f64> {
+        let runs = self.hand_coded(task, starts).await?;
+        let n = runs.len().max(1) as f64;
+        Ok(runs.iter().filter(|r| r.measures.success).count() as f64 / n)
+    }
+
+    async fn hand_coded(
+        &mut self,
+        task: &str,
+        starts: usize,
+    ) -> anyhow::Result<Arc<Vec<EpisodeRun>>> {
+        let key = (task.to_string(), starts);
+        if let Some(h) = self.hand_coded.get(&key) {
+            return Ok(h.clone());
+        }
+        let name = task.to_string();
+        let runs = tokio::task::spawn_blocking(move || {
+            let mut sim = robot_agent::tasks::for_evaluation(&name, false)?;
+            anyhow::Ok(hand_coded_runs(
+                sim.as_mut(),
+                &start_seeds(START_SEED, starts),
+            ))
+        })
+        .await??;
+        let runs = Arc::new(runs);
+        self.hand_coded.insert(key, runs.clone());
+        Ok(runs)
     }
 
     async fn compare(
@@ -140,24 +220,7 @@ impl Evaluator {
         if let Some(c) = self.comparisons.get(&key) {
             return Ok(c.clone());
         }
-        let hand_key = (task.to_string(), starts);
-        let hand = match self.hand_coded.get(&hand_key) {
-            Some(h) => h.clone(),
-            None => {
-                let task = task.to_string();
-                let runs = tokio::task::spawn_blocking(move || {
-                    let mut sim = robot_agent::tasks::for_evaluation(&task, false)?;
-                    anyhow::Ok(hand_coded_runs(
-                        sim.as_mut(),
-                        &start_seeds(START_SEED, starts),
-                    ))
-                })
-                .await??;
-                let runs = Arc::new(runs);
-                self.hand_coded.insert(hand_key, runs.clone());
-                runs
-            }
-        };
+        let hand = self.hand_coded(task, starts).await?;
         let (task, spec) = (task.to_string(), spec.clone());
         let comparison = tokio::task::spawn_blocking(move || {
             let mut policy = policy_from_document(&spec, None, &doc)
@@ -189,12 +252,6 @@ async fn fetch_document(
     ))
 }
 
-/// The run's task spec, as the server validated it.
-async fn run_spec(http: &reqwest::Client, base: &str, run_id: &str) -> anyhow::Result<TaskSpec> {
-    let summary = crate::admin::summary(http, base, run_id).await?;
-    serde_json::from_value(summary.spec).context("the run's spec")
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -219,12 +276,13 @@ mod tests {
         let hand = runs(5, 0.02);
         let learned = Learned {
             deployed: Comparison::of(9, &runs(10, 0.01), &hand),
+            role: "champion",
             best: Some(Comparison::of(4, &runs(2, 0.03), &hand)),
         };
         let report = learned.report().join("\n");
         for figure in [
             "(10 fresh starts, the same for every controller)",
-            "robots' policy v9      success 100.0 %, cost per cycle 0.0100",
+            "robots' v9 (champion)  success 100.0 %, cost per cycle 0.0100",
             "best policy v4         success  20.0 %, cost per cycle 0.0300",
             "hand-coded controller  success  50.0 %, cost per cycle 0.0200",
             "verdict: v9 is better than the hand-coded controller: success +50.0 points",
@@ -234,7 +292,34 @@ mod tests {
         }
         assert_eq!(
             learned.short(),
-            "robots run v9 100 % 0.0100/cycle, best v4 20 % 0.0300/cycle, hand-coded 50 % 0.0200/cycle (10 starts): better"
+            "robots run champion v9 100 % 0.0100/cycle, best v4 20 % 0.0300/cycle, hand-coded 50 % 0.0200/cycle (10 starts): better"
         );
+    }
+
+    #[test]
+    fn the_robots_run_the_deployed_version_or_the_newest_under_newest_serving() {
+        use crate::baseline::tests::summary;
+        use qbatch_core::wire::Serving;
+        assert_eq!(
+            robots(&summary(Serving::Champion, Some(2), None)),
+            Robots::Run(2, "champion")
+        );
+        assert_eq!(
+            robots(&summary(Serving::Champion, None, None)),
+            Robots::Nothing("no version deployed yet (the baseline runs)")
+        );
+        let mut pinned = summary(Serving::Champion, Some(1), None);
+        if let Some(d) = pinned.deployment.as_mut() {
+            d.deployment.pinned = Some(1);
+        }
+        assert_eq!(robots(&pinned), Robots::Run(1, "pinned"));
+        // Newest serving runs the newest version (3 in the summary), deployed or not.
+        assert_eq!(
+            robots(&summary(Serving::Newest, None, None)),
+            Robots::Run(3, "newest")
+        );
+        let mut fresh = summary(Serving::Newest, None, None);
+        fresh.policy_version = None;
+        assert_eq!(robots(&fresh), Robots::Nothing("no policy yet"));
     }
 }
