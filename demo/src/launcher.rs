@@ -135,11 +135,17 @@ pub async fn run(
                         all_done = false;
                     }
                     let learned = match evaluator
-                        .learned(&http, &base, &s, &r.task, learned::LIVE_STARTS)
+                        .learned(
+                            &http,
+                            &base,
+                            (&s, args.serving),
+                            &r.task,
+                            learned::LIVE_STARTS,
+                        )
                         .await
                     {
                         Ok(Some(l)) => l.short(),
-                        Ok(None) => nothing_yet(&s),
+                        Ok(None) => nothing_yet(&s, args.serving),
                         Err(e) => format!("evaluation failed: {e:#}"),
                     };
                     format!(
@@ -207,11 +213,20 @@ pub async fn run(
             }
         };
         match evaluator
-            .learned(&http, &base, &summary, &r.task, learned::FINAL_STARTS)
+            .learned(
+                &http,
+                &base,
+                (&summary, args.serving),
+                &r.task,
+                learned::FINAL_STARTS,
+            )
             .await
         {
             Ok(Some(l)) => l.report().iter().for_each(|line| println!("{line}")),
-            Ok(None) => println!("  what was learned: {}", nothing_yet(&summary)),
+            Ok(None) => println!(
+                "  what was learned: {}",
+                nothing_yet(&summary, args.serving)
+            ),
             Err(e) => println!("  what was learned: the evaluation failed: {e:#}"),
         }
         baseline::lines(&summary)
@@ -244,8 +259,8 @@ pub async fn run(
 }
 
 /// What the progress and final lines say while the robots run no version.
-fn nothing_yet(summary: &admin::Summary) -> String {
-    match learned::robots(summary) {
+fn nothing_yet(summary: &admin::Summary, serving: Serving) -> String {
+    match learned::robots(summary, serving) {
         learned::Robots::Nothing(why) => why.into(),
         learned::Robots::Run(v, role) => format!("{role} v{v}"),
     }
@@ -262,7 +277,11 @@ async fn measure_run(
     let episodes = admin::episodes(http, base, &run.id).await?;
     let versions = admin::versions(http, base, &run.id).await?;
     let metrics = admin::metrics(http, base, &run.id).await?;
-    let events = admin::deployment_events(http, base, &run.id).await?;
+    // Newest serving has no champion, so the measurement needs no deployment events.
+    let events = match serving {
+        Serving::Champion => admin::deployment_events(http, base, &run.id).await?,
+        Serving::Newest => Vec::new(),
+    };
     let hand_coded = evaluator
         .hand_coded_success(&run.task, learned::FINAL_STARTS)
         .await?;

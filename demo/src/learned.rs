@@ -33,10 +33,11 @@ pub enum Robots {
 }
 
 /// What the robots of the run with `summary` run: the deployed version (the champion or a pin)
-/// under champion serving, the newest under newest serving.
-pub fn robots(summary: &Summary) -> Robots {
+/// under champion serving, the newest under newest serving. The serving mode is the summary's,
+/// or `requested` when the server reports no deployment.
+pub fn robots(summary: &Summary, requested: Serving) -> Robots {
     let deployment = summary.deployment.as_ref().map(|d| &d.deployment);
-    let serving = deployment.map_or(Serving::Champion, |d| d.config.serving);
+    let serving = deployment.map_or(requested, |d| d.config.serving);
     match serving {
         Serving::Newest => summary
             .policy_version
@@ -144,18 +145,18 @@ impl Learned {
 }
 
 impl Evaluator {
-    /// The robots' ([`robots`]) and the best policy of the run with `summary` (task `task`) on
-    /// `starts` starts; `None` while the robots run no version.
+    /// The robots' ([`robots`], `serving` asked for) and the best policy of the run with
+    /// `summary` (task `task`) on `starts` starts; `None` while the robots run no version.
     pub async fn learned(
         &mut self,
         http: &reqwest::Client,
         base: &str,
-        summary: &Summary,
+        (summary, serving): (&Summary, Serving),
         task: &str,
         starts: usize,
     ) -> anyhow::Result<Option<Learned>> {
         let run_id = summary.id.as_str();
-        let Robots::Run(version, role) = robots(summary) else {
+        let Robots::Run(version, role) = robots(summary, serving) else {
             return Ok(None);
         };
         let deployed = version_policy(http, base, run_id, version)
@@ -300,26 +301,33 @@ mod tests {
     fn the_robots_run_the_deployed_version_or_the_newest_under_newest_serving() {
         use crate::baseline::tests::summary;
         use qbatch_core::wire::Serving;
+        let asked = Serving::Champion;
         assert_eq!(
-            robots(&summary(Serving::Champion, Some(2), None)),
+            robots(&summary(Serving::Champion, Some(2), None), asked),
             Robots::Run(2, "champion")
         );
         assert_eq!(
-            robots(&summary(Serving::Champion, None, None)),
+            robots(&summary(Serving::Champion, None, None), asked),
             Robots::Nothing("no version deployed yet (the baseline runs)")
         );
         let mut pinned = summary(Serving::Champion, Some(1), None);
         if let Some(d) = pinned.deployment.as_mut() {
             d.deployment.pinned = Some(1);
         }
-        assert_eq!(robots(&pinned), Robots::Run(1, "pinned"));
-        // Newest serving runs the newest version (3 in the summary), deployed or not.
+        assert_eq!(robots(&pinned, asked), Robots::Run(1, "pinned"));
+        // Newest serving runs the newest version (3 in the summary), deployed or not; the
+        // summary's mode wins over the one asked for.
         assert_eq!(
-            robots(&summary(Serving::Newest, None, None)),
+            robots(&summary(Serving::Newest, None, None), asked),
             Robots::Run(3, "newest")
         );
         let mut fresh = summary(Serving::Newest, None, None);
         fresh.policy_version = None;
-        assert_eq!(robots(&fresh), Robots::Nothing("no policy yet"));
+        assert_eq!(robots(&fresh, asked), Robots::Nothing("no policy yet"));
+        // A server that reports no deployment: the mode asked for.
+        let mut bare = summary(Serving::Champion, Some(2), None);
+        bare.deployment = None;
+        assert_eq!(robots(&bare, Serving::Newest), Robots::Run(3, "newest"));
+        assert_eq!(robots(&bare, Serving::Champion), Robots::Run(2, "champion"));
     }
 }
