@@ -95,6 +95,7 @@ pub(crate) mod tests {
                     },
                 },
                 champion_vs_baseline: vs,
+                agents: Vec::new(),
             }),
             spec: serde_json::Value::Null,
         }
