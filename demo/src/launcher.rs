@@ -144,8 +144,8 @@ pub async fn run(
                         )
                         .await
                     {
-                        Ok(Some(l)) => l.short(),
-                        Ok(None) => nothing_yet(&s, args.serving),
+                        Ok(Ok(l)) => l.short(),
+                        Ok(Err(why)) => why.into(),
                         Err(e) => format!("evaluation failed: {e:#}"),
                     };
                     format!(
@@ -222,11 +222,8 @@ pub async fn run(
             )
             .await
         {
-            Ok(Some(l)) => l.report().iter().for_each(|line| println!("{line}")),
-            Ok(None) => println!(
-                "  what was learned: {}",
-                nothing_yet(&summary, args.serving)
-            ),
+            Ok(Ok(l)) => l.report().iter().for_each(|line| println!("{line}")),
+            Ok(Err(why)) => println!("  what was learned: {why}"),
             Err(e) => println!("  what was learned: the evaluation failed: {e:#}"),
         }
         baseline::lines(&summary)
@@ -256,14 +253,6 @@ pub async fn run(
         args.agents_dir.display()
     );
     Ok(())
-}
-
-/// What the progress and final lines say while the robots run no version.
-fn nothing_yet(summary: &admin::Summary, serving: Serving) -> String {
-    match learned::robots(summary, serving) {
-        learned::Robots::Nothing(why) => why.into(),
-        learned::Robots::Run(v, role) => format!("{role} v{v}"),
-    }
 }
 
 /// Reads what the run's API serves and measures its deployment at the task's level.

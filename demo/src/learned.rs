@@ -146,7 +146,8 @@ impl Learned {
 
 impl Evaluator {
     /// The robots' ([`robots`], `serving` asked for) and the best policy of the run with
-    /// `summary` (task `task`) on `starts` starts; `None` while the robots run no version.
+    /// `summary` (task `task`) on `starts` starts; `Err` with what runs instead while the robots
+    /// run no version.
     pub async fn learned(
         &mut self,
         http: &reqwest::Client,
@@ -154,10 +155,11 @@ impl Evaluator {
         (summary, serving): (&Summary, Serving),
         task: &str,
         starts: usize,
-    ) -> anyhow::Result<Option<Learned>> {
+    ) -> anyhow::Result<Result<Learned, &'static str>> {
         let run_id = summary.id.as_str();
-        let Robots::Run(version, role) = robots(summary, serving) else {
-            return Ok(None);
+        let (version, role) = match robots(summary, serving) {
+            Robots::Run(version, role) => (version, role),
+            Robots::Nothing(why) => return Ok(Err(why)),
         };
         let deployed = version_policy(http, base, run_id, version)
             .await?
@@ -172,7 +174,7 @@ impl Evaluator {
             }
             _ => None,
         };
-        Ok(Some(Learned {
+        Ok(Ok(Learned {
             deployed,
             role,
             best,

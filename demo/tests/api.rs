@@ -248,6 +248,16 @@ async fn a_promoted_champion_is_what_the_report_shows_and_measures() {
         .await
         .unwrap()
         .expect("the champion is evaluated");
+    let mut fresh = summary.clone();
+    fresh.deployed_version = None;
+    assert_eq!(
+        evaluator
+            .learned(&http, &base, (&fresh, Serving::Champion), "rotate", 4)
+            .await
+            .unwrap()
+            .unwrap_err(),
+        "no version deployed yet (the baseline runs)"
+    );
     assert_eq!((learned.deployed.version, learned.role), (1, "champion"));
     let lines = baseline::lines(&summary).join("\n");
     assert!(
