@@ -10,7 +10,10 @@ use qbatch_core::{PolicyDocument, UpdateRule};
 use serde_json::json;
 
 use crate::compare::{self, CompareConfig};
-use crate::evaluation::{evaluate_hand_coded, evaluate_policy, policy_from_document, start_seeds};
+use crate::evaluation::{
+    evaluate_hand_coded, evaluate_policy, evaluate_quantised_baseline, policy_from_document,
+    start_seeds,
+};
 use crate::experiment::{self, ExperimentConfig};
 use crate::figures::{self, FigurePolicies};
 use crate::sweep::{self, SweepConfig};
@@ -110,7 +113,9 @@ enum Command {
         /// The task (rotate, dribble, pass).
         #[arg(long, default_value = "rotate")]
         task: String,
-        /// `hand-coded`, or the path of a policy document.
+        /// `hand-coded`; `baseline` (the hand-coded controller quantised to the task's action
+        /// set and held for its decision period, as the networked agent runs it); or the path
+        /// of a policy document.
         #[arg(long, default_value = "hand-coded")]
         controller: String,
         /// Episodes (starts) to run.
@@ -293,6 +298,8 @@ pub fn main() -> anyhow::Result<()> {
             let seeds = start_seeds(seed, episodes);
             let evaluation = if controller == "hand-coded" {
                 evaluate_hand_coded(sim.as_mut(), &seeds)
+            } else if controller == "baseline" {
+                evaluate_quantised_baseline(sim.as_mut(), &seeds)
             } else {
                 let bytes = std::fs::read(&controller)
                     .with_context(|| format!("reading the policy {controller}"))?;

@@ -2,11 +2,13 @@
 
 use std::collections::BTreeMap;
 
+use qbatch_core::decisions::HeldDecision;
 use qbatch_core::{GreedyPolicy, PolicyDocument, TaskSpec};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use crate::robot::QuantisedHandCoded;
 use crate::rollout::{Controller, run_episode};
 use crate::tasks::Task;
 use crate::tasks::runner::{self, EpisodeRun};
@@ -95,6 +97,30 @@ pub fn policy_runs(
                 rng: &mut unused,
             };
             run_episode(task, s, &mut controller, false).run
+        })
+        .collect()
+}
+
+/// Runs the hand-coded controller through the learner's action set and decision period from
+/// every start seed: at each decision its set-point is quantised to an action
+/// ([`QuantisedHandCoded`]), held for the spec's `decision_cycles` (the baseline the
+/// networked agent runs on a simulated robot).
+pub fn evaluate_quantised_baseline(task: &mut dyn Task, seeds: &[u64]) -> Evaluation {
+    Evaluation::of(&quantised_baseline_runs(task, seeds))
+}
+
+/// The episodes of [`evaluate_quantised_baseline`], one per start seed in order.
+pub fn quantised_baseline_runs(task: &mut dyn Task, seeds: &[u64]) -> Vec<EpisodeRun> {
+    let cycles = task.spec().decision_cycles;
+    seeds
+        .iter()
+        .map(|&s| {
+            let mut held = HeldDecision::new(cycles);
+            let mut baseline = QuantisedHandCoded::default();
+            runner::run(task, s, false, |task| {
+                let action = held.action(|| baseline.choose(task));
+                task.action_control(action)
+            })
         })
         .collect()
 }
