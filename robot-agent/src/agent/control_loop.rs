@@ -1,8 +1,9 @@
 //! The control loop: one episode on the robot, one action per 33 ms control cycle.
 //!
 //! Each cycle observes the robot, runs the policy locally (the greedy action of least Q̂, or
-//! an ε-greedy exploratory one) on the first cycle of each decision and holds that action for
-//! the run's `decision_cycles` (every cycle by default), and executes the action. The episode
+//! an ε-greedy exploratory one), or the robot's own baseline controller, on the first cycle of
+//! each decision and holds that action for the run's `decision_cycles` (every cycle by
+//! default), and executes the action. The episode
 //! is recorded cycle by cycle; the server folds it into decisions for the learner.
 //!
 //! With `--realtime` the cycles follow a `tokio::time::interval` of 33 ms whose missed-tick
@@ -82,10 +83,20 @@ impl Pacer {
     }
 }
 
+/// What chooses an episode's actions.
+pub enum Chooser<'a> {
+    /// Uniformly random actions (no policy has arrived yet).
+    Random,
+    /// A policy version, through the decider's explorer.
+    Policy(&'a mut GreedyPolicy),
+    /// The robot's own controller ([`Robot::baseline_action`]).
+    Baseline,
+}
+
 /// Who chooses the actions of an episode.
 pub struct Decider<'a, R: Rng> {
-    /// The policy in use, if one has arrived (else actions are uniformly random).
-    pub policy: Option<&'a mut GreedyPolicy>,
+    /// What chooses.
+    pub chooser: Chooser<'a>,
     /// How the policy explores (the run's exploration setting); made fresh for each episode.
     pub explorer: Explorer,
     /// How long each decision is held (the run's `decision_cycles`); made fresh for each
@@ -99,23 +110,34 @@ pub struct Decider<'a, R: Rng> {
 
 impl<R: Rng> Decider<'_, R> {
     /// This cycle's action: a new decision on the first cycle of each held step, else the
-    /// held action.
-    fn decide(&mut self, state: &[f32], actions: usize) -> usize {
+    /// held action. A baseline answer outside the action set (or none) is replaced by a
+    /// uniformly random action, with a warning, so the episode stays valid.
+    fn decide(&mut self, robot: &mut dyn Robot, state: &[f32], actions: usize) -> usize {
         let Self {
-            policy,
+            chooser,
             explorer,
             held,
             rng,
             ..
         } = self;
-        held.action(|| match policy.as_deref_mut() {
-            Some(p) => explorer.decide(p, state, &mut **rng),
-            None => rng.random_range(0..actions),
+        held.action(|| match chooser {
+            Chooser::Policy(p) => explorer.decide(p, state, &mut **rng),
+            Chooser::Random => rng.random_range(0..actions),
+            Chooser::Baseline => match robot.baseline_action() {
+                Some(a) if a < actions => a,
+                other => {
+                    tracing::warn!(answer = ?other, actions, "the robot's baseline gave no valid action; a random one is used");
+                    rng.random_range(0..actions)
+                }
+            },
         })
     }
 
     fn version(&self) -> Option<u64> {
-        self.policy.as_ref().map(|p| p.version())
+        match &self.chooser {
+            Chooser::Policy(p) => Some(p.version()),
+            Chooser::Random | Chooser::Baseline => None,
+        }
     }
 }
 
@@ -154,7 +176,7 @@ pub async fn run_episode<R: Rng>(
         let state = robot.observe();
         let deciding = decider.held.deciding();
         let started = Instant::now();
-        let action = decider.decide(&state, actions);
+        let action = decider.decide(robot, &state, actions);
         stats.cycle(deciding.then(|| started.elapsed()));
         if let Some(row) = robot.trace_row() {
             trace.push(row);
@@ -190,7 +212,7 @@ mod tests {
     /// Uniformly random actions (no policy yet), each held for `cycles` cycles.
     fn random_decider(rng: &mut ChaCha8Rng, cycles: u32) -> Decider<'_, ChaCha8Rng> {
         Decider {
-            policy: None,
+            chooser: Chooser::Random,
             explorer: Explorer::new(Exploration::epsilon_greedy(0.0)),
             held: HeldDecision::new(cycles),
             rng,
@@ -249,6 +271,37 @@ mod tests {
         let mut spec = robot.spec().clone();
         spec.decision_cycles = 4;
         qbatch_core::decisions::check_held(&spec, &e.actions, e.terminal).unwrap();
+    }
+
+    #[tokio::test]
+    async fn a_baseline_episode_holds_each_decision_and_carries_no_version() {
+        for name in ["dribble", "pass"] {
+            let mut robot = SimulatedRobot::by_name(name).unwrap();
+            let spec = robot.spec().clone();
+            assert!(spec.decision_cycles > 1, "{name} holds its decisions");
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            let stats = AgentStats::default();
+            let mut decider = Decider {
+                chooser: Chooser::Baseline,
+                explorer: Explorer::new(Exploration::epsilon_greedy(0.0)),
+                held: HeldDecision::new(spec.decision_cycles),
+                rng: &mut rng,
+                purpose: Purpose::Baseline,
+            };
+            let e = run_episode(&mut robot, &mut decider, 9, &mut Pacer::unpaced(), &stats).await;
+            assert_eq!((e.policy_version, e.purpose), (None, Purpose::Baseline));
+            assert!(e.actions.iter().all(|&a| (a as usize) < spec.actions.len()));
+            qbatch_core::decisions::check_held(&spec, &e.actions, e.terminal).unwrap();
+            let decisions: Vec<u32> = e
+                .actions
+                .chunks(spec.decision_cycles as usize)
+                .map(|d| d[0])
+                .collect();
+            assert!(
+                decisions.windows(2).any(|w| w[0] != w[1]),
+                "{name}: {decisions:?}"
+            );
+        }
     }
 
     #[tokio::test(start_paused = true)]

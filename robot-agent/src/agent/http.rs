@@ -1,12 +1,14 @@
-//! The server's HTTP API as the agent uses it: the run's spec, policy documents, and
-//! whole-episode uploads (the fallback when the WebSocket is not available).
+//! The server's HTTP API as the agent uses it: the run's spec, policy documents, the agent's
+//! assignment, and whole-episode uploads (the fallback when the WebSocket is not available).
 
 use std::time::Duration;
 
 use reqwest::StatusCode;
 use reqwest::header::{AUTHORIZATION, ETAG, IF_NONE_MATCH, RETRY_AFTER};
 
-use qbatch_core::wire::{EpisodeUpload, ErrorBody, RunSummary, UploadRequest, UploadResult};
+use qbatch_core::wire::{
+    AssignmentAnswer, EpisodeUpload, ErrorBody, RunSummary, UploadRequest, UploadResult,
+};
 
 /// Most bytes of a policy document the agent accepts.
 pub const MAX_POLICY_BYTES: usize = 4 * 1024 * 1024;
@@ -206,6 +208,25 @@ impl ServerClient {
                 let bytes = response.bytes().await.map_err(unreachable)?.to_vec();
                 Ok(PolicyFetch::Document { bytes, etag })
             }
+            _ => Err(classify(response).await),
+        }
+    }
+
+    /// `GET /api/runs/{id}/assignment?agent=NAME`: the agent's slot and the run's deployment;
+    /// `None` when the server has no such endpoint (`404`, a server without deployments).
+    pub async fn assignment(&self, agent: &str) -> Result<Option<AssignmentAnswer>, RequestError> {
+        let url = format!("{}/api/runs/{}/assignment", self.base, self.run_id);
+        let response = self
+            .http
+            .get(url)
+            .query(&[("agent", agent)])
+            .header(AUTHORIZATION, self.bearer())
+            .send()
+            .await
+            .map_err(unreachable)?;
+        match response.status() {
+            StatusCode::NOT_FOUND => Ok(None),
+            s if s.is_success() => response.json().await.map(Some).map_err(unreachable),
             _ => Err(classify(response).await),
         }
     }

@@ -7,14 +7,18 @@
 //! - [`outbox`]: recorded episodes on disk until the server acknowledges them.
 //! - [`uplink`]: WebSocket or HTTP, with backoff; [`ws`]: one WebSocket session;
 //!   [`http`]: the HTTP API; [`backoff`]: retry delays with jitter.
-//! - [`policy_source`]: announced and polled policy versions, verified before use.
+//! - [`policy_source`]: announced, polled and assigned policy versions, verified before use.
+//! - [`deployment`]: the run's deployment and the agent's slot, pushed and polled;
+//!   [`assignment`]: what each episode runs, decided at its start.
 //! - [`stats`]: timing histograms and counters (`--stats`).
 //!
 //! The protocol's messages are [`qbatch_core::wire`]'s, shared with the server.
 
 pub mod args;
+pub mod assignment;
 pub mod backoff;
 pub mod control_loop;
+pub mod deployment;
 pub mod http;
 pub mod outbox;
 pub mod policy_source;

@@ -2,10 +2,13 @@
 //!
 //! New versions are announced over the WebSocket (`welcome` and `policy` messages) and also
 //! polled with `If-None-Match`, so a lost push or a missing WebSocket only delays a policy by
-//! one poll interval. Every document is verified ([`verify_policy`]) before it is offered to
-//! the control loop through a `watch` channel; the control loop swaps only between episodes.
-//! A refused document is logged and counted, and the previous policy stays in use.
+//! one poll interval. The versions the run's deployment names (champion, challenger, pin,
+//! newest) are fetched by number (`GET /policies/{v}`) as soon as the deployment names them.
+//! Every document is verified ([`verify_policy`]) before it is offered to the control loop in
+//! a [`PolicySet`] through a `watch` channel; the control loop picks a version only between
+//! episodes. A refused document is logged and counted, and the versions held stay in use.
 
+use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -13,6 +16,7 @@ use qbatch_core::{PolicyDocument, TaskSpec};
 use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
+use super::deployment::DeploymentWatch;
 use super::http::{MAX_POLICY_BYTES, PolicyFetch, ServerClient};
 use super::stats::{AgentStats, unix_ms};
 use qbatch_core::wire::PolicyRef;
@@ -26,8 +30,32 @@ pub struct VerifiedPolicy {
     pub received_unix_ms: u64,
 }
 
-/// The newest verified policy, if any; the control loop reads it between episodes.
-pub type PolicySlot = watch::Receiver<Option<Arc<VerifiedPolicy>>>;
+/// The verified policies the agent holds, by version: the newest one accepted, and those the
+/// run's deployment names.
+#[derive(Clone, Debug, Default)]
+pub struct PolicySet {
+    versions: BTreeMap<u64, Arc<VerifiedPolicy>>,
+}
+
+impl PolicySet {
+    /// The highest version held.
+    pub fn newest(&self) -> Option<&Arc<VerifiedPolicy>> {
+        self.versions.last_key_value().map(|(_, p)| p)
+    }
+
+    /// Version `version`, if it is held.
+    pub fn get(&self, version: u64) -> Option<&Arc<VerifiedPolicy>> {
+        self.versions.get(&version)
+    }
+
+    /// The versions held, in order.
+    pub fn versions(&self) -> impl Iterator<Item = u64> + '_ {
+        self.versions.keys().copied()
+    }
+}
+
+/// The verified policies; the control loop reads them between episodes.
+pub type PolicySlot = watch::Receiver<PolicySet>;
 
 /// Why a received document was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -49,6 +77,14 @@ pub enum PolicyRefusal {
     /// The same version number as the policy in use, with other content.
     #[error("version {0} is already in use with other content")]
     VersionReused(u64),
+    /// Another version than the one asked for by number.
+    #[error("version {got} was sent for version {asked}")]
+    WrongVersion {
+        /// The version asked for.
+        asked: u64,
+        /// The document's version.
+        got: u64,
+    },
 }
 
 /// Checks a received policy document before the robot may run it: its length; that it decodes;
@@ -83,33 +119,44 @@ pub fn verify_policy(
     Ok(document)
 }
 
-/// Fetches, verifies and offers new policy versions.
+/// Fetches, verifies and offers policy versions.
 pub struct PolicySource {
     client: ServerClient,
     spec: TaskSpec,
-    slot: watch::Sender<Option<Arc<VerifiedPolicy>>>,
+    slot: watch::Sender<PolicySet>,
     announcements: mpsc::Receiver<PolicyRef>,
+    deployment: DeploymentWatch,
     poll_interval: Duration,
     stats: Arc<AgentStats>,
     pinned: Option<u64>,
 }
 
+/// What woke the source up.
+enum Wake {
+    Poll,
+    Announced(PolicyRef),
+    Deployment,
+}
+
 impl PolicySource {
-    /// A source for `spec`'s run; `announcements` carries the versions the WebSocket announces.
+    /// A source for `spec`'s run; `announcements` carries the versions the WebSocket announces
+    /// and `deployment` the run's deployment, whose versions are fetched by number.
     pub fn new(
         client: ServerClient,
         spec: TaskSpec,
         announcements: mpsc::Receiver<PolicyRef>,
+        deployment: DeploymentWatch,
         poll_interval: Duration,
         stats: Arc<AgentStats>,
     ) -> (Self, PolicySlot) {
-        let (slot, rx) = watch::channel(None);
+        let (slot, rx) = watch::channel(PolicySet::default());
         (
             Self {
                 client,
                 spec,
                 slot,
                 announcements,
+                deployment,
                 poll_interval,
                 stats,
                 pinned: None,
@@ -118,56 +165,126 @@ impl PolicySource {
         )
     }
 
-    /// Follows only `version` (`robot-agent run --version N`): announcements are ignored and
-    /// the version is fetched until it is verified.
+    /// Follows only `version` (`robot-agent run --version N`): announcements and the
+    /// deployment are ignored and the version is fetched until it is verified.
     pub fn pinned_to(mut self, version: Option<u64>) -> Self {
         self.pinned = version;
         self
     }
 
-    fn current(&self) -> Option<(u64, String)> {
+    fn newest(&self) -> Option<(u64, String)> {
         self.slot
             .borrow()
-            .as_ref()
+            .newest()
             .map(|p| (p.document.version, p.document.content_hash.clone()))
     }
 
-    /// Polls and follows announcements until cancelled.
+    fn holds(&self, version: u64) -> bool {
+        self.slot.borrow().get(version).is_some()
+    }
+
+    /// The versions the deployment names.
+    fn wanted(&self) -> BTreeSet<u64> {
+        let known = *self.deployment.borrow();
+        known
+            .map(|k| {
+                let d = k.deployment;
+                [d.champion, d.challenger, d.pinned, d.newest]
+                    .into_iter()
+                    .flatten()
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
+    /// Polls and follows announcements and the deployment until cancelled.
     pub async fn run(mut self, cancel: CancellationToken) {
         let mut poll = tokio::time::interval(self.poll_interval);
         poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let (mut announcing, mut deploying) = (true, true);
         loop {
-            let wanted = tokio::select! {
+            let wake = tokio::select! {
                 _ = cancel.cancelled() => return,
-                _ = poll.tick() => None,
-                a = self.announcements.recv() => match a {
-                    Some(a) => Some(a),
+                _ = poll.tick() => Wake::Poll,
+                a = self.announcements.recv(), if announcing => match a {
+                    Some(a) => Wake::Announced(a),
                     None => {
                         // No more announcements (the uplink stopped): keep polling.
-                        self.announcements = mpsc::channel(1).1;
+                        announcing = false;
                         continue;
                     }
                 },
+                changed = self.deployment.changed(), if deploying => {
+                    deploying = changed.is_ok();
+                    Wake::Deployment
+                }
             };
-            let current = self.current();
-            if self.pinned.is_some() {
-                if current.is_none() {
-                    self.fetch(None, None).await;
+            if let Some(v) = self.pinned {
+                if !self.holds(v) {
+                    self.fetch_version(v).await;
                 }
                 continue;
             }
-            if let (Some(a), Some((v, _))) = (&wanted, &current)
-                && a.version <= *v
-            {
-                continue;
+            let newest = self.newest();
+            match wake {
+                Wake::Poll => self.fetch_newest(None, newest).await,
+                Wake::Announced(a) if newest.as_ref().is_none_or(|(v, _)| a.version > *v) => {
+                    self.fetch_newest(Some(a), newest).await;
+                }
+                Wake::Announced(_) | Wake::Deployment => {}
             }
-            self.fetch(wanted, current).await;
+            let wanted = self.wanted();
+            for &v in &wanted {
+                if !self.holds(v) {
+                    self.fetch_version(v).await;
+                }
+            }
+            self.keep_only(&wanted);
         }
     }
 
-    async fn fetch(&mut self, wanted: Option<PolicyRef>, current: Option<(u64, String)>) {
+    /// Drops the versions neither the deployment names nor the newest.
+    fn keep_only(&self, wanted: &BTreeSet<u64>) {
+        self.slot.send_if_modified(|set| {
+            let newest = set.newest().map(|p| p.document.version);
+            let before = set.versions.len();
+            set.versions
+                .retain(|v, _| wanted.contains(v) || Some(*v) == newest);
+            set.versions.len() != before
+        });
+    }
+
+    fn accept(&self, document: PolicyDocument, why: &'static str) {
+        tracing::info!(
+            version = document.version,
+            hash = %document.content_hash,
+            why,
+            "policy verified; usable from the next episode"
+        );
+        let version = document.version;
+        let verified = Arc::new(VerifiedPolicy {
+            document,
+            received_unix_ms: unix_ms(),
+        });
+        self.slot.send_modify(|set| {
+            set.versions.insert(version, verified);
+        });
+    }
+
+    fn refuse(&self, refusal: PolicyRefusal, version: Option<u64>) {
+        tracing::warn!(
+            reason = %refusal,
+            asked = ?version,
+            held = ?self.slot.borrow().versions().collect::<Vec<_>>(),
+            "policy refused; the versions held stay in use"
+        );
+        self.stats.refused(refusal.to_string());
+    }
+
+    /// Fetches the newest version (or the announced one), conditional on the newest held.
+    async fn fetch_newest(&mut self, wanted: Option<PolicyRef>, current: Option<(u64, String)>) {
         let if_none_match = current.as_ref().map(|c| c.1.as_str());
-        let version = self.pinned.or(wanted.as_ref().map(|w| w.version));
+        let version = wanted.as_ref().map(|w| w.version);
         let fetched = match self.client.policy(version, if_none_match).await {
             Ok(f) => f,
             Err(e) => {
@@ -182,25 +299,35 @@ impl PolicySource {
         let current_ref = current.as_ref().map(|(v, h)| (*v, h.as_str()));
         match verify_policy(&bytes, &self.spec, current_ref, announced.as_deref()) {
             Ok(document) if current_ref.is_some_and(|c| c.0 == document.version) => {}
-            Ok(document) => {
-                tracing::info!(
-                    version = document.version,
-                    hash = %document.content_hash,
-                    "policy verified; used from the next episode"
-                );
-                self.slot.send_replace(Some(Arc::new(VerifiedPolicy {
-                    document,
-                    received_unix_ms: unix_ms(),
-                })));
+            Ok(document) => self.accept(document, "newest"),
+            Err(refusal) => self.refuse(refusal, version),
+        }
+    }
+
+    /// Fetches version `version` by number (a pinned or deployed version, maybe older than
+    /// the newest held: no age check).
+    async fn fetch_version(&mut self, version: u64) {
+        let fetched = match self.client.policy(Some(version), None).await {
+            Ok(f) => f,
+            Err(e) => {
+                tracing::debug!(version, error = %e, "policy fetch failed; the next poll retries");
+                return;
             }
-            Err(refusal) => {
-                tracing::warn!(
-                    reason = %refusal,
-                    in_use = ?current_ref.map(|c| c.0),
-                    "policy refused; the previous one stays in use"
-                );
-                self.stats.refused(refusal.to_string());
-            }
+        };
+        let PolicyFetch::Document { bytes, etag } = fetched else {
+            tracing::debug!(version, "the version is not published yet");
+            return;
+        };
+        match verify_policy(&bytes, &self.spec, None, etag.as_deref()) {
+            Ok(document) if document.version != version => self.refuse(
+                PolicyRefusal::WrongVersion {
+                    asked: version,
+                    got: document.version,
+                },
+                Some(version),
+            ),
+            Ok(document) => self.accept(document, "assigned"),
+            Err(refusal) => self.refuse(refusal, Some(version)),
         }
     }
 }

@@ -1,7 +1,9 @@
-//! `robot-agent run`: the agent's lifecycle. Join the run, then loop (take the newest verified
-//! policy, run an episode, write it to the outbox) while the uplink sends the outbox and the
-//! policy source follows new versions; at the end, send the backlog and write the statistics.
+//! `robot-agent run`: the agent's lifecycle. Join the run, then loop (plan the episode from the
+//! run's deployment, take its verified policy, run it, write it to the outbox) while the
+//! uplink sends the outbox, the deployment source follows the run's deployment and the policy
+//! source the versions it names; at the end, send the backlog and write the statistics.
 
+use std::collections::HashMap;
 use std::io::Write as _;
 use std::path::Path;
 use std::sync::Arc;
@@ -11,7 +13,6 @@ use anyhow::Context;
 use qbatch_core::decisions::HeldDecision;
 use qbatch_core::greedy::Explorer;
 use qbatch_core::spec::Exploration;
-use qbatch_core::wire::Purpose;
 use qbatch_core::{GreedyPolicy, TaskSpec};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -20,8 +21,10 @@ use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
 use super::args::RunArgs;
+use super::assignment::{Plan, Runs, episodes_recorded, plan, role_name};
 use super::backoff::Backoff;
-use super::control_loop::{CONTROL_PERIOD, Decider, Pacer, run_episode};
+use super::control_loop::{CONTROL_PERIOD, Chooser, Decider, Pacer, run_episode};
+use super::deployment::{DeploymentSource, DeploymentWatch};
 use super::http::{RequestError, ServerClient};
 use super::outbox::Outbox;
 use super::policy_source::{PolicySlot, PolicySource};
@@ -163,23 +166,45 @@ pub async fn run(
     tracing::info!(agent = %name, run = %args.run, task = %spec.name, realtime = args.realtime, per_version, "joined");
 
     let seed = args.seed.unwrap_or_else(|| rand::rng().random());
+    let poll_interval = Duration::from_secs_f64(args.poll_interval);
     let (announce_tx, announce_rx) = mpsc::channel(16);
+    let (deployment_tx, deployment_rx) = mpsc::channel(16);
+    // A local pin overrides the deployment: it is not asked for nor followed.
+    let initial = match args.version {
+        Some(_) => None,
+        None => DeploymentSource::ask(&client, &name).await,
+    };
+    let (deployments, mut deployment) = DeploymentSource::new(
+        client.clone(),
+        name.clone(),
+        initial,
+        deployment_rx,
+        poll_interval,
+    );
     let (source, mut slot) = PolicySource::new(
         client.clone(),
         spec.clone(),
         announce_rx,
-        Duration::from_secs_f64(args.poll_interval),
+        deployment.clone(),
+        poll_interval,
         stats.clone(),
     );
     let source = source.pinned_to(args.version);
     let background = CancellationToken::new();
     let source_task = tokio::spawn(source.run(background.clone()));
+    let deployment_task = args
+        .version
+        .is_none()
+        .then(|| tokio::spawn(deployments.run(background.clone())));
+    let first_episode = episodes_recorded(&args.data_dir)
+        .with_context(|| format!("reading recorded.log in {}", args.data_dir.display()))?;
     let (recorded_tx, recorded_rx) = watch::channel(0u64);
     let ctx = SessionContext {
         outbox: outbox.clone(),
         agent: name.clone(),
         stats: stats.clone(),
         announcements: announce_tx,
+        deployments: deployment_tx,
         recorded: recorded_rx,
         window: WS_WINDOW,
     };
@@ -217,7 +242,11 @@ pub async fn run(
         &args,
         robot.as_mut(),
         &spec,
-        &mut slot,
+        Sources {
+            policies: &mut slot,
+            deployment: &mut deployment,
+            first_episode,
+        },
         &outbox,
         &stats,
         &recorded_tx,
@@ -238,6 +267,9 @@ pub async fn run(
     background.cancel();
     let uplink_result = uplink.task.await.context("the uplink task")?;
     let _ = source_task.await;
+    if let Some(t) = deployment_task {
+        let _ = t.await;
+    }
     if let Some(t) = stats_task {
         let _ = t.await;
     }
@@ -259,14 +291,25 @@ pub async fn run(
     Ok(report)
 }
 
-/// The recording loop: between episodes, swap to the newest verified policy; run the episode;
-/// write it to the outbox.
+/// What the recording loop follows.
+struct Sources<'a> {
+    /// The verified policies.
+    policies: &'a mut PolicySlot,
+    /// The run's deployment and the agent's slot.
+    deployment: &'a mut DeploymentWatch,
+    /// The agent's episode counter at start (episodes recorded by earlier processes).
+    first_episode: u64,
+}
+
+/// The recording loop: at the start of each episode, plan it from the deployment and the
+/// episode counter, wait until its version is verified; run the episode; write it to the
+/// outbox.
 #[allow(clippy::too_many_arguments)]
 async fn record(
     args: &RunArgs,
     robot: &mut dyn Robot,
     spec: &TaskSpec,
-    slot: &mut PolicySlot,
+    sources: Sources<'_>,
     outbox: &Arc<Outbox>,
     stats: &Arc<AgentStats>,
     recorded_tx: &watch::Sender<u64>,
@@ -276,6 +319,11 @@ async fn record(
     shutdown: &CancellationToken,
     uplink: &tokio::task::JoinHandle<Result<(), uplink::UplinkError>>,
 ) -> anyhow::Result<()> {
+    let Sources {
+        policies: slot,
+        deployment,
+        first_episode,
+    } = sources;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut pacer = if args.realtime {
         Pacer::realtime(CONTROL_PERIOD)
@@ -283,9 +331,14 @@ async fn record(
         Pacer::unpaced()
     };
     let deadline = args.duration().map(|d| started + d);
-    let mut policy: Option<GreedyPolicy> = None;
+    let mut policies: HashMap<u64, GreedyPolicy> = HashMap::new();
+    // The `--episodes-per-version` pacing counts episodes since the newest version changed.
+    let mut newest_seen: Option<u64> = None;
     let mut with_this_version = 0u64;
     let mut recorded = 0u64;
+    let mut episode_counter = first_episode;
+    let mut last_plan: Option<(Option<u64>, &'static str)> = None;
+    let mut warned_no_baseline = false;
     loop {
         let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
         if shutdown.is_cancelled()
@@ -295,39 +348,59 @@ async fn record(
         {
             return Ok(());
         }
-        // Swap policies only here, between episodes.
-        let newest = slot.borrow_and_update().clone();
-        if let Some(newest) = newest
-            && policy.as_ref().map(GreedyPolicy::version) != Some(newest.document.version)
-        {
-            policy = Some(GreedyPolicy::from_document(&newest.document)?);
+        // Decide only here, between episodes.
+        let set = slot.borrow_and_update().clone();
+        let known = *deployment.borrow_and_update();
+        let newest = set.newest().map(|p| p.document.version);
+        if newest != newest_seen {
+            newest_seen = newest;
             with_this_version = 0;
-            stats.swapped(newest.document.version, newest.received_unix_ms);
-            tracing::info!(version = newest.document.version, "policy in use");
         }
-        // Pinned (`--version N`): nothing runs until that version is verified.
-        let waiting_for_pin = args.version.is_some() && policy.is_none();
-        if waiting_for_pin || (per_version > 0 && with_this_version >= per_version) {
-            let wait_until = deadline.unwrap_or_else(|| Instant::now() + Duration::from_secs(3600));
-            tokio::select! {
-                _ = shutdown.cancelled() => {}
-                _ = tokio::time::sleep_until(wait_until) => {}
-                _ = slot.changed() => {}
-                _ = tokio::time::sleep(Duration::from_millis(250)) => {}
+        let plan = plan(args.version, known, episode_counter, robot.has_baseline());
+        let chosen = match plan.runs {
+            Runs::Newest => Ok(set.newest().cloned()),
+            Runs::Version(v) => set.get(v).cloned().map(Some).ok_or(v),
+            Runs::Baseline => Ok(None),
+        };
+        // An assigned version not verified yet, or the pacing: wait, run nothing else.
+        let chosen = match chosen {
+            Ok(c) if per_version == 0 || with_this_version < per_version => c,
+            _ => {
+                wait(slot, deployment, deadline, shutdown).await;
+                continue;
             }
-            continue;
-        }
-        // Pinned: the version greedily, to measure it; else its ε-greedy exploration.
-        let (exploration, purpose) = match args.version {
-            Some(_) => (Exploration::epsilon_greedy(0.0), Purpose::Evaluate),
-            None => (spec.exploration, Purpose::Explore),
+        };
+        policies.retain(|v, _| set.get(*v).is_some());
+        let chooser = match (&chosen, plan.runs) {
+            (Some(p), _) => {
+                let policy = match policies.entry(p.document.version) {
+                    std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                    std::collections::hash_map::Entry::Vacant(e) => {
+                        e.insert(GreedyPolicy::from_document(&p.document)?)
+                    }
+                };
+                Chooser::Policy(policy)
+            }
+            (None, Runs::Baseline) => Chooser::Baseline,
+            (None, _) => Chooser::Random,
+        };
+        announce(&plan, &chosen, &mut last_plan, &mut warned_no_baseline);
+        stats.episode_started(
+            chosen
+                .as_ref()
+                .map(|p| (p.document.version, p.received_unix_ms)),
+        );
+        // Exploration is ε-greedy; evaluation (and the baseline) is greedy.
+        let exploration = match plan.purpose {
+            qbatch_core::wire::Purpose::Explore => spec.exploration,
+            _ => Exploration::epsilon_greedy(0.0),
         };
         let mut decider = Decider {
-            policy: policy.as_mut(),
+            chooser,
             explorer: Explorer::new(exploration),
             held: HeldDecision::new(spec.decision_cycles),
             rng: &mut rng,
-            purpose,
+            purpose: plan.purpose,
         };
         let start_seed = decider.rng.random::<u64>();
         let episode = run_episode(robot, &mut decider, start_seed, &mut pacer, stats).await;
@@ -340,9 +413,60 @@ async fn record(
         .context("the outbox task")?
         .context("writing an episode to the outbox")?;
         stats.recorded();
+        stats.role_recorded(role_name(plan.role));
         recorded += 1;
+        episode_counter += 1;
         with_this_version += 1;
         recorded_tx.send_modify(|n| *n += 1);
+    }
+}
+
+/// Logs a line when the episode's version or role differs from the previous episode's, and
+/// warns once when the robot cannot run its baseline episodes.
+fn announce(
+    plan: &Plan,
+    chosen: &Option<Arc<super::policy_source::VerifiedPolicy>>,
+    last: &mut Option<(Option<u64>, &'static str)>,
+    warned_no_baseline: &mut bool,
+) {
+    if plan.baseline_unavailable && !*warned_no_baseline {
+        tracing::warn!(
+            "this robot has no baseline controller: its baseline episodes explore with the newest version instead"
+        );
+        *warned_no_baseline = true;
+    }
+    let now = (
+        chosen.as_ref().map(|p| p.document.version),
+        role_name(plan.role),
+    );
+    if *last != Some(now) {
+        tracing::info!(version = ?now.0, role = now.1, purpose = ?plan.purpose, "assignment in use");
+        *last = Some(now);
+    }
+}
+
+/// Waits until `rx` changes (forever once its sender is gone: a pinned agent follows no
+/// deployment).
+async fn changed<T>(rx: &mut watch::Receiver<T>) {
+    if rx.changed().await.is_err() {
+        std::future::pending::<()>().await;
+    }
+}
+
+/// Waits for a new policy, a changed deployment, the deadline or a stop (at most 250 ms).
+async fn wait(
+    slot: &mut PolicySlot,
+    deployment: &mut DeploymentWatch,
+    deadline: Option<Instant>,
+    shutdown: &CancellationToken,
+) {
+    let wait_until = deadline.unwrap_or_else(|| Instant::now() + Duration::from_secs(3600));
+    tokio::select! {
+        _ = shutdown.cancelled() => {}
+        _ = tokio::time::sleep_until(wait_until) => {}
+        _ = changed(slot) => {}
+        _ = changed(deployment) => {}
+        _ = tokio::time::sleep(Duration::from_millis(250)) => {}
     }
 }
 

@@ -1,6 +1,7 @@
-//! What the agent measures about itself: control-cycle timing, episodes recorded and
-//! acknowledged, policies used and refused. Logged, and written as JSON by `--stats`.
+//! What the agent measures about itself: control-cycle timing, episodes recorded (per role)
+//! and acknowledged, policies used and refused. Logged, and written as JSON by `--stats`.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Mutex;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
@@ -133,6 +134,7 @@ struct StatsInner {
     recovered: u64,
     policy_version: Option<u64>,
     swaps: Vec<PolicySwap>,
+    by_role: BTreeMap<&'static str, u64>,
     refused: Vec<String>,
     ws_sessions: u64,
     http_uploads: u64,
@@ -165,10 +167,13 @@ pub struct StatsReport {
     pub episodes_recovered: u64,
     /// Episodes still waiting in the outbox.
     pub outbox_pending: u64,
-    /// The policy version in use.
+    /// The policy version of the latest episode (none for the baseline or random actions).
     pub policy_version: Option<u64>,
-    /// Every policy version used, in order.
+    /// Every policy version used, in the order of first use.
     pub policy_swaps: Vec<PolicySwap>,
+    /// Episodes recorded by this process per role: `champion`, `challenger`, `explore`,
+    /// `baseline`, `pinned` (an episode without an assignment from the server explores).
+    pub episodes_by_role: BTreeMap<&'static str, u64>,
     /// Why policies were refused.
     pub policies_refused: Vec<String>,
     /// WebSocket sessions opened.
@@ -250,16 +255,27 @@ impl AgentStats {
         });
     }
 
-    /// A policy version went into use.
-    pub fn swapped(&self, version: u64, received_unix_ms: u64) {
+    /// An episode starts with this policy version (none: the baseline or random actions);
+    /// `received_unix_ms` is when the version was verified. The first use of each version
+    /// is kept as a swap.
+    pub fn episode_started(&self, version: Option<(u64, u64)>) {
         self.with(|s| {
-            s.policy_version = Some(version);
-            s.swaps.push(PolicySwap {
-                version,
-                received_unix_ms,
-                used_unix_ms: unix_ms(),
-            });
+            s.policy_version = version.map(|v| v.0);
+            if let Some((version, received_unix_ms)) = version
+                && !s.swaps.iter().any(|w| w.version == version)
+            {
+                s.swaps.push(PolicySwap {
+                    version,
+                    received_unix_ms,
+                    used_unix_ms: unix_ms(),
+                });
+            }
         });
+    }
+
+    /// An episode of this role (its name, e.g. `champion`) was recorded.
+    pub fn role_recorded(&self, role: &'static str) {
+        self.with(|s| *s.by_role.entry(role).or_default() += 1);
     }
 
     /// Episodes written by this process and acknowledged so far.
@@ -290,6 +306,7 @@ impl AgentStats {
             outbox_pending,
             policy_version: s.policy_version,
             policy_swaps: s.swaps.clone(),
+            episodes_by_role: s.by_role.clone(),
             policies_refused: s.refused.clone(),
             ws_sessions: s.ws_sessions,
             http_uploads: s.http_uploads,

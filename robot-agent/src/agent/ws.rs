@@ -1,5 +1,5 @@
 //! One WebSocket session with the server: send the outbox's episodes step by step, delete each
-//! once it is acknowledged, pass policy announcements on.
+//! once it is acknowledged, pass policy announcements and the run's deployment on.
 //!
 //! The session is generic over a `Sink` and a `Stream` of WebSocket messages so it is tested
 //! with in-memory channels. Episodes are sent oldest first, several in flight at once; each
@@ -21,6 +21,7 @@ use tokio_tungstenite::tungstenite::Message;
 use tokio_util::sync::CancellationToken;
 use uuid::Uuid;
 
+use super::deployment::KnownDeployment;
 use super::outbox::{Entry, Outbox};
 use super::stats::AgentStats;
 use qbatch_core::wire::{AgentMessage, PolicyRef, ServerMessage, WS_PROTOCOL, is_transient};
@@ -39,6 +40,8 @@ pub struct SessionContext {
     pub stats: Arc<AgentStats>,
     /// Where announced policy versions go.
     pub announcements: mpsc::Sender<PolicyRef>,
+    /// Where the pushed deployment (with the agent's slot) goes.
+    pub deployments: mpsc::Sender<KnownDeployment>,
     /// Changes whenever an episode is added to the outbox.
     pub recorded: watch::Receiver<u64>,
     /// Most episodes sent and not yet acknowledged.
@@ -293,7 +296,9 @@ where
                 ServerMessage::Welcome { .. } => {
                     return Err(SessionError::Refused("a second welcome".into()));
                 }
-                ServerMessage::Deployment { .. } => {}
+                ServerMessage::Deployment { slot, deployment } => {
+                    let _ = ctx.deployments.try_send(KnownDeployment { slot, deployment });
+                }
             },
         }
     }
@@ -309,6 +314,7 @@ mod tests {
         ctx: SessionContext,
         _dir: tempfile::TempDir,
         announced: mpsc::Receiver<PolicyRef>,
+        deployments: mpsc::Receiver<KnownDeployment>,
         _recorded: watch::Sender<u64>,
     }
 
@@ -329,6 +335,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let (outbox, _) = Outbox::open(dir.path()).unwrap();
         let (tx, announced) = mpsc::channel(8);
+        let (deployment_tx, deployments) = mpsc::channel(8);
         let (rec_tx, rec_rx) = watch::channel(0);
         Harness {
             ctx: SessionContext {
@@ -336,11 +343,13 @@ mod tests {
                 agent: "robot-1".into(),
                 stats: Arc::new(AgentStats::default()),
                 announcements: tx,
+                deployments: deployment_tx,
                 recorded: rec_rx,
                 window,
             },
             _dir: dir,
             announced,
+            deployments,
             _recorded: rec_tx,
         }
     }
@@ -620,6 +629,54 @@ mod tests {
             task.await.unwrap(),
             Err(SessionError::Unavailable(_))
         ));
+    }
+
+    #[tokio::test]
+    async fn pushed_deployments_reach_the_agent_in_order() {
+        use qbatch_core::wire::{Deployment, DeploymentConfig};
+        let mut h = harness(4);
+        let cancel = CancellationToken::new();
+        let ((mut from_agent, to_agent), task) = spawn_session(h.ctx.clone(), cancel.clone());
+        from_agent.next().await.unwrap();
+        let first = Deployment {
+            champion: None,
+            challenger: None,
+            pinned: None,
+            newest: Some(1),
+            config: DeploymentConfig::default(),
+        };
+        let promoted = Deployment {
+            champion: Some(1),
+            newest: Some(2),
+            ..first
+        };
+        for msg in [
+            welcome(vec![], None),
+            ServerMessage::Deployment {
+                slot: 2,
+                deployment: first,
+            },
+            ServerMessage::Deployment {
+                slot: 2,
+                deployment: promoted,
+            },
+        ] {
+            to_agent.unbounded_send(server_text(&msg)).unwrap();
+        }
+        for want in [first, promoted] {
+            let got = tokio::time::timeout(Duration::from_secs(5), h.deployments.recv())
+                .await
+                .expect("the deployment is passed on");
+            assert_eq!(
+                got,
+                Some(KnownDeployment {
+                    slot: 2,
+                    deployment: want
+                })
+            );
+        }
+        cancel.cancel();
+        task.await.unwrap().unwrap();
     }
 
     #[tokio::test]

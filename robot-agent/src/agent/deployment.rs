@@ -1,0 +1,118 @@
+//! The run's deployment as the agent knows it: its slot and the [`Deployment`], pushed over
+//! the WebSocket (`deployment` messages) and polled with `GET /api/runs/{id}/assignment`, so a
+//! lost push only delays a change by one poll interval. The control loop evaluates
+//! [`qbatch_core::wire::assign`] on it at the start of each episode, never mid-episode.
+
+use std::time::Duration;
+
+use qbatch_core::wire::Deployment;
+use tokio::sync::{mpsc, watch};
+use tokio_util::sync::CancellationToken;
+
+use super::http::{RequestError, ServerClient};
+
+/// The agent's slot and the run's deployment, as last heard from the server.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct KnownDeployment {
+    /// The agent's slot (given by the server once per agent name).
+    pub slot: u32,
+    /// The run's deployment.
+    pub deployment: Deployment,
+}
+
+/// The latest [`KnownDeployment`]; `None` until the server told one (or when it has none).
+pub type DeploymentWatch = watch::Receiver<Option<KnownDeployment>>;
+
+/// Follows the deployment's pushes and polls it.
+pub struct DeploymentSource {
+    client: ServerClient,
+    agent: String,
+    pushes: mpsc::Receiver<KnownDeployment>,
+    poll_interval: Duration,
+    known: watch::Sender<Option<KnownDeployment>>,
+}
+
+impl DeploymentSource {
+    /// A source for `agent` on `client`'s run, starting from `initial` (the answer at join);
+    /// `pushes` carries the WebSocket's messages.
+    pub fn new(
+        client: ServerClient,
+        agent: String,
+        initial: Option<KnownDeployment>,
+        pushes: mpsc::Receiver<KnownDeployment>,
+        poll_interval: Duration,
+    ) -> (Self, DeploymentWatch) {
+        let (known, rx) = watch::channel(initial);
+        (
+            Self {
+                client,
+                agent,
+                pushes,
+                poll_interval,
+                known,
+            },
+            rx,
+        )
+    }
+
+    /// Asks the server once (at join, so the first episode already follows the assignment);
+    /// `None` when the server has no deployment or cannot answer now.
+    pub async fn ask(client: &ServerClient, agent: &str) -> Option<KnownDeployment> {
+        match client.assignment(agent).await {
+            Ok(answer) => answer.map(|a| KnownDeployment {
+                slot: a.slot,
+                deployment: a.deployment,
+            }),
+            Err(e) => {
+                tracing::debug!(error = %e, "no assignment at join; polled later");
+                None
+            }
+        }
+    }
+
+    /// Polls and follows pushes until cancelled.
+    pub async fn run(mut self, cancel: CancellationToken) {
+        let mut poll = tokio::time::interval(self.poll_interval);
+        poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut told_unsupported = false;
+        let mut pushing = true;
+        loop {
+            let heard = tokio::select! {
+                _ = cancel.cancelled() => return,
+                _ = poll.tick() => match self.client.assignment(&self.agent).await {
+                    Ok(Some(a)) => Some(KnownDeployment {
+                        slot: a.slot,
+                        deployment: a.deployment,
+                    }),
+                    Ok(None) => {
+                        if !told_unsupported {
+                            tracing::info!("the server assigns no episodes (no assignment endpoint): exploring with the newest version");
+                            told_unsupported = true;
+                        }
+                        None
+                    }
+                    Err(RequestError::Denied { status, detail }) => {
+                        tracing::warn!(status, %detail, "the assignment was refused");
+                        None
+                    }
+                    Err(e) => {
+                        tracing::debug!(error = %e, "the assignment poll failed; the next one retries");
+                        None
+                    }
+                },
+                p = self.pushes.recv(), if pushing => {
+                    // None: no more pushes (the uplink stopped); keep polling.
+                    pushing = p.is_some();
+                    p
+                }
+            };
+            if let Some(heard) = heard {
+                self.known.send_if_modified(|k| {
+                    let changed = *k != Some(heard);
+                    *k = Some(heard);
+                    changed
+                });
+            }
+        }
+    }
+}
