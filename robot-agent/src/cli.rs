@@ -218,8 +218,9 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
-    /// Joins a run on a server: runs the newest policy every control cycle, records episodes
-    /// durably and sends them (see `docs/real-robot.md`).
+    /// Joins a run on a server: runs the policy version (or the baseline) the server assigns
+    /// to each episode every control cycle, records episodes durably and sends them (see
+    /// `docs/real-robot.md`).
     Run(crate::agent::args::RunArgs),
 }
 

@@ -42,6 +42,8 @@ struct Stub {
     deployment: Option<Deployment>,
     /// Versions whose first fetch by number is a tampered document.
     tampered_once: Vec<u64>,
+    /// Versions whose first fetch by number is another version's (valid) document.
+    misnumbered_once: Vec<u64>,
     fetches: HashMap<u64, u32>,
     /// Assignment answers given since the deployment last changed.
     answers_since_change: u64,
@@ -116,6 +118,10 @@ async fn policy_version(
     let Some(doc) = s.documents.get(&v) else {
         return not_found();
     };
+    if n == 1 && s.misnumbered_once.contains(&v) {
+        let other = s.documents.keys().find(|&&o| o != v).copied().unwrap();
+        return document_response(&s.documents[&other], &headers);
+    }
     if n == 1 && s.tampered_once.contains(&v) {
         let mut bad = doc.clone();
         bad.layers[0].biases[0] += 1.0;
@@ -316,8 +322,10 @@ impl Robot for TestRobot {
 async fn every_episode_runs_the_assignment_of_its_counter_across_a_restart() {
     let d = deployment(Some(1), Some(2), Some(3));
     let stub = stub(3, Some(3), Some(d));
-    // The challenger's first document is tampered: refused, fetched again, verified.
+    // The challenger's first document is tampered, the champion's first answer is another
+    // version: both refused, fetched again, verified.
     stub.lock().unwrap().tampered_once = vec![2];
+    stub.lock().unwrap().misnumbered_once = vec![1];
     let base = serve(stub.clone()).await;
     let dir = tempfile::tempdir().unwrap();
     let first = run_agent(args(&base, dir.path(), 12), Box::new(TestRobot::new(true))).await;
@@ -347,9 +355,20 @@ async fn every_episode_runs_the_assignment_of_its_counter_across_a_restart() {
         "the tampered challenger was refused: {:?}",
         first.policies_refused
     );
+    assert!(
+        first
+            .policies_refused
+            .iter()
+            .any(|r| r.contains("was sent for version 1")),
+        "the misnumbered champion was refused: {:?}",
+        first.policies_refused
+    );
     let s = stub.lock().unwrap();
     assert!(s.fetches[&2] >= 2, "fetched again after the refusal");
-    assert!(s.fetches[&1] >= 1, "the champion was fetched by number");
+    assert!(
+        s.fetches[&1] >= 2,
+        "the champion was fetched by number, again"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

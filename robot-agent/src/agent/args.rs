@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use super::uplink::Transport;
 
-/// Joins a run on a server and loops: take the newest policy, run an episode, send it.
+/// Joins a run on a server and loops: take the episode's assignment, run it, send it.
 #[derive(Clone, Debug, clap::Args)]
 pub struct RunArgs {
     /// The server's base URL.
@@ -45,7 +45,8 @@ pub struct RunArgs {
     /// How episodes travel to the server.
     #[arg(long, value_enum, default_value = "auto")]
     pub transport: Transport,
-    /// How often to ask for a newer policy besides the WebSocket's announcements, in seconds.
+    /// How often to ask for a newer policy and for the run's deployment besides the
+    /// WebSocket's pushes, in seconds.
     #[arg(long, default_value_t = 2.0)]
     pub poll_interval: f64,
     /// How long to keep sending the backlog after the agent was told to stop, in seconds.
@@ -55,7 +56,8 @@ pub struct RunArgs {
     #[arg(long)]
     pub seed: Option<u64>,
     /// Runs only this policy version, greedily (ε = 0), recording its episodes with purpose
-    /// `evaluate` (for tests on one robot); waits until the version is published.
+    /// `evaluate` (for tests on one robot), whatever the server assigns; waits until the
+    /// version is published.
     #[arg(long)]
     pub version: Option<u64>,
 }

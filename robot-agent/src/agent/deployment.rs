@@ -116,3 +116,46 @@ impl DeploymentSource {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use qbatch_core::wire::DeploymentConfig;
+
+    #[tokio::test]
+    async fn a_push_reaches_the_watch_while_the_polls_fail() {
+        // Nothing listens on the discard port: every poll fails, pushes still arrive.
+        let client = ServerClient::new("http://127.0.0.1:9", "r", "t").unwrap();
+        let (tx, rx) = mpsc::channel(4);
+        let (source, mut known) = DeploymentSource::new(
+            client,
+            "robot-1".into(),
+            None,
+            rx,
+            Duration::from_millis(50),
+        );
+        let cancel = CancellationToken::new();
+        let task = tokio::spawn(source.run(cancel.clone()));
+        let pushed = KnownDeployment {
+            slot: 3,
+            deployment: Deployment {
+                champion: Some(2),
+                challenger: None,
+                pinned: None,
+                newest: Some(4),
+                config: DeploymentConfig::default(),
+            },
+        };
+        tx.send(pushed).await.unwrap();
+        tokio::time::timeout(Duration::from_secs(5), known.changed())
+            .await
+            .expect("the push arrives")
+            .unwrap();
+        assert_eq!(*known.borrow(), Some(pushed));
+        // A failed poll keeps what was heard.
+        tokio::time::sleep(Duration::from_millis(150)).await;
+        assert_eq!(*known.borrow(), Some(pushed));
+        cancel.cancel();
+        task.await.unwrap();
+    }
+}

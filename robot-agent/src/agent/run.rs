@@ -4,6 +4,7 @@
 //! source the versions it names; at the end, send the backlog and write the statistics.
 
 use std::collections::HashMap;
+use std::collections::hash_map::Entry;
 use std::io::Write as _;
 use std::path::Path;
 use std::sync::Arc;
@@ -13,6 +14,7 @@ use anyhow::Context;
 use qbatch_core::decisions::HeldDecision;
 use qbatch_core::greedy::Explorer;
 use qbatch_core::spec::Exploration;
+use qbatch_core::wire::Purpose;
 use qbatch_core::{GreedyPolicy, TaskSpec};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -27,7 +29,7 @@ use super::control_loop::{CONTROL_PERIOD, Chooser, Decider, Pacer, run_episode};
 use super::deployment::{DeploymentSource, DeploymentWatch};
 use super::http::{RequestError, ServerClient};
 use super::outbox::Outbox;
-use super::policy_source::{PolicySlot, PolicySource};
+use super::policy_source::{PolicySlot, PolicySource, VerifiedPolicy};
 use super::stats::{AgentStats, StatsReport, write_report};
 use super::uplink::{self, Uplink};
 use super::ws::SessionContext;
@@ -374,10 +376,8 @@ async fn record(
         let chooser = match (&chosen, plan.runs) {
             (Some(p), _) => {
                 let policy = match policies.entry(p.document.version) {
-                    std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-                    std::collections::hash_map::Entry::Vacant(e) => {
-                        e.insert(GreedyPolicy::from_document(&p.document)?)
-                    }
+                    Entry::Occupied(e) => e.into_mut(),
+                    Entry::Vacant(e) => e.insert(GreedyPolicy::from_document(&p.document)?),
                 };
                 Chooser::Policy(policy)
             }
@@ -392,7 +392,7 @@ async fn record(
         );
         // Exploration is ε-greedy; evaluation (and the baseline) is greedy.
         let exploration = match plan.purpose {
-            qbatch_core::wire::Purpose::Explore => spec.exploration,
+            Purpose::Explore => spec.exploration,
             _ => Exploration::epsilon_greedy(0.0),
         };
         let mut decider = Decider {
@@ -425,7 +425,7 @@ async fn record(
 /// warns once when the robot cannot run its baseline episodes.
 fn announce(
     plan: &Plan,
-    chosen: &Option<Arc<super::policy_source::VerifiedPolicy>>,
+    chosen: &Option<Arc<VerifiedPolicy>>,
     last: &mut Option<(Option<u64>, &'static str)>,
     warned_no_baseline: &mut bool,
 ) {
