@@ -286,6 +286,23 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn the_assignment_names_the_agent_and_a_404_means_no_deployment() {
+        let (base, seen) = stub(1).await;
+        let client = ServerClient::new(&base, "r1", "qbatch_agent_abc").unwrap();
+        assert!(matches!(client.assignment("robot 1&x").await, Ok(None)));
+        let heads = tokio::time::timeout(Duration::from_secs(10), seen)
+            .await
+            .expect("one request within 10 s")
+            .unwrap();
+        assert!(
+            heads[0].starts_with("get /api/runs/r1/assignment?agent=robot+1%26x "),
+            "{}",
+            heads[0]
+        );
+        assert!(heads[0].contains("authorization: bearer qbatch_agent_abc\r\n"));
+    }
+
+    #[tokio::test]
     async fn policy_and_run_reads_carry_the_agent_token() {
         let (base, seen) = stub(3).await;
         let client = ServerClient::new(&base, "r1", "qbatch_agent_abc").unwrap();
