@@ -1,12 +1,14 @@
-//! The server's HTTP API as the agent uses it: the run's spec, policy documents, and
-//! whole-episode uploads (the fallback when the WebSocket is not available).
+//! The server's HTTP API as the agent uses it: the run's spec, policy documents, the agent's
+//! assignment, and whole-episode uploads (the fallback when the WebSocket is not available).
 
 use std::time::Duration;
 
 use reqwest::StatusCode;
 use reqwest::header::{AUTHORIZATION, ETAG, IF_NONE_MATCH, RETRY_AFTER};
 
-use qbatch_core::wire::{EpisodeUpload, ErrorBody, RunSummary, UploadRequest, UploadResult};
+use qbatch_core::wire::{
+    AssignmentAnswer, EpisodeUpload, ErrorBody, RunSummary, UploadRequest, UploadResult,
+};
 
 /// Most bytes of a policy document the agent accepts.
 pub const MAX_POLICY_BYTES: usize = 4 * 1024 * 1024;
@@ -210,6 +212,25 @@ impl ServerClient {
         }
     }
 
+    /// `GET /api/runs/{id}/assignment?agent=NAME`: the agent's slot and the run's deployment;
+    /// `None` when the server has no such endpoint (`404`, a server without deployments).
+    pub async fn assignment(&self, agent: &str) -> Result<Option<AssignmentAnswer>, RequestError> {
+        let url = format!("{}/api/runs/{}/assignment", self.base, self.run_id);
+        let response = self
+            .http
+            .get(url)
+            .query(&[("agent", agent)])
+            .header(AUTHORIZATION, self.bearer())
+            .send()
+            .await
+            .map_err(unreachable)?;
+        match response.status() {
+            StatusCode::NOT_FOUND => Ok(None),
+            s if s.is_success() => response.json().await.map(Some).map_err(unreachable),
+            _ => Err(classify(response).await),
+        }
+    }
+
     /// `POST /api/runs/{id}/episodes`: answered after the server committed them.
     pub async fn upload(&self, episodes: &[EpisodeUpload]) -> Result<UploadResult, RequestError> {
         let url = format!("{}/api/runs/{}/episodes", self.base, self.run_id);
@@ -262,6 +283,23 @@ mod tests {
             heads
         });
         (base, task)
+    }
+
+    #[tokio::test]
+    async fn the_assignment_names_the_agent_and_a_404_means_no_deployment() {
+        let (base, seen) = stub(1).await;
+        let client = ServerClient::new(&base, "r1", "qbatch_agent_abc").unwrap();
+        assert!(matches!(client.assignment("robot 1&x").await, Ok(None)));
+        let heads = tokio::time::timeout(Duration::from_secs(10), seen)
+            .await
+            .expect("one request within 10 s")
+            .unwrap();
+        assert!(
+            heads[0].starts_with("get /api/runs/r1/assignment?agent=robot+1%26x "),
+            "{}",
+            heads[0]
+        );
+        assert!(heads[0].contains("authorization: bearer qbatch_agent_abc\r\n"));
     }
 
     #[tokio::test]
