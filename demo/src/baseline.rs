@@ -85,6 +85,7 @@ pub(crate) mod tests {
             deployed_version: deployed,
             deployment: Some(DeploymentStatus {
                 deployment: Deployment {
+                    revision: 0,
                     champion: deployed,
                     challenger: None,
                     pinned: None,

@@ -207,6 +207,7 @@ fn stub(versions: u64, newest: Option<u64>, deployment: Option<Deployment>) -> S
 
 fn deployment(champion: Option<u64>, challenger: Option<u64>, newest: Option<u64>) -> Deployment {
     Deployment {
+        revision: 0,
         champion,
         challenger,
         pinned: None,
@@ -374,6 +375,7 @@ async fn every_episode_runs_the_assignment_of_its_counter_across_a_restart() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_deployment_changed_mid_episode_applies_from_the_next_episode() {
     let explore = Deployment {
+        revision: 0,
         config: DeploymentConfig {
             serving: Serving::Newest,
             ..DeploymentConfig::default()
@@ -381,6 +383,7 @@ async fn a_deployment_changed_mid_episode_applies_from_the_next_episode() {
         ..deployment(None, None, Some(1))
     };
     let pinned = Deployment {
+        revision: 0,
         pinned: Some(2),
         ..deployment(None, None, Some(1))
     };

@@ -118,6 +118,10 @@ impl DeploymentConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Deployment {
+    /// The run's deployment events so far: with `newest`, orders two answers in time (neither
+    /// ever goes down), so an agent keeps the later of a push and a poll that crossed it.
+    #[serde(default)]
+    pub revision: u64,
     /// The deployed version (none before the first promotion).
     pub champion: Option<u64>,
     /// The version on trial, if any.
@@ -157,6 +161,13 @@ pub struct Assignment {
     pub purpose: Purpose,
     /// The role that gave it.
     pub role: Role,
+}
+
+impl Deployment {
+    /// Whether this deployment is at least as recent as `other`.
+    pub fn is_not_older_than(&self, other: &Deployment) -> bool {
+        (self.revision, self.newest) >= (other.revision, other.newest)
+    }
 }
 
 impl Assignment {
@@ -393,6 +404,7 @@ mod tests {
 
     fn deployment() -> Deployment {
         Deployment {
+            revision: 0,
             champion: Some(3),
             challenger: Some(5),
             pinned: None,
@@ -470,6 +482,7 @@ mod tests {
     #[test]
     fn without_a_trial_the_challengers_share_runs_the_champion() {
         let d = Deployment {
+            revision: 0,
             challenger: None,
             ..deployment()
         };
@@ -481,6 +494,7 @@ mod tests {
     #[test]
     fn before_a_champion_the_baseline_runs_or_exploration_without_one() {
         let d = Deployment {
+            revision: 0,
             champion: None,
             challenger: None,
             ..deployment()
@@ -488,6 +502,7 @@ mod tests {
         let s = shares(&d, 2, 0..300);
         assert!((s[2] - (1.0 - 1.0 / 3.0)).abs() < 0.02, "{s:?}");
         let no_baseline = Deployment {
+            revision: 0,
             config: DeploymentConfig {
                 baseline_share: 0.0,
                 ..DeploymentConfig::default()
@@ -502,10 +517,12 @@ mod tests {
     #[test]
     fn a_pin_and_newest_serving_override_the_shares() {
         let pinned = Deployment {
+            revision: 0,
             pinned: Some(2),
             ..deployment()
         };
         let newest = Deployment {
+            revision: 0,
             config: DeploymentConfig {
                 serving: Serving::Newest,
                 ..DeploymentConfig::default()

@@ -99,6 +99,7 @@ mod tests {
         KnownDeployment {
             slot,
             deployment: Deployment {
+                revision: 0,
                 champion: Some(3),
                 challenger: Some(5),
                 pinned: None,

@@ -107,9 +107,13 @@ impl DeploymentSource {
                 }
             };
             if let Some(heard) = heard {
+                // A poll answered before a change can arrive after its push: keep the later.
                 self.known.send_if_modified(|k| {
-                    let changed = *k != Some(heard);
-                    *k = Some(heard);
+                    let newer = k.is_none_or(|k| heard.deployment.is_not_older_than(&k.deployment));
+                    let changed = newer && *k != Some(heard);
+                    if changed {
+                        *k = Some(heard);
+                    }
                     changed
                 });
             }
@@ -139,6 +143,7 @@ mod tests {
         let pushed = KnownDeployment {
             slot: 3,
             deployment: Deployment {
+                revision: 0,
                 champion: Some(2),
                 challenger: None,
                 pinned: None,
@@ -155,6 +160,45 @@ mod tests {
         // A failed poll keeps what was heard.
         tokio::time::sleep(Duration::from_millis(150)).await;
         assert_eq!(*known.borrow(), Some(pushed));
+        cancel.cancel();
+        task.await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn an_older_deployment_never_replaces_a_newer_one() {
+        let client = ServerClient::new("http://127.0.0.1:9", "r", "t").unwrap();
+        let (tx, rx) = mpsc::channel(4);
+        let (source, mut known) =
+            DeploymentSource::new(client, "robot-1".into(), None, rx, Duration::from_secs(60));
+        let cancel = CancellationToken::new();
+        let task = tokio::spawn(source.run(cancel.clone()));
+        let at = |revision: u64, pinned: Option<u64>| KnownDeployment {
+            slot: 0,
+            deployment: Deployment {
+                revision,
+                champion: Some(2),
+                challenger: None,
+                pinned,
+                newest: Some(4),
+                config: DeploymentConfig::default(),
+            },
+        };
+        // The pin's push (revision 5), then a poll answered before the pin (revision 4).
+        tx.send(at(5, Some(1))).await.unwrap();
+        tx.send(at(4, None)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        assert_eq!(
+            *known.borrow_and_update(),
+            Some(at(5, Some(1))),
+            "the older answer replaced the pin"
+        );
+        // The unpin (revision 6) replaces it.
+        tx.send(at(6, None)).await.unwrap();
+        tokio::time::timeout(Duration::from_secs(5), known.changed())
+            .await
+            .expect("the unpin arrives")
+            .unwrap();
+        assert_eq!(*known.borrow(), Some(at(6, None)));
         cancel.cancel();
         task.await.unwrap();
     }

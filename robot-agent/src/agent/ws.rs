@@ -639,6 +639,7 @@ mod tests {
         let ((mut from_agent, to_agent), task) = spawn_session(h.ctx.clone(), cancel.clone());
         from_agent.next().await.unwrap();
         let first = Deployment {
+            revision: 0,
             champion: None,
             challenger: None,
             pinned: None,
@@ -646,6 +647,7 @@ mod tests {
             config: DeploymentConfig::default(),
         };
         let promoted = Deployment {
+            revision: 0,
             champion: Some(1),
             newest: Some(2),
             ..first

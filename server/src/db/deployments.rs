@@ -32,7 +32,8 @@ fn version(row: &sqlx::sqlite::SqliteRow, column: &str) -> anyhow::Result<Option
 pub async fn get(conn: &mut SqliteConnection, run_id: &str) -> anyhow::Result<Option<Stored>> {
     let row = sqlx::query(
         "SELECT d.config, d.champion, d.challenger, d.pinned, d.last_trialled,
-                (SELECT MAX(version) FROM policies WHERE run_id = d.run_id) AS newest
+                (SELECT MAX(version) FROM policies WHERE run_id = d.run_id) AS newest,
+                (SELECT COUNT(*) FROM deployment_events WHERE run_id = d.run_id) AS revision
          FROM deployments d WHERE d.run_id = ?",
     )
     .bind(run_id)
@@ -42,6 +43,7 @@ pub async fn get(conn: &mut SqliteConnection, run_id: &str) -> anyhow::Result<Op
     let config: String = row.try_get("config")?;
     Ok(Some(Stored {
         deployment: Deployment {
+            revision: row.try_get::<i64, _>("revision")? as u64,
             champion: version(&row, "champion")?,
             challenger: version(&row, "challenger")?,
             pinned: version(&row, "pinned")?,

@@ -171,6 +171,7 @@ mod tests {
     fn stored(champion: Option<u64>, challenger: Option<u64>, newest: u64) -> Stored {
         Stored {
             deployment: Deployment {
+                revision: 0,
                 champion,
                 challenger,
                 pinned: None,

@@ -384,4 +384,8 @@ async fn the_websocket_pushes_the_deployment_after_welcome_and_on_every_change()
         }
     };
     assert_eq!(pushed["deployment"]["pinned"], 1, "{pushed}");
+    assert!(
+        pushed["deployment"]["revision"].as_u64() > first["deployment"]["revision"].as_u64(),
+        "each event raises the revision: {first} then {pushed}"
+    );
 }
