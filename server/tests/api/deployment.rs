@@ -371,6 +371,14 @@ async fn the_websocket_pushes_the_deployment_after_welcome_and_on_every_change()
     assert_eq!(first["deployment"]["newest"], 3);
     // Its slot is the HTTP one.
     assert_eq!(assignment(&app, &run, "robot-c", 0).await["slot"], 0);
+    // A reconnect gets the same slot and deployment.
+    drop(s);
+    let mut s = connect(&app, &run.id, Some(&run.token), None)
+        .await
+        .unwrap();
+    hello(&mut s, "robot-c").await;
+    let again = recv_any(&mut s).await;
+    assert_eq!(again, first, "after a reconnect");
 
     json_of(
         admin(&app, &run.id, "pin", Some(&json!({"version": 1}))).await,
