@@ -343,7 +343,9 @@ async fn a_server_killed_mid_run_loses_and_duplicates_no_recorded_episode() {
     } = Setup::start();
     let (run, token) = api
         .create_run(
-            json!({"task": "rotate", "seed": 2, "loops": 2, "epochs": 40, "episodes_per_phase": 4}),
+            // Newest serving: every agent runs each new version, which the test follows.
+            json!({"task": "rotate", "seed": 2, "loops": 2, "epochs": 40, "episodes_per_phase": 4,
+                   "deployment": {"serving": "newest"}}),
         )
         .await;
     // Real-time pacing: a rotation episode takes 70 cycles of 33 ms (2.3 s), so the agents are
@@ -437,7 +439,8 @@ async fn an_agent_holds_its_decisions_in_a_run_that_asks_for_it_and_the_trainer_
     } = Setup::start();
     let (run, token) = api
         .create_run(json!({"task": "rotate", "seed": 2, "decision_cycles": 3,
-                           "episodes_per_phase": 4, "loops": 2, "epochs": 30}))
+                           "episodes_per_phase": 4, "loops": 2, "epochs": 30,
+                           "deployment": {"serving": "newest"}}))
         .await;
     let mut agents = vec![start_agent(
         &profile,
