@@ -11,7 +11,7 @@ use std::time::Duration;
 use sqlx::SqlitePool;
 use tokio_util::sync::CancellationToken;
 
-use super::rule::{Measured, RuleConfig, Verdict, judge, judge_alone};
+use super::rule::{Measured, Verdict, judge, judge_alone};
 use super::transition::{Action, Stored};
 use crate::db;
 use crate::hub::Hub;
@@ -44,17 +44,17 @@ pub fn review(stored: &Stored, m: &Measurements) -> Option<Action> {
     if d.config.serving == Serving::Newest || d.pinned.is_some() {
         return None;
     }
-    let rule = RuleConfig::from(&d.config);
+    let rule = &d.config;
     if d.challenger.is_some() {
         let decision = match m.champion {
-            Some(champion) => judge(&m.challenger, &champion, &rule),
+            Some(champion) => judge(&m.challenger, &champion, rule),
             None if d.config.baseline_share > 0.0 && m.baseline.episodes >= rule.min_episodes => {
-                judge(&m.challenger, &m.baseline, &rule)
+                judge(&m.challenger, &m.baseline, rule)
             }
             None if d.config.baseline_share > 0.0 && m.challenger.episodes < rule.max_episodes => {
                 return None;
             }
-            None => judge_alone(&m.challenger, &rule),
+            None => judge_alone(&m.challenger, rule),
         };
         return (decision.verdict != Verdict::Wait).then(|| Action::Judge(Box::new(decision)));
     }

@@ -21,39 +21,6 @@ use statrs::distribution::{ContinuousCDF, Normal, StudentsT};
 
 use qbatch_core::wire::{BaselineComparison, DeploymentConfig, Interval};
 
-/// The rule's settings (a run's [`DeploymentConfig`] checks their ranges).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RuleConfig {
-    /// Evaluation episodes each side needs before a promotion (default 20, at least 2).
-    pub min_episodes: u64,
-    /// Challenger evaluation episodes after which a clearly worse challenger is retired
-    /// (default 6, from 2 to `min_episodes`): a wrong retirement only skips a version, a
-    /// wrong promotion deploys a worse one, so retiring needs less evidence.
-    pub retire_episodes: u64,
-    /// Challenger evaluation episodes after which a trial without a verdict ends in
-    /// retirement (default 100, at least `min_episodes`).
-    pub max_episodes: u64,
-    /// Confidence of each one-sided test, in (0.5, 1) (default 0.95).
-    pub confidence: f64,
-}
-
-impl Default for RuleConfig {
-    fn default() -> Self {
-        Self::from(&DeploymentConfig::default())
-    }
-}
-
-impl From<&DeploymentConfig> for RuleConfig {
-    fn from(c: &DeploymentConfig) -> Self {
-        Self {
-            min_episodes: c.min_episodes,
-            retire_episodes: c.retire_episodes,
-            max_episodes: c.max_episodes,
-            confidence: c.confidence,
-        }
-    }
-}
-
 /// One evaluation episode: its mean cost per cycle and whether it succeeded (if reported).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Sample {
@@ -161,7 +128,7 @@ pub struct Decision {
 }
 
 /// Judges a trial of `challenger` against `incumbent`.
-pub fn judge(challenger: &Measured, incumbent: &Measured, config: &RuleConfig) -> Decision {
+pub fn judge(challenger: &Measured, incumbent: &Measured, config: &DeploymentConfig) -> Decision {
     let alpha = 1.0 - config.confidence;
     let cost = welch_lower(challenger, incumbent);
     let success = proportion_higher(challenger, incumbent);
@@ -197,7 +164,7 @@ pub fn judge(challenger: &Measured, incumbent: &Measured, config: &RuleConfig) -
 
 /// Judges a run's first version when there is nothing to compare it with: promoted once it
 /// has `min_episodes` evaluation episodes.
-pub fn judge_alone(challenger: &Measured, config: &RuleConfig) -> Decision {
+pub fn judge_alone(challenger: &Measured, config: &DeploymentConfig) -> Decision {
     Decision {
         verdict: if challenger.episodes >= config.min_episodes {
             Verdict::Promote
@@ -405,7 +372,7 @@ mod tests {
 
     #[test]
     fn a_clearly_better_challenger_is_promoted_at_95_percent() {
-        let config = RuleConfig::default();
+        let config = DeploymentConfig::default();
         let champion = episodes(30, 0.020, 0.004, 0.70, 1);
         let challenger = episodes(30, 0.015, 0.004, 0.95, 2);
         let d = judge(&challenger, &champion, &config);
@@ -415,7 +382,7 @@ mod tests {
 
     #[test]
     fn a_clearly_worse_challenger_is_retired() {
-        let config = RuleConfig::default();
+        let config = DeploymentConfig::default();
         let champion = episodes(30, 0.015, 0.004, 0.95, 3);
         let worse_cost = episodes(30, 0.020, 0.004, 0.95, 4);
         assert_eq!(
@@ -431,7 +398,7 @@ mod tests {
 
     #[test]
     fn a_clearly_worse_challenger_is_retired_early_but_promotion_waits_for_the_minimum() {
-        let config = RuleConfig::default();
+        let config = DeploymentConfig::default();
         let champion = episodes(60, 0.010, 0.002, 0.95, 31);
         let bad = episodes(6, 0.030, 0.002, 0.2, 32);
         assert_eq!(judge(&bad, &champion, &config).verdict, Verdict::Retire);
@@ -451,7 +418,7 @@ mod tests {
 
     #[test]
     fn thin_evidence_waits() {
-        let config = RuleConfig::default();
+        let config = DeploymentConfig::default();
         // Clearly better, but only 5 episodes: below the minimum.
         let champion = episodes(30, 0.020, 0.004, 0.70, 6);
         let few = episodes(5, 0.010, 0.004, 1.0, 7);
@@ -463,7 +430,7 @@ mod tests {
 
     #[test]
     fn a_trial_without_a_verdict_ends_at_the_maximum() {
-        let config = RuleConfig::default();
+        let config = DeploymentConfig::default();
         let champion = episodes(100, 0.020, 0.004, 0.70, 9);
         let same = episodes(100, 0.020, 0.004, 0.70, 9);
         assert_eq!(judge(&same, &champion, &config).verdict, Verdict::Retire);
@@ -473,7 +440,7 @@ mod tests {
     fn equal_controllers_are_promoted_by_one_look_about_five_percent_of_the_time() {
         // The false-promotion rate of a single look at n = 30 against n = 30, over 400
         // synthetic trials of identical controllers: near 2 × 5 % at most (two tests).
-        let config = RuleConfig::default();
+        let config = DeploymentConfig::default();
         let promoted = (0..400u64)
             .filter(|&k| {
                 let a = episodes(30, 0.02, 0.004, 0.8, 1000 + 2 * k);
@@ -489,7 +456,7 @@ mod tests {
 
     #[test]
     fn a_first_version_without_a_baseline_is_promoted_after_the_minimum() {
-        let config = RuleConfig::default();
+        let config = DeploymentConfig::default();
         assert_eq!(
             judge_alone(&episodes(19, 0.02, 0.004, 0.5, 10), &config).verdict,
             Verdict::Wait

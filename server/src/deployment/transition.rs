@@ -165,7 +165,7 @@ pub fn apply(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::deployment::rule::{Measured, RuleConfig, judge_alone};
+    use crate::deployment::rule::{Measured, judge_alone};
     use qbatch_core::wire::DeploymentConfig;
 
     fn stored(champion: Option<u64>, challenger: Option<u64>, newest: u64) -> Stored {
@@ -183,7 +183,7 @@ mod tests {
     }
 
     fn decision(verdict: Verdict) -> Box<Decision> {
-        let mut d = judge_alone(&Measured::default(), &RuleConfig::default());
+        let mut d = judge_alone(&Measured::default(), &DeploymentConfig::default());
         d.verdict = verdict;
         Box::new(d)
     }
