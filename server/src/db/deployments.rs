@@ -4,6 +4,7 @@
 use sqlx::{Row, SqliteConnection, SqliteExecutor};
 
 use super::NOW;
+use super::versions::MEASURED_COLUMNS;
 use crate::deployment::rule::Measured;
 use crate::deployment::transition::{EventDraft, Stored};
 use qbatch_core::wire::{
@@ -200,28 +201,16 @@ pub async fn measured(
     version: Option<u64>,
     purpose: Purpose,
 ) -> anyhow::Result<Measured> {
-    let row = sqlx::query(
-        "SELECT COUNT(*) AS n,
-                COALESCE(SUM(cost_sum / steps), 0.0) AS cost,
-                COALESCE(SUM((cost_sum / steps) * (cost_sum / steps)), 0.0) AS cost2,
-                COUNT(success) AS reported, COALESCE(SUM(success), 0) AS succeeded
-         FROM episodes
-         WHERE run_id = ?1 AND purpose = ?2 AND (?3 IS NULL OR policy_version = ?3)",
-    )
+    let row = sqlx::query(&format!(
+        "SELECT {MEASURED_COLUMNS} FROM episodes e
+         WHERE e.run_id = ?1 AND e.purpose = ?2 AND (?3 IS NULL OR e.policy_version = ?3)"
+    ))
     .bind(run_id)
     .bind(purpose.as_str())
     .bind(version.map(|v| v as i64))
     .fetch_one(e)
     .await?;
-    let n = row.try_get::<i64, _>("n")? as u64;
-    let (cost, cost2): (f64, f64) = (row.try_get("cost")?, row.try_get("cost2")?);
-    Ok(Measured::from_sums(
-        n,
-        cost,
-        cost2,
-        row.try_get::<i64, _>("reported")? as u64,
-        row.try_get::<i64, _>("succeeded")? as u64,
-    ))
+    super::versions::measured(&row)
 }
 
 /// The run's agents (by slot) with the version and purpose of the episode each is streaming.

@@ -1,64 +1,60 @@
 //! Per-version measurements over every stored episode of a version, wherever it arrived.
 
+use qbatch_core::wire::{Purpose, VersionPurposeStats, VersionStats};
+use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, SqliteExecutor};
 
-use qbatch_core::wire::{Purpose, VersionPurposeStats, VersionStats};
+use crate::deployment::rule::Measured;
 
-/// Sums of one (version, purpose) group.
-#[derive(Debug, Clone, Copy, Default)]
-struct Sums {
-    episodes: u64,
-    cost: f64,
-    cost_squared: f64,
-    reported: u64,
-    succeeded: u64,
+/// The aggregate columns of a group of episodes `e` that [`measured`] reads.
+pub(super) const MEASURED_COLUMNS: &str = "COUNT(e.id) AS n,
+    COALESCE(SUM(e.cost_sum / e.steps), 0.0) AS cost,
+    COALESCE(SUM((e.cost_sum / e.steps) * (e.cost_sum / e.steps)), 0.0) AS cost2,
+    COUNT(e.success) AS reported, COALESCE(SUM(e.success), 0) AS succeeded";
+
+/// The measurement of a row with [`MEASURED_COLUMNS`].
+pub(super) fn measured(r: &SqliteRow) -> anyhow::Result<Measured> {
+    Ok(Measured::from_sums(
+        r.try_get::<i64, _>("n")? as u64,
+        r.try_get("cost")?,
+        r.try_get("cost2")?,
+        r.try_get::<i64, _>("reported")? as u64,
+        r.try_get::<i64, _>("succeeded")? as u64,
+    ))
 }
 
-impl Sums {
-    fn stats(&self) -> VersionPurposeStats {
-        let n = self.episodes as f64;
-        let mean = (self.episodes > 0).then(|| self.cost / n);
-        let sd = mean.filter(|_| self.episodes >= 2).map(|m| {
-            // Sample variance from the sums; clamped at 0 against rounding.
-            ((self.cost_squared - n * m * m) / (n - 1.0))
-                .max(0.0)
-                .sqrt()
-        });
-        VersionPurposeStats {
-            episodes: self.episodes,
-            mean_cost_per_cycle: mean,
-            cost_sd: sd,
-            success_rate: (self.reported > 0).then(|| self.succeeded as f64 / self.reported as f64),
-            reported: self.reported,
-        }
+/// What one (version, purpose) group measured, as the API shows it.
+fn stats(m: &Measured) -> VersionPurposeStats {
+    VersionPurposeStats {
+        episodes: m.episodes,
+        mean_cost_per_cycle: (m.episodes > 0).then_some(m.mean_cost_per_cycle),
+        cost_sd: (m.episodes >= 2).then(|| m.cost_variance.sqrt()),
+        success_rate: m.success_rate(),
+        reported: m.reported,
     }
 }
 
 /// Every version of the run with episodes or a published policy, oldest first (episodes run
 /// without a version first), each measured per purpose over all its episodes.
 pub async fn list(e: impl SqliteExecutor<'_>, run_id: &str) -> anyhow::Result<Vec<VersionStats>> {
-    let rows = sqlx::query(
-        "SELECT v.version, p.iteration, e.purpose,
-                COUNT(e.id) AS n,
-                COALESCE(SUM(e.cost_sum / e.steps), 0.0) AS cost,
-                COALESCE(SUM((e.cost_sum / e.steps) * (e.cost_sum / e.steps)), 0.0) AS cost2,
-                COUNT(e.success) AS reported, COALESCE(SUM(e.success), 0) AS succeeded
+    let rows = sqlx::query(&format!(
+        "SELECT v.version, p.iteration, e.purpose, {MEASURED_COLUMNS}
          FROM (SELECT DISTINCT policy_version AS version FROM episodes WHERE run_id = ?1
                UNION SELECT version FROM policies WHERE run_id = ?1) v
          LEFT JOIN policies p ON p.run_id = ?1 AND p.version = v.version
          LEFT JOIN episodes e ON e.run_id = ?1 AND e.policy_version IS v.version
          GROUP BY v.version, e.purpose
-         ORDER BY v.version NULLS FIRST",
-    )
+         ORDER BY v.version NULLS FIRST"
+    ))
     .bind(run_id)
     .fetch_all(e)
     .await?;
-    let mut out: Vec<(Option<u64>, Option<u64>, [Sums; 3])> = Vec::new();
+    let mut out: Vec<(Option<u64>, Option<u64>, [Measured; 3])> = Vec::new();
     for r in &rows {
         let version = r.try_get::<Option<i64>, _>("version")?.map(|v| v as u64);
         let iteration = r.try_get::<Option<i64>, _>("iteration")?.map(|v| v as u64);
         if out.last().is_none_or(|last| last.0 != version) {
-            out.push((version, iteration, [Sums::default(); 3]));
+            out.push((version, iteration, [Measured::default(); 3]));
         }
         let Some(purpose) = r.try_get::<Option<String>, _>("purpose")? else {
             continue; // a published version without episodes
@@ -70,13 +66,7 @@ pub async fn list(e: impl SqliteExecutor<'_>, run_id: &str) -> anyhow::Result<Ve
             None => anyhow::bail!("unknown stored purpose {purpose:?}"),
         };
         if let Some(last) = out.last_mut() {
-            last.2[slot] = Sums {
-                episodes: r.try_get::<i64, _>("n")? as u64,
-                cost: r.try_get("cost")?,
-                cost_squared: r.try_get("cost2")?,
-                reported: r.try_get::<i64, _>("reported")? as u64,
-                succeeded: r.try_get::<i64, _>("succeeded")? as u64,
-            };
+            last.2[slot] = measured(r)?;
         }
     }
     Ok(out
@@ -85,9 +75,9 @@ pub async fn list(e: impl SqliteExecutor<'_>, run_id: &str) -> anyhow::Result<Ve
             |(version, iteration, [explore, evaluate, baseline])| VersionStats {
                 version,
                 iteration,
-                explore: explore.stats(),
-                evaluate: evaluate.stats(),
-                baseline: baseline.stats(),
+                explore: stats(&explore),
+                evaluate: stats(&evaluate),
+                baseline: stats(&baseline),
             },
         )
         .collect())
