@@ -5,7 +5,7 @@
 
 use std::time::Duration;
 
-use qbatch_core::wire::Deployment;
+use qbatch_core::wire::{AssignmentAnswer, Deployment};
 use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
@@ -18,6 +18,15 @@ pub struct KnownDeployment {
     pub slot: u32,
     /// The run's deployment.
     pub deployment: Deployment,
+}
+
+impl From<AssignmentAnswer> for KnownDeployment {
+    fn from(a: AssignmentAnswer) -> Self {
+        Self {
+            slot: a.slot,
+            deployment: a.deployment,
+        }
+    }
 }
 
 /// The latest [`KnownDeployment`]; `None` until the server told one (or when it has none).
@@ -59,10 +68,7 @@ impl DeploymentSource {
     /// `None` when the server has no deployment or cannot answer now.
     pub async fn ask(client: &ServerClient, agent: &str) -> Option<KnownDeployment> {
         match client.assignment(agent).await {
-            Ok(answer) => answer.map(|a| KnownDeployment {
-                slot: a.slot,
-                deployment: a.deployment,
-            }),
+            Ok(answer) => answer.map(KnownDeployment::from),
             Err(e) => {
                 tracing::debug!(error = %e, "no assignment at join; polled later");
                 None
@@ -80,10 +86,7 @@ impl DeploymentSource {
             let heard = tokio::select! {
                 _ = cancel.cancelled() => return,
                 _ = poll.tick() => match self.client.assignment(&self.agent).await {
-                    Ok(Some(a)) => Some(KnownDeployment {
-                        slot: a.slot,
-                        deployment: a.deployment,
-                    }),
+                    Ok(Some(a)) => Some(a.into()),
                     Ok(None) => {
                         if !told_unsupported {
                             tracing::info!("the server assigns no episodes (no assignment endpoint): exploring with the newest version");
