@@ -322,8 +322,10 @@ async fn agents_learn_a_good_rotation_controller_through_the_server() {
         let s = read_stats(&a.stats);
         assert_eq!(s["outbox_pending"], 0, "{s}");
         recorded += s["episodes_recorded"].as_u64().unwrap();
+        // Its last episode may be a baseline one, which runs no version: a swap records the
+        // start of the first episode with each learned version.
         assert!(
-            s["policy_version"].as_u64().is_some(),
+            !s["policy_swaps"].as_array().unwrap().is_empty(),
             "the agent ran learned policies: {s}"
         );
         assert!(s["decision_time"]["count"].as_u64().unwrap() > 0);
