@@ -4,8 +4,9 @@
 //! `--source memory` runs the phase on episodes held in memory. `--source sqlite` first writes
 //! the episodes into a temporary database through the server's own store (its migrations and
 //! `server::db` functions, WAL with `synchronous=FULL`), untimed, and then times the trainer's
-//! path: read the run's episodes with `server::db::episodes::load_for_training`, build a
-//! `FittedQ` and run the phase. The load is reported beside the phase.
+//! path: read the run's episodes with `server::db::episodes::load_recorded`, fold them with
+//! `server::trainer::fold`, build a `FittedQ` and run the phase. The load is reported beside
+//! the phase.
 
 use std::path::Path;
 use std::time::Instant;
@@ -201,12 +202,12 @@ impl SqliteSource {
 
     /// The run's first `count` episodes, read the way the trainer reads them.
     fn load(&self, spec: &TaskSpec, count: usize) -> anyhow::Result<Vec<Episode>> {
-        self.runtime.block_on(episodes::load_for_training(
+        let recorded = self.runtime.block_on(episodes::load_recorded(
             &self.store.readers,
-            spec,
             &self.run_id,
             count as u64,
-        ))
+        ))?;
+        server::trainer::fold(spec, recorded)
     }
 }
 

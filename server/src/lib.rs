@@ -34,7 +34,6 @@ pub mod writer;
 
 use std::future::Future;
 use std::net::SocketAddr;
-use std::sync::Arc;
 
 use anyhow::Context;
 use axum::serve::ListenerExt;
@@ -82,33 +81,15 @@ impl Application {
             writer_stop.clone(),
             writer::WriterFaults::from(settings.failpoints.active()),
         );
-        let cancel = CancellationToken::new();
-        let tracker = TaskTracker::new();
-        let trainer = trainer::Trainer::new(
-            store.readers.clone(),
-            writer.clone(),
-            hub.clone(),
-            settings.fit_threads,
-            settings.max_concurrent_fits,
-            cancel.clone(),
-            tracker.clone(),
-            settings.trainer_enabled,
-            settings.failpoints.active(),
-        );
-        let admin_digest = auth::digest(&settings.admin_token);
-        let mut settings = settings;
-        settings.admin_token.clear();
-        let state = AppState::new(
-            store.readers,
+        let handles = state::Handles {
+            readers: store.readers,
             writer,
             hub,
-            Arc::new(settings),
-            admin_digest,
-            trainer,
-            cancel,
-            tracker,
-            store.sqlite_version.into(),
-        );
+            cancel: CancellationToken::new(),
+            tracker: TaskTracker::new(),
+        };
+        let trainer = trainer::Trainer::new(handles.clone(), (&settings).into());
+        let state = AppState::new(handles, settings, trainer, store.sqlite_version.into());
         for id in db::runs::ids(&state.readers).await? {
             state.trainer.start_job(&id);
             state.hub.review(&id);

@@ -53,26 +53,45 @@ pub struct AgentAccess {
     pub spec: Arc<TaskSpec>,
 }
 
+/// The handles the server's parts share: the store's readers, the writer, the event hub, and
+/// the shutdown signal with the long-lived tasks to wait for.
+#[derive(Clone)]
+pub struct Handles {
+    /// Read-only connections.
+    pub readers: SqlitePool,
+    /// The group-commit writer.
+    pub writer: Writer,
+    /// Events for the dashboard and agents.
+    pub hub: Hub,
+    /// Cancelled when the server shuts down.
+    pub cancel: CancellationToken,
+    /// Long-lived tasks to wait for at shutdown.
+    pub tracker: TaskTracker,
+}
+
 impl AppState {
-    /// Assembles the state.
-    #[allow(clippy::too_many_arguments)]
+    /// Assembles the state; of the admin token only its digest is kept.
     pub fn new(
-        readers: SqlitePool,
-        writer: Writer,
-        hub: Hub,
-        settings: Arc<Settings>,
-        admin_digest: [u8; 32],
+        handles: Handles,
+        mut settings: Settings,
         trainer: Trainer,
-        cancel: CancellationToken,
-        tracker: TaskTracker,
         sqlite_version: Arc<str>,
     ) -> Self {
+        let admin_digest = auth::digest(&settings.admin_token);
+        settings.admin_token.clear();
         let limits = settings.limits;
+        let Handles {
+            readers,
+            writer,
+            hub,
+            cancel,
+            tracker,
+        } = handles;
         Self {
             readers,
             writer,
             hub,
-            settings,
+            settings: Arc::new(settings),
             admin_digest,
             limiter: Arc::new(RateLimiter::new(
                 limits.requests_per_second,

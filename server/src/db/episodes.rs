@@ -3,9 +3,7 @@
 
 use std::collections::{HashMap, HashSet};
 
-use anyhow::{Context, anyhow};
-use qbatch_core::decisions::fold_cycles;
-use qbatch_core::{Episode, TaskSpec};
+use anyhow::anyhow;
 use sqlx::sqlite::SqliteRow;
 use sqlx::{Row, SqliteConnection, SqliteExecutor};
 
@@ -197,15 +195,27 @@ pub async fn detail(
     }))
 }
 
-/// The run's first `count` stored episodes, decoded for the learner, in storage order. They
-/// are stored as recorded, one step per control cycle; the learner gets one step per decision
-/// of the spec's `decision_cycles` ([`fold_cycles`]; unchanged for one cycle per decision).
-pub async fn load_for_training(
+/// A stored episode as recorded: one step per control cycle.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recorded {
+    /// Its index in the run.
+    pub index: u64,
+    /// `steps + 1` states, flattened.
+    pub states: Vec<f32>,
+    /// One action per cycle.
+    pub actions: Vec<u32>,
+    /// One cost per cycle.
+    pub costs: Vec<f32>,
+    /// Whether it ended in a terminal state.
+    pub terminal: bool,
+}
+
+/// The run's first `count` stored episodes, as recorded, in storage order.
+pub async fn load_recorded(
     e: impl SqliteExecutor<'_>,
-    spec: &TaskSpec,
     run_id: &str,
     count: u64,
-) -> anyhow::Result<Vec<Episode>> {
+) -> anyhow::Result<Vec<Recorded>> {
     let rows = sqlx::query(
         "SELECT idx, states, actions, costs, terminal FROM episodes
          WHERE run_id = ? AND idx < ? ORDER BY idx",
@@ -216,17 +226,15 @@ pub async fn load_for_training(
     .await?;
     rows.iter()
         .map(|r| {
-            let idx: i64 = r.try_get("idx")?;
-            let actions = unpack_u32(&r.try_get::<Vec<u8>, _>("actions")?)
-                .ok_or_else(|| anyhow!("corrupt actions blob"))?;
-            fold_cycles(
-                spec,
-                blob_f32(r, "states")?,
-                actions,
-                blob_f32(r, "costs")?,
-                r.try_get("terminal")?,
-            )
-            .with_context(|| format!("stored episode {idx} of run {run_id}"))
+            let index = r.try_get::<i64, _>("idx")? as u64;
+            Ok(Recorded {
+                index,
+                states: blob_f32(r, "states")?,
+                actions: unpack_u32(&r.try_get::<Vec<u8>, _>("actions")?)
+                    .ok_or_else(|| anyhow!("corrupt actions blob of stored episode {index}"))?,
+                costs: blob_f32(r, "costs")?,
+                terminal: r.try_get("terminal")?,
+            })
         })
         .collect()
 }
@@ -455,7 +463,7 @@ mod tests {
     use super::*;
     use crate::db::runs::{NewRun, insert as insert_run};
     use crate::ingest::assemble;
-    use qbatch_core::presets;
+    use qbatch_core::{Episode, TaskSpec, presets};
 
     /// A fresh store in a temporary directory (removed when it is dropped) with one run `id`.
     async fn store_with_run(spec: &TaskSpec, id: &str) -> (tempfile::TempDir, crate::db::Store) {
@@ -501,46 +509,22 @@ mod tests {
             .unwrap();
 
         // How long this takes is measured by `qbatch-bench phase --source sqlite`.
-        let loaded = load_for_training(&store.readers, &spec, "run", 286)
-            .await
-            .unwrap();
-        assert_eq!(loaded.iter().map(Episode::len).sum::<usize>(), 20_020);
-        assert_eq!(loaded[5].actions()[0], 5 % 3);
+        let loaded = load_recorded(&store.readers, "run", 286).await.unwrap();
         assert_eq!(
-            loaded[285].states()[0],
+            loaded.iter().map(|r| r.actions.len()).sum::<usize>(),
+            20_020
+        );
+        assert_eq!(loaded[5].index, 5);
+        assert_eq!(loaded[5].actions[0], 5 % 3);
+        assert_eq!(loaded[5].states.len(), 71 * 2);
+        assert_eq!(
+            loaded[285].states[0],
             (285.0f32).sin(),
             "the last episode, first state"
         );
-    }
-
-    #[tokio::test]
-    async fn a_run_with_held_decisions_loads_one_learner_step_per_decision() {
-        let mut spec = presets::rotate();
-        spec.decision_cycles = 3;
-        spec.gamma = 0.5;
-        let (_dir, mut store) = store_with_run(&spec, "held").await;
-        // 7 cycles recorded: decisions at cycles 0 and 3, and a truncated one at 6.
-        let states: Vec<f32> = (0..8).flat_map(|k| [k as f32, 0.0]).collect();
-        let ep = Episode::from_flat(
-            &spec,
-            states,
-            vec![2, 2, 2, 0, 0, 0, 1],
-            vec![1.0; 7],
-            false,
-        )
-        .unwrap();
-        let ep = assemble("e0".into(), ep, None, None, None, Purpose::Explore, "").unwrap();
-        insert(&mut store.writer, "held", 0, &ep).await.unwrap();
-
-        let loaded = load_for_training(&store.readers, &spec, "held", 1)
-            .await
-            .unwrap();
-        assert_eq!(loaded[0].actions(), &[2, 0]);
         assert_eq!(
-            loaded[0].costs(),
-            &[1.75, 1.75],
-            "1 + 0.5 + 0.25 per decision"
+            load_recorded(&store.readers, "run", 3).await.unwrap().len(),
+            3
         );
-        assert_eq!(loaded[0].states(), &[0.0, 0.0, 3.0, 0.0, 6.0, 0.0]);
     }
 }

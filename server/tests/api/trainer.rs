@@ -1,26 +1,29 @@
-use std::time::Duration;
-
 use qbatch_core::{PolicyDocument, presets};
 use serde_json::json;
+use server::trainer::Step;
 
 use crate::helpers::{TestApp, episode, json_of, tiny_run};
 
-const LIMIT: Duration = Duration::from_secs(30);
-
 #[tokio::test]
 async fn the_trainer_publishes_after_a_phase_and_the_metrics_grow() {
-    let app = TestApp::spawn().await;
+    let app = TestApp::spawn_with(|s| s.trainer_enabled = false).await;
     let run = app.new_run(&tiny_run()).await;
     json_of(
         app.upload(&run.id, &run.token, &[episode(20, 1)]).await,
         200,
     )
     .await;
-    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert_eq!(
+        app.trainer.run_once(&run.id).await.unwrap(),
+        Step::Waiting {
+            pending: 1,
+            needed: 2
+        },
+        "one episode is not a phase"
+    );
     assert_eq!(
         app.run(&run.id).await["policy_version"],
-        serde_json::Value::Null,
-        "one episode is not a phase"
+        serde_json::Value::Null
     );
 
     json_of(
@@ -28,7 +31,15 @@ async fn the_trainer_publishes_after_a_phase_and_the_metrics_grow() {
         200,
     )
     .await;
-    let summary = app.wait_for_version(&run.id, 1, LIMIT).await;
+    assert_eq!(
+        app.trainer.run_once(&run.id).await.unwrap(),
+        Step::Published {
+            iteration: 1,
+            version: 1
+        }
+    );
+    let summary = app.run(&run.id).await;
+    assert_eq!(summary["policy_version"], 1);
     assert_eq!(summary["iterations"], 1);
     let m = app.metrics(&run.id).await;
     let first = &m["metrics"][0];
@@ -56,7 +67,13 @@ async fn the_trainer_publishes_after_a_phase_and_the_metrics_grow() {
     a["policy_version"] = json!(1);
     b["policy_version"] = json!(1);
     json_of(app.upload(&run.id, &run.token, &[a, b]).await, 200).await;
-    app.wait_for_version(&run.id, 2, LIMIT).await;
+    assert_eq!(
+        app.trainer.run_once(&run.id).await.unwrap(),
+        Step::Published {
+            iteration: 2,
+            version: 2
+        }
+    );
     let m = app.metrics(&run.id).await;
     assert_eq!(m["metrics"].as_array().unwrap().len(), 2);
     assert_eq!(m["metrics"][1]["episodes"], 4);
@@ -75,7 +92,7 @@ async fn run_once_waits_for_a_full_phase() {
     let step = trainer.run_once(&run.id).await.unwrap();
     assert_eq!(
         step,
-        server::trainer::Step::Waiting {
+        Step::Waiting {
             pending: 0,
             needed: 2
         }
@@ -89,7 +106,7 @@ async fn run_once_waits_for_a_full_phase() {
     let step = trainer.run_once(&run.id).await.unwrap();
     assert_eq!(
         step,
-        server::trainer::Step::Published {
+        Step::Published {
             iteration: 1,
             version: 1
         }
@@ -97,7 +114,7 @@ async fn run_once_waits_for_a_full_phase() {
     let step = trainer.run_once(&run.id).await.unwrap();
     assert_eq!(
         step,
-        server::trainer::Step::Waiting {
+        Step::Waiting {
             pending: 0,
             needed: 2
         }
@@ -129,7 +146,7 @@ async fn a_run_trains_in_the_preset_it_names_and_an_agent_runs_the_document() {
         .await;
         let step = app.trainer.clone().run_once(&run.id).await.unwrap();
         assert!(
-            matches!(step, server::trainer::Step::Published { version: 1, .. }),
+            matches!(step, Step::Published { version: 1, .. }),
             "{preset}: {step:?}"
         );
         let bytes = app.policy(&run.id, "", None).await.bytes().await.unwrap();
