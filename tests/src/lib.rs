@@ -1,8 +1,17 @@
 //! Helpers for the end-to-end tests in `tests/`: locating and building the real binaries,
 //! child processes that are killed when dropped, free loopback ports, and waiting for a
-//! server to answer `/healthz`; [`fault_proxy`], a TCP proxy that injects network faults.
+//! server to answer `/healthz`; the one restartable harness every test starts from
+//! ([`server::Server`], [`api::Api`], [`agent::AgentProcess`]); [`fault_proxy`], a TCP proxy
+//! that injects network faults.
 
+pub mod agent;
+pub mod api;
 pub mod fault_proxy;
+pub mod server;
+
+pub use agent::AgentProcess;
+pub use api::{Answer, Api, Reconciliation, same_content};
+pub use server::{ADMIN, Server, ServerOptions, failpoint_binary, profile};
 
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
@@ -60,23 +69,26 @@ pub fn free_port() -> u16 {
         .expect("a free loopback port")
 }
 
+/// The HTTP status of `GET path` on `addr`, or `None` when nothing answers.
+pub fn http_status(addr: SocketAddr, path: &str) -> Option<u16> {
+    use std::io::{Read, Write};
+    let mut stream = TcpStream::connect_timeout(&addr, Duration::from_millis(500)).ok()?;
+    stream.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
+    write!(
+        stream,
+        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .ok()?;
+    let mut head = [0u8; 64];
+    let n = stream.read(&mut head).ok()?;
+    let line = std::str::from_utf8(&head[..n]).ok()?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
 /// Waits until something accepts connections and answers `GET /healthz` with 200.
 pub fn wait_healthy(addr: SocketAddr, limit: Duration) {
-    use std::io::{Read, Write};
     let deadline = Instant::now() + limit;
-    loop {
-        if let Ok(mut s) = TcpStream::connect_timeout(&addr, Duration::from_millis(500)) {
-            let _ = s.set_read_timeout(Some(Duration::from_secs(2)));
-            let request =
-                format!("GET /healthz HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n");
-            let mut answer = String::new();
-            if s.write_all(request.as_bytes()).is_ok()
-                && s.read_to_string(&mut answer).is_ok()
-                && answer.starts_with("HTTP/1.1 200")
-            {
-                return;
-            }
-        }
+    while http_status(addr, "/healthz") != Some(200) {
         assert!(
             Instant::now() < deadline,
             "the server at {addr} did not answer /healthz with 200 within {limit:?}"

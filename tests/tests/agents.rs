@@ -18,226 +18,65 @@
 //! printed on failure.
 
 use std::collections::BTreeSet;
-use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use qbatch_core::{GreedyPolicy, PolicyDocument};
-use qbatch_e2e::{ChildGuard, build_binaries, free_port, wait_healthy};
-use serde_json::{Value, json};
+use qbatch_e2e::{ADMIN, AgentProcess, Api, Server, ServerOptions};
+use serde_json::json;
 
-const ADMIN: &str = "qbatch_admin_e2e_agents";
-
-/// The server binary on a fixed address and database, restartable.
-struct Server {
-    bin: PathBuf,
-    db: PathBuf,
-    addr: SocketAddr,
-    dir: PathBuf,
-    starts: u32,
-    child: Option<ChildGuard>,
-}
-
-impl Server {
-    fn start(profile: &Path, dir: &Path) -> Self {
-        let mut s = Self {
-            bin: profile.join("qbatch-server"),
-            db: dir.join("server.sqlite"),
-            addr: SocketAddr::from(([127, 0, 0, 1], free_port())),
-            dir: dir.into(),
-            starts: 0,
-            child: None,
-        };
-        s.restart();
-        s
-    }
-
-    fn restart(&mut self) {
-        self.starts += 1;
-        let log = self.dir.join(format!("server-{}.log", self.starts));
-        let mut cmd = Command::new(&self.bin);
-        cmd.arg("--db")
-            .arg(&self.db)
-            .arg("--bind")
-            .arg(self.addr.to_string())
-            .arg("--admin-token")
-            .arg(ADMIN)
-            .arg("--max-concurrent-fits")
-            .arg("1");
-        self.child = Some(ChildGuard::spawn("qbatch-server", &mut cmd, Some(&log)));
-        wait_healthy(self.addr, Duration::from_secs(60));
-    }
-
-    fn sigkill(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            c.kill();
-        }
-    }
-
-    fn base(&self) -> String {
-        format!("http://{}", self.addr)
-    }
-}
-
-/// What every test starts from: the binaries, a temporary directory (removed when `_dir` is
-/// dropped), a server in it and a client of its API.
+/// What every test starts from: a server (one fit at a time, so the agents keep a core) in
+/// a temporary directory that also holds the agents' data and logs, and a client of its API.
 struct Setup {
-    _dir: tempfile::TempDir,
-    profile: PathBuf,
-    root: PathBuf,
     server: Server,
     api: Api,
 }
 
 impl Setup {
     fn start() -> Self {
-        let profile = build_binaries(&["server", "robot-agent"]);
-        let dir = tempfile::tempdir().expect("a temp dir");
-        let root = dir.path().to_path_buf();
-        let server = Server::start(&profile, &root);
-        let api = Api {
-            http: reqwest::Client::new(),
-            base: server.base(),
-        };
-        Self {
-            _dir: dir,
-            profile,
-            root,
-            server,
-            api,
-        }
+        let server = Server::start(ServerOptions {
+            args: vec!["--max-concurrent-fits".into(), "1".into()],
+            ..ServerOptions::default()
+        });
+        let api = server.api();
+        Self { server, api }
+    }
+
+    /// Where the logs are, for failure messages.
+    fn logs(&self) -> String {
+        self.server.dir.path().display().to_string()
+    }
+
+    /// Starts `agent-k` of the run with `--seed k` and `extra` arguments.
+    fn agent(&self, run: &str, token: &str, k: u32, extra: &[&str]) -> AgentProcess {
+        let seed = k.to_string();
+        let args: Vec<&str> = ["--seed", seed.as_str()]
+            .into_iter()
+            .chain(extra.iter().copied())
+            .collect();
+        let mut agent = AgentProcess::new(
+            self.server.dir.path(),
+            &format!("agent-{k}"),
+            &self.server.base(),
+            run,
+            token,
+            &args,
+        );
+        agent.start(&[]);
+        agent
     }
 }
 
-/// One API method per endpoint the tests use.
-struct Api {
-    http: reqwest::Client,
-    base: String,
-}
-
-impl Api {
-    async fn create_run(&self, body: Value) -> (String, String) {
-        let r = self
-            .http
-            .post(format!("{}/api/runs", self.base))
-            .bearer_auth(ADMIN)
-            .json(&body)
-            .send()
-            .await
-            .expect("POST /api/runs");
-        let status = r.status();
-        let v: Value = r.json().await.expect("a JSON answer");
-        assert!(status.is_success(), "creating a run: {status} {v}");
-        (
-            v["id"].as_str().expect("an id").into(),
-            v["agent_token"].as_str().expect("a token").into(),
-        )
-    }
-
-    async fn run(&self, id: &str) -> Value {
-        self.get_json(&format!("/api/runs/{id}")).await
-    }
-
-    async fn get_json(&self, path: &str) -> Value {
-        let r = self
-            .http
-            .get(format!("{}{path}", self.base))
-            .send()
-            .await
-            .unwrap_or_else(|e| panic!("GET {path}: {e}"));
-        assert!(r.status().is_success(), "GET {path}: {}", r.status());
-        r.json().await.expect("a JSON answer")
-    }
-
-    async fn policy(&self, id: &str, version: u64) -> Vec<u8> {
-        let path = format!("/api/runs/{id}/policies/{version}");
-        let r = self
-            .http
-            .get(format!("{}{path}", self.base))
-            .send()
-            .await
-            .unwrap_or_else(|e| panic!("GET {path}: {e}"));
-        assert!(r.status().is_success(), "GET {path}: {}", r.status());
-        r.bytes().await.expect("a body").to_vec()
-    }
-
-    async fn episode_ids(&self, id: &str) -> Vec<String> {
-        let v = self
-            .get_json(&format!("/api/runs/{id}/episodes?limit=1000"))
-            .await;
-        v["episodes"]
-            .as_array()
-            .expect("an episode list")
-            .iter()
-            .map(|e| e["id"].as_str().expect("an id").to_string())
-            .collect()
-    }
-}
-
-struct Agent {
-    dir: PathBuf,
-    stats: PathBuf,
-    child: ChildGuard,
-}
-
-fn start_agent(
-    profile: &Path,
-    root: &Path,
-    base: &str,
-    run: &str,
-    token: &str,
-    k: u32,
-    extra: &[&str],
-) -> Agent {
-    let dir = root.join(format!("agent-{k}"));
-    let stats = root.join(format!("agent-{k}-stats.json"));
-    let mut cmd = Command::new(profile.join("robot-agent"));
-    cmd.arg("run")
-        .arg("--server")
-        .arg(base)
-        .arg("--run")
-        .arg(run)
-        .arg("--data-dir")
-        .arg(&dir)
-        .arg("--name")
-        .arg(format!("agent-{k}"))
-        .arg("--stats")
-        .arg(&stats)
-        .arg("--seed")
-        .arg(k.to_string())
-        .args(extra)
-        .env("QBATCH_AGENT_TOKEN", token)
-        .env("RUST_LOG", "info");
-    let log = root.join(format!("agent-{k}.log"));
-    let child = ChildGuard::spawn("robot-agent", &mut cmd, Some(&log));
-    Agent { dir, stats, child }
-}
-
-fn read_stats(path: &Path) -> Value {
-    let text = std::fs::read_to_string(path)
-        .unwrap_or_else(|e| panic!("reading the agent statistics {}: {e}", path.display()));
-    serde_json::from_str(&text).expect("statistics are JSON")
-}
-
-fn recorded_ids(agent_dir: &Path) -> Vec<String> {
-    std::fs::read_to_string(agent_dir.join("recorded.log"))
-        .unwrap_or_default()
-        .lines()
-        .map(str::to_string)
-        .collect()
-}
-
-fn stop_agents(agents: &mut [Agent], limit: Duration) {
+fn stop_agents(agents: &mut [AgentProcess], limit: Duration) {
     for a in agents.iter() {
-        a.child.terminate();
+        a.terminate();
     }
     for a in agents.iter_mut() {
-        let status = a.child.wait_timeout(limit);
-        assert!(
-            status.is_some_and(|s| s.success()),
-            "agent {} did not stop cleanly within {limit:?}: {status:?}",
-            a.dir.display()
+        let stopped = a.wait_exit(limit);
+        assert_eq!(
+            stopped,
+            Some(true),
+            "agent {} did not stop cleanly within {limit:?}",
+            a.data_dir.display()
         );
     }
 }
@@ -254,28 +93,13 @@ fn evaluate(bytes: &[u8], seeds: &[u64]) -> f64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn agents_learn_a_good_rotation_controller_through_the_server() {
-    let Setup {
-        _dir,
-        profile,
-        root,
-        server,
-        api,
-    } = Setup::start();
+    let setup = Setup::start();
+    let api = setup.api.clone();
     let (run, token) = api
         .create_run(json!({"task": "rotate", "seed": 1, "loops": 5, "epochs": 150}))
         .await;
-    let mut agents: Vec<Agent> = (1..=3)
-        .map(|k| {
-            start_agent(
-                &profile,
-                &root,
-                &server.base(),
-                &run,
-                &token,
-                k,
-                &["--episodes-per-version", "4"],
-            )
-        })
+    let mut agents: Vec<AgentProcess> = (1..=3)
+        .map(|k| setup.agent(&run, &token, k, &["--episodes-per-version", "4"]))
         .collect();
 
     let seeds = robot_agent::evaluation::start_seeds(1000, 50);
@@ -289,13 +113,13 @@ async fn agents_learn_a_good_rotation_controller_through_the_server() {
             "no policy reached 90 % success within the bound: best v{} at {:.0} %, {iterations} iterations (logs in {})",
             best.0,
             best.1 * 100.0,
-            root.display()
+            setup.logs()
         );
         for a in agents.iter_mut() {
             assert!(
-                a.child.is_running(),
+                a.is_running(),
                 "an agent exited early; see {}",
-                root.display()
+                setup.logs()
             );
         }
         tokio::time::sleep(Duration::from_millis(500)).await;
@@ -319,7 +143,7 @@ async fn agents_learn_a_good_rotation_controller_through_the_server() {
     stop_agents(&mut agents, Duration::from_secs(40));
     let mut recorded = 0;
     for a in &agents {
-        let s = read_stats(&a.stats);
+        let s = a.read_stats();
         assert_eq!(s["outbox_pending"], 0, "{s}");
         recorded += s["episodes_recorded"].as_u64().unwrap();
         // Its last episode may be a baseline one, which runs no version: a swap records the
@@ -336,13 +160,8 @@ async fn agents_learn_a_good_rotation_controller_through_the_server() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_server_killed_mid_run_loses_and_duplicates_no_recorded_episode() {
-    let Setup {
-        _dir,
-        profile,
-        root,
-        mut server,
-        api,
-    } = Setup::start();
+    let mut setup = Setup::start();
+    let api = setup.api.clone();
     let (run, token) = api
         .create_run(
             // Newest serving: every agent runs each new version, which the test follows.
@@ -353,12 +172,9 @@ async fn a_server_killed_mid_run_loses_and_duplicates_no_recorded_episode() {
     // Real-time pacing: a rotation episode takes 70 cycles of 33 ms (2.3 s), so the agents are
     // mid-episode and mid-upload when the server dies.
     let episodes = 12;
-    let mut agents: Vec<Agent> = (1..=3)
+    let mut agents: Vec<AgentProcess> = (1..=3)
         .map(|k| {
-            start_agent(
-                &profile,
-                &root,
-                &server.base(),
+            setup.agent(
                 &run,
                 &token,
                 k,
@@ -375,31 +191,31 @@ async fn a_server_killed_mid_run_loses_and_duplicates_no_recorded_episode() {
 
     tokio::time::sleep(Duration::from_secs(7)).await;
     let before_kill = api.run(&run).await["policy_version"].as_u64().unwrap_or(0);
-    server.sigkill();
+    setup.server.sigkill();
     // Down long enough for every agent to record into its outbox with nowhere to send.
     tokio::time::sleep(Duration::from_secs(4)).await;
-    server.restart();
+    setup.server.restart();
 
     for a in agents.iter_mut() {
-        let status = a.child.wait_timeout(Duration::from_secs(90));
+        let status = a.wait_exit(Duration::from_secs(90));
         assert!(
-            status.is_some_and(|s| s.success()),
+            status == Some(true),
             "agent {} did not finish: {status:?} (logs in {})",
-            a.dir.display(),
-            root.display()
+            a.data_dir.display(),
+            setup.logs()
         );
     }
 
     let mut recorded: Vec<String> = Vec::new();
     let mut last_versions = Vec::new();
     for a in &agents {
-        let s = read_stats(&a.stats);
+        let s = a.read_stats();
         assert_eq!(s["episodes_recorded"], episodes, "{s}");
         assert_eq!(s["outbox_pending"], 0, "the backlog was sent: {s}");
         assert_eq!(s["episodes_rejected"], 0, "{s}");
         assert!(s["tick_lateness"]["count"].as_u64().unwrap() > 0, "{s}");
         last_versions.push(s["policy_version"].as_u64().unwrap_or(0));
-        let ids = recorded_ids(&a.dir);
+        let ids = a.recorded_ids();
         assert_eq!(ids.len() as u64, episodes, "one log line per outbox write");
         recorded.extend(ids);
     }
@@ -432,33 +248,20 @@ async fn a_server_killed_mid_run_loses_and_duplicates_no_recorded_episode() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_agent_holds_its_decisions_in_a_run_that_asks_for_it_and_the_trainer_learns_from_them() {
-    let Setup {
-        _dir,
-        profile,
-        root,
-        server,
-        api,
-    } = Setup::start();
+    let setup = Setup::start();
+    let api = setup.api.clone();
     let (run, token) = api
         .create_run(json!({"task": "rotate", "seed": 2, "decision_cycles": 3,
                            "episodes_per_phase": 4, "loops": 2, "epochs": 30,
                            "deployment": {"serving": "newest"}}))
         .await;
-    let mut agents = vec![start_agent(
-        &profile,
-        &root,
-        &server.base(),
-        &run,
-        &token,
-        1,
-        &["--episodes-per-version", "4"],
-    )];
+    let mut agents = vec![setup.agent(&run, &token, 1, &["--episodes-per-version", "4"])];
     let deadline = Instant::now() + Duration::from_secs(90);
     while api.run(&run).await["policy_version"].as_u64().unwrap_or(0) < 2 {
         assert!(
-            Instant::now() < deadline && agents[0].child.is_running(),
+            Instant::now() < deadline && agents[0].is_running(),
             "no second policy version within the bound (logs in {})",
-            root.display()
+            setup.logs()
         );
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
@@ -472,7 +275,7 @@ async fn an_agent_holds_its_decisions_in_a_run_that_asks_for_it_and_the_trainer_
     let ids = api.episode_ids(&run).await;
     assert_eq!(
         ids.len() as u64,
-        read_stats(&agents[0].stats)["episodes_recorded"]
+        agents[0].read_stats()["episodes_recorded"]
             .as_u64()
             .unwrap()
     );
@@ -498,56 +301,35 @@ async fn an_agent_holds_its_decisions_in_a_run_that_asks_for_it_and_the_trainer_
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_agent_pinned_to_a_version_runs_only_it_greedily_as_evaluation() {
-    let Setup {
-        _dir,
-        profile,
-        root,
-        server,
-        api,
-    } = Setup::start();
+    let setup = Setup::start();
+    let api = setup.api.clone();
     let (run, token) = api
         .create_run(
             json!({"task": "rotate", "seed": 3, "episodes_per_phase": 4, "loops": 2,
                            "epochs": 30, "deployment": {"serving": "newest"}}),
         )
         .await;
-    let mut explorer = vec![start_agent(
-        &profile,
-        &root,
-        &server.base(),
-        &run,
-        &token,
-        1,
-        &["--episodes-per-version", "4"],
-    )];
+    let mut explorer = vec![setup.agent(&run, &token, 1, &["--episodes-per-version", "4"])];
     let deadline = Instant::now() + Duration::from_secs(90);
     while api.run(&run).await["policy_version"].as_u64().unwrap_or(0) < 2 {
         assert!(
-            Instant::now() < deadline && explorer[0].child.is_running(),
+            Instant::now() < deadline && explorer[0].is_running(),
             "no second policy version within the bound (logs in {})",
-            root.display()
+            setup.logs()
         );
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
     stop_agents(&mut explorer, Duration::from_secs(40));
 
     // Pinned to version 1 although version 2 (or newer) is published.
-    let mut pinned = vec![start_agent(
-        &profile,
-        &root,
-        &server.base(),
-        &run,
-        &token,
-        2,
-        &["--version", "1", "--episodes", "3"],
-    )];
-    let status = pinned[0].child.wait_timeout(Duration::from_secs(60));
+    let mut pinned = vec![setup.agent(&run, &token, 2, &["--version", "1", "--episodes", "3"])];
+    let status = pinned[0].wait_exit(Duration::from_secs(60));
     assert!(
-        status.is_some_and(|s| s.success()),
+        status == Some(true),
         "the pinned agent did not finish its 3 episodes: {status:?} (logs in {})",
-        root.display()
+        setup.logs()
     );
-    let ids = recorded_ids(&pinned[0].dir);
+    let ids = pinned[0].recorded_ids();
     assert_eq!(ids.len(), 3, "{ids:?}");
     for id in &ids {
         let e = api
@@ -557,7 +339,7 @@ async fn an_agent_pinned_to_a_version_runs_only_it_greedily_as_evaluation() {
         assert_eq!(e["purpose"], "evaluate", "{id}");
     }
     // Everything the unpinned agent recorded explored.
-    for id in recorded_ids(&explorer[0].dir) {
+    for id in explorer[0].recorded_ids() {
         let e = api
             .get_json(&format!("/api/runs/{run}/episodes/{id}"))
             .await;
@@ -579,23 +361,15 @@ async fn purpose_and_version(api: &Api, run: &str, id: &str) -> (String, Option<
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn agents_follow_the_deployment_and_a_pin_reaches_them_between_episodes() {
-    let Setup {
-        _dir,
-        profile,
-        root,
-        server,
-        api,
-    } = Setup::start();
+    let setup = Setup::start();
+    let api = setup.api.clone();
     let (run, token) = api
         .create_run(json!({"task": "rotate", "seed": 3, "episodes_per_phase": 6, "loops": 2,
             "epochs": 30, "deployment": {"min_episodes": 3, "retire_episodes": 3, "max_episodes": 12}}))
         .await;
-    let mut agents: Vec<Agent> = (1..=2)
+    let mut agents: Vec<AgentProcess> = (1..=2)
         .map(|k| {
-            start_agent(
-                &profile,
-                &root,
-                &server.base(),
+            setup.agent(
                 &run,
                 &token,
                 k,
@@ -618,14 +392,17 @@ async fn agents_follow_the_deployment_and_a_pin_reaches_them_between_episodes() 
             break;
         }
         assert!(
-            Instant::now() < deadline && agents.iter_mut().all(|a| a.child.is_running()),
+            Instant::now() < deadline && agents.iter_mut().all(|a| a.is_running()),
             "no trial was decided within the bound (logs in {})",
-            root.display()
+            setup.logs()
         );
         tokio::time::sleep(Duration::from_millis(300)).await;
     }
     let pin = reqwest::Client::new()
-        .post(format!("{}/api/runs/{run}/deployment/pin", server.base()))
+        .post(format!(
+            "{}/api/runs/{run}/deployment/pin",
+            setup.server.base()
+        ))
         .bearer_auth(ADMIN)
         .json(&json!({"version": 1}))
         .send()
@@ -634,17 +411,17 @@ async fn agents_follow_the_deployment_and_a_pin_reaches_them_between_episodes() 
     assert!(pin.status().is_success(), "pin: {}", pin.status());
     // Each agent runs a few episodes under the pin (real-time episodes last seconds, so the
     // pushed change reaches an agent during the episode it is running).
-    let recorded_at_pin: Vec<usize> = agents.iter().map(|a| recorded_ids(&a.dir).len()).collect();
+    let recorded_at_pin: Vec<usize> = agents.iter().map(|a| a.recorded_ids().len()).collect();
     let deadline = Instant::now() + Duration::from_secs(90);
     while agents
         .iter()
         .zip(&recorded_at_pin)
-        .any(|(a, n)| recorded_ids(&a.dir).len() < n + 3)
+        .any(|(a, n)| a.recorded_ids().len() < n + 3)
     {
         assert!(
             Instant::now() < deadline,
             "the agents did not record 4 episodes each after the pin (logs in {})",
-            root.display()
+            setup.logs()
         );
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
@@ -652,7 +429,7 @@ async fn agents_follow_the_deployment_and_a_pin_reaches_them_between_episodes() 
 
     let mut purposes = BTreeSet::new();
     for (a, &at_pin) in agents.iter().zip(&recorded_at_pin) {
-        for (i, id) in recorded_ids(&a.dir).iter().enumerate() {
+        for (i, id) in a.recorded_ids().iter().enumerate() {
             let (purpose, version) = purpose_and_version(&api, &run, id).await;
             purposes.insert(purpose.clone());
             if purpose == "baseline" {
@@ -665,7 +442,7 @@ async fn agents_follow_the_deployment_and_a_pin_reaches_them_between_episodes() 
                     (purpose.as_str(), version),
                     ("evaluate", Some(1)),
                     "{}: episode {i}, started after the pin",
-                    a.dir.display()
+                    a.data_dir.display()
                 );
             }
         }

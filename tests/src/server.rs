@@ -1,0 +1,170 @@
+//! The real `qbatch-server` process for the end-to-end tests: built once per test binary
+//! (also with the `failpoints` feature), on a fixed loopback address and database, restartable.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use crate::api::Api;
+use crate::{ChildGuard, build_binaries, free_port, repo_root, wait_healthy};
+
+/// The admin token every test server runs with.
+pub const ADMIN: &str = "qbatch_admin_e2e_0f3c9a7d";
+
+/// The profile directory holding the normal server and `robot-agent` binaries (built once
+/// per test binary). Always the same package set: building `server` alone would unify its
+/// dependencies' features differently and rebuild it each time the set changes.
+pub fn profile() -> &'static Path {
+    static PROFILE: OnceLock<PathBuf> = OnceLock::new();
+    PROFILE.get_or_init(|| build_binaries(&["server", "robot-agent"]))
+}
+
+/// The server binary built with `--features failpoints`, in its own target directory below the
+/// test's, so the normal binary is never replaced by a faulty one.
+pub fn failpoint_binary() -> &'static Path {
+    static BIN: OnceLock<PathBuf> = OnceLock::new();
+    BIN.get_or_init(|| {
+        let profile = profile();
+        let target = profile
+            .parent()
+            .expect("a profile dir has a parent")
+            .join("failpoints");
+        let status = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
+            .args(["build", "-p", "server", "--bin", "qbatch-server"])
+            .args(["--features", "failpoints", "--target-dir"])
+            .arg(&target)
+            .current_dir(repo_root())
+            .status()
+            .expect("cargo can be started");
+        assert!(status.success(), "building the failpoints server failed");
+        target.join("debug").join("qbatch-server")
+    })
+}
+
+/// How to start a server.
+#[derive(Clone, Debug, Default)]
+pub struct ServerOptions {
+    /// The failpoint build with `QBATCH_FAILPOINT` set to this value.
+    pub failpoint: Option<String>,
+    /// Extra command-line arguments.
+    pub args: Vec<String>,
+}
+
+/// The real `qbatch-server` on a fixed loopback address and database, restartable.
+pub struct Server {
+    bin: PathBuf,
+    options: ServerOptions,
+    /// The database file.
+    pub db: PathBuf,
+    /// The listening address.
+    pub addr: SocketAddr,
+    /// Where the database and the logs live (removed on drop).
+    pub dir: tempfile::TempDir,
+    starts: u32,
+    child: Option<ChildGuard>,
+}
+
+impl Server {
+    /// Starts a server on a fresh temporary database.
+    pub fn start(options: ServerOptions) -> Self {
+        Self::start_at(options, None)
+    }
+
+    /// Starts a server on the database file `db` (its logs still go to a temporary directory).
+    pub fn start_with_db(options: ServerOptions, db: PathBuf) -> Self {
+        Self::start_at(options, Some(db))
+    }
+
+    fn start_at(options: ServerOptions, db: Option<PathBuf>) -> Self {
+        let bin = match &options.failpoint {
+            Some(_) => failpoint_binary().to_path_buf(),
+            None => profile().join("qbatch-server"),
+        };
+        let dir = tempfile::tempdir().expect("a temporary directory");
+        let mut s = Self {
+            bin,
+            options,
+            db: db.unwrap_or_else(|| dir.path().join("server.sqlite")),
+            addr: SocketAddr::from(([127, 0, 0, 1], free_port())),
+            dir,
+            starts: 0,
+            child: None,
+        };
+        s.restart();
+        s
+    }
+
+    /// Starts the process again on the same address and database.
+    pub fn restart(&mut self) {
+        self.starts += 1;
+        let log = self.dir.path().join(format!("server-{}.log", self.starts));
+        let mut cmd = Command::new(&self.bin);
+        cmd.arg("--db")
+            .arg(&self.db)
+            .arg("--bind")
+            .arg(self.addr.to_string())
+            .arg("--admin-token")
+            .arg(ADMIN)
+            .args(&self.options.args)
+            .env("RUST_LOG", "info");
+        match &self.options.failpoint {
+            Some(f) => cmd.env("QBATCH_FAILPOINT", f),
+            None => cmd.env_remove("QBATCH_FAILPOINT"),
+        };
+        self.child = Some(ChildGuard::spawn("qbatch-server", &mut cmd, Some(&log)));
+        wait_healthy(self.addr, Duration::from_secs(60));
+    }
+
+    /// SIGKILL, and reap.
+    pub fn sigkill(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            c.kill();
+        }
+    }
+
+    /// SIGTERM and wait for a clean exit (SIGKILL after 20 s).
+    pub fn stop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            c.terminate();
+            if c.wait_timeout(Duration::from_secs(20)).is_none() {
+                c.kill();
+            }
+        }
+    }
+
+    /// Whether the process is still alive.
+    pub fn is_running(&mut self) -> bool {
+        self.child.as_mut().is_some_and(ChildGuard::is_running)
+    }
+
+    /// `http://<addr>`.
+    pub fn base(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Every log the server wrote so far, concatenated.
+    pub fn logs(&self) -> String {
+        (1..=self.starts)
+            .map(|i| {
+                std::fs::read_to_string(self.dir.path().join(format!("server-{i}.log")))
+                    .unwrap_or_default()
+            })
+            .collect()
+    }
+
+    /// An API client for this server.
+    pub fn api(&self) -> Api {
+        Api {
+            http: reqwest::Client::builder()
+                .timeout(Duration::from_secs(30))
+                // A refused oversized body closes its connection: never reuse one.
+                .pool_max_idle_per_host(0)
+                .build()
+                .expect("an HTTP client"),
+            base: self.base(),
+            addr: self.addr,
+        }
+    }
+}
