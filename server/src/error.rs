@@ -270,6 +270,50 @@ fn serde_path(detail: &str) -> Option<String> {
     (plausible && path != ".").then(|| path.to_string())
 }
 
+/// An extractor over axum's `$inner` whose rejection is the envelope (`400 invalid_request`).
+macro_rules! enveloped_extractor {
+    ($(#[$doc:meta])* $name:ident, $inner:ident, $($bound:tt)+) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, Copy, Default)]
+        pub struct $name<T>(pub T);
+
+        impl<S, T> axum::extract::FromRequestParts<S> for $name<T>
+        where
+            T: $($bound)+,
+            S: Send + Sync,
+        {
+            type Rejection = ApiError;
+
+            async fn from_request_parts(
+                parts: &mut axum::http::request::Parts,
+                state: &S,
+            ) -> Result<Self, Self::Rejection> {
+                axum::extract::$inner::<T>::from_request_parts(parts, state)
+                    .await
+                    .map(|axum::extract::$inner(v)| Self(v))
+                    .map_err(|r| ApiError::Invalid {
+                        code: "invalid_request",
+                        field: None,
+                        detail: r.body_text(),
+                    })
+            }
+        }
+    };
+}
+
+enveloped_extractor!(
+    /// A path extractor whose rejection is the envelope (`400 invalid_request`).
+    ApiPath,
+    Path,
+    serde::de::DeserializeOwned + Send
+);
+enveloped_extractor!(
+    /// A query-string extractor whose rejection is the envelope (`400 invalid_request`).
+    ApiQuery,
+    Query,
+    serde::de::DeserializeOwned
+);
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -305,57 +349,5 @@ mod tests {
         let body = e.body();
         assert_eq!(body.error, "internal");
         assert!(!body.detail.contains("secret"));
-    }
-}
-
-/// A path extractor whose rejection is the envelope (`400 invalid_request`).
-#[derive(Debug, Clone, Copy, Default)]
-pub struct ApiPath<T>(pub T);
-
-impl<S, T> axum::extract::FromRequestParts<S> for ApiPath<T>
-where
-    T: serde::de::DeserializeOwned + Send,
-    S: Send + Sync,
-{
-    type Rejection = ApiError;
-
-    async fn from_request_parts(
-        parts: &mut axum::http::request::Parts,
-        state: &S,
-    ) -> Result<Self, Self::Rejection> {
-        axum::extract::Path::<T>::from_request_parts(parts, state)
-            .await
-            .map(|axum::extract::Path(v)| Self(v))
-            .map_err(|r| ApiError::Invalid {
-                code: "invalid_request",
-                field: None,
-                detail: r.body_text(),
-            })
-    }
-}
-
-/// A query-string extractor whose rejection is the envelope (`400 invalid_request`).
-#[derive(Debug, Clone, Copy, Default)]
-pub struct ApiQuery<T>(pub T);
-
-impl<S, T> axum::extract::FromRequestParts<S> for ApiQuery<T>
-where
-    T: serde::de::DeserializeOwned,
-    S: Send + Sync,
-{
-    type Rejection = ApiError;
-
-    async fn from_request_parts(
-        parts: &mut axum::http::request::Parts,
-        state: &S,
-    ) -> Result<Self, Self::Rejection> {
-        axum::extract::Query::<T>::from_request_parts(parts, state)
-            .await
-            .map(|axum::extract::Query(v)| Self(v))
-            .map_err(|r| ApiError::Invalid {
-                code: "invalid_request",
-                field: None,
-                detail: r.body_text(),
-            })
     }
 }

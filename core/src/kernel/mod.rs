@@ -15,7 +15,10 @@
 
 mod aligned;
 mod layers;
+#[cfg_attr(feature = "rayon-pool", allow(dead_code))]
 mod pool;
+#[cfg(feature = "rayon-pool")]
+mod rayon_pool;
 pub mod simd;
 mod values;
 
@@ -23,7 +26,11 @@ use std::ops::Range;
 
 use aligned::AlignedBuf;
 pub(crate) use layers::{activate as layer_activate, dense_tile as layer_dense_tile};
-use pool::{Disjoint, Pool};
+use pool::Disjoint;
+#[cfg(not(feature = "rayon-pool"))]
+use pool::Pool;
+#[cfg(feature = "rayon-pool")]
+use rayon_pool::Pool;
 pub use simd::Isa;
 use simd::{Portable, Simd};
 
@@ -615,6 +622,49 @@ pub fn fast_tanh(x: f32) -> f32 {
     let q = x2 * q + Q1;
     let q = x2 * q + 1.0;
     p / q
+}
+
+/// What the kernel needs of its pool, checked on the one this build uses (its own, or rayon's
+/// with the `rayon-pool` feature).
+#[cfg(test)]
+mod pool_contract {
+    use super::Pool;
+    use std::panic::{AssertUnwindSafe, catch_unwind};
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    #[test]
+    fn every_index_runs_once_per_job() {
+        for threads in [1, 2, 3] {
+            let mut pool = Pool::new(threads);
+            let counts: Vec<AtomicUsize> = (0..threads).map(|_| AtomicUsize::new(0)).collect();
+            for _ in 0..1000 {
+                pool.run(&|t| {
+                    counts[t].fetch_add(1, Ordering::Relaxed);
+                });
+            }
+            for c in &counts {
+                assert_eq!(c.load(Ordering::Relaxed), 1000);
+            }
+        }
+    }
+
+    #[test]
+    fn a_panicking_share_is_reported_to_the_caller_and_the_pool_still_works() {
+        let mut pool = Pool::new(2);
+        let caught = catch_unwind(AssertUnwindSafe(|| {
+            pool.run(&|t| {
+                if t == 1 {
+                    panic!("share 1 fails");
+                }
+            })
+        }));
+        assert!(caught.is_err());
+        let hits = AtomicUsize::new(0);
+        pool.run(&|_| {
+            hits.fetch_add(1, Ordering::Relaxed);
+        });
+        assert_eq!(hits.load(Ordering::Relaxed), 2);
+    }
 }
 
 #[cfg(test)]

@@ -283,22 +283,6 @@ mod tests {
     use std::sync::atomic::AtomicUsize;
 
     #[test]
-    fn every_index_runs_once_per_job() {
-        for threads in [1, 2, 3] {
-            let mut pool = Pool::new(threads);
-            let counts: Vec<AtomicUsize> = (0..threads).map(|_| AtomicUsize::new(0)).collect();
-            for _ in 0..1000 {
-                pool.run(&|t| {
-                    counts[t].fetch_add(1, Ordering::Relaxed);
-                });
-            }
-            for c in &counts {
-                assert_eq!(c.load(Ordering::Relaxed), 1000);
-            }
-        }
-    }
-
-    #[test]
     fn parked_helpers_wake_for_the_next_job() {
         let mut pool = Pool::new(2);
         let hits = AtomicUsize::new(0);
@@ -310,24 +294,6 @@ mod tests {
             hits.fetch_add(1, Ordering::Relaxed);
         });
         assert_eq!(hits.load(Ordering::Relaxed), 4);
-    }
-
-    #[test]
-    fn a_panicking_helper_is_reported_to_the_caller_and_the_pool_still_works() {
-        let mut pool = Pool::new(2);
-        let caught = catch_unwind(AssertUnwindSafe(|| {
-            pool.run(&|t| {
-                if t == 1 {
-                    panic!("share 1 fails");
-                }
-            })
-        }));
-        assert!(caught.is_err());
-        let hits = AtomicUsize::new(0);
-        pool.run(&|_| {
-            hits.fetch_add(1, Ordering::Relaxed);
-        });
-        assert_eq!(hits.load(Ordering::Relaxed), 2);
     }
 
     #[test]
