@@ -16,10 +16,7 @@ pub fn router() -> Router<AppState> {
 /// `ok` when the server answers and the database reads.
 #[utoipa::path(get, path = "/healthz", tag = "health", responses((status = 200, body = Health)))]
 pub async fn health(State(state): State<AppState>) -> Result<Json<Health>, ApiError> {
-    let _: i64 = sqlx::query_scalar("SELECT 1")
-        .fetch_one(&state.readers)
-        .await
-        .map_err(anyhow::Error::from)?;
+    crate::db::ping(&state.readers).await?;
     Ok(Json(Health {
         status: "ok".into(),
         version: env!("CARGO_PKG_VERSION").into(),

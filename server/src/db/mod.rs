@@ -5,8 +5,9 @@
 //! writer. Schema changes are the plain SQL files in `migrations/`, applied at start.
 //!
 //! Layout: [`runs`], [`episodes`] (stored and open ones), [`policies`], [`metrics`],
-//! [`versions`] (per-version measurements), [`deployments`] (champion, events, agent slots); [`codec`]
-//! packs f32/u32 arrays into little-endian BLOBs.
+//! [`versions`] (per-version measurements), [`deployments`] (champion, events, agent slots); [`tx`]
+//! the writer's transactions and savepoints; [`codec`] packs f32/u32 arrays into little-endian
+//! BLOBs.
 
 pub mod codec;
 pub mod deployments;
@@ -14,6 +15,7 @@ pub mod episodes;
 pub mod metrics;
 pub mod policies;
 pub mod runs;
+pub mod tx;
 pub mod versions;
 
 use std::path::Path;
@@ -172,6 +174,12 @@ pub async fn check_is_ours(path: &Path) -> anyhow::Result<()> {
             "{shown} was written by a newer qbatch (schema version {newer}; this build knows up to {known}): run a newer qbatch-server on it, or pass --db with another file"
         );
     }
+    Ok(())
+}
+
+/// Whether the database answers a trivial query.
+pub async fn ping(e: impl sqlx::SqliteExecutor<'_>) -> anyhow::Result<()> {
+    let _: i64 = sqlx::query_scalar("SELECT 1").fetch_one(e).await?;
     Ok(())
 }
 

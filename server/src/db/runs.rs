@@ -181,6 +181,15 @@ pub async fn set_trainer_state(
     Ok(())
 }
 
+/// The run's stored episode count; `None` if there is no such run.
+pub async fn episode_count(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option<u64>> {
+    let n: Option<i64> = sqlx::query_scalar("SELECT episode_count FROM runs WHERE id = ?")
+        .bind(id)
+        .fetch_optional(e)
+        .await?;
+    Ok(n.map(|n| n as u64))
+}
+
 /// The stored episode count of each of `ids` that is a run, by id: one query for a batch.
 pub async fn episode_counts(
     e: impl SqliteExecutor<'_>,
