@@ -17,7 +17,7 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use qbatch_core::wire::{
     AssignmentAnswer, Deployment, DeploymentConfig, EpisodeStatus, EpisodeUpload, Purpose,
-    RunSummary, Serving, TrainerStatus, UploadRequest, UploadResult, assign,
+    RunSummary, Serving, StoredAs, TrainerStatus, UploadRequest, UploadResult, assign,
 };
 use qbatch_core::{FittedQ, PolicyDocument, TaskSpec, presets};
 use rand::SeedableRng;
@@ -155,7 +155,7 @@ async fn upload(State(s): State<Shared>, Json(req): Json<UploadRequest>) -> Json
     for e in req.episodes {
         statuses.push(EpisodeStatus {
             id: e.id.to_string(),
-            status: "stored".into(),
+            status: StoredAs::Stored,
             index: s.episodes.len() as u64,
         });
         s.episodes.insert(e.id, e);

@@ -1,14 +1,15 @@
 //! Validation and content digests of incoming episodes, before anything is stored.
 //!
-//! Every number must be finite as an f32 (`1e39` parses to infinity and is refused here), the
-//! shape must fit the run's spec ([`qbatch_core::Episode::new`]), a run whose decisions are held
+//! Every episode, uploaded or streamed, is checked in one place, [`validate`]: every number must
+//! be finite as an f32 (`1e39` parses to infinity and is refused here), the shape must fit the
+//! run's spec ([`qbatch_core::Episode::new`]), a run whose decisions are held
 //! for several cycles needs every decision held ([`check_held`]), and the optional display
 //! trace must have one finite row per state. The digest decides whether a retry with a known
 //! episode id is the same episode (answered as stored) or a different one (`409`).
 
 use qbatch_core::decisions::check_held;
 use qbatch_core::spec::limits::MAX_EPISODE_STEPS;
-use qbatch_core::{Episode, TaskSpec};
+use qbatch_core::{Episode, Rows, TaskSpec};
 use sha2::{Digest, Sha256};
 
 use crate::error::ApiError;
@@ -49,57 +50,94 @@ fn invalid(prefix: &str, field: &str, message: impl std::fmt::Display) -> ApiErr
     )
 }
 
-/// Validates one uploaded episode against the run's spec; `prefix` names it in errors
-/// (`episodes[3]`).
+/// How an episode's states arrive.
+#[derive(Debug, Clone)]
+pub enum States {
+    /// One row per state (an upload).
+    Rows(Rows),
+    /// Flat, state after state (a streamed episode's committed steps and final state).
+    Flat(Vec<f32>),
+}
+
+/// A whole episode as it arrives, not yet validated.
+#[derive(Debug, Clone)]
+pub struct Draft {
+    /// The agent-chosen id.
+    pub id: String,
+    /// States s_0 .. s_T.
+    pub states: States,
+    /// Actions a_0 .. a_{T-1}.
+    pub actions: Vec<u32>,
+    /// Costs c_1 .. c_T.
+    pub costs: Vec<f32>,
+    /// Whether s_T is terminal.
+    pub terminal: bool,
+    /// The version that produced it.
+    pub policy_version: Option<u64>,
+    /// Whether it succeeded, if reported.
+    pub success: Option<bool>,
+    /// Display rows, one per state.
+    pub trace: Option<Vec<Vec<f32>>>,
+    /// Why it was run.
+    pub purpose: Purpose,
+}
+
+impl From<EpisodeUpload> for Draft {
+    fn from(upload: EpisodeUpload) -> Self {
+        Self {
+            id: upload.id.to_string(),
+            states: States::Rows(upload.states),
+            actions: upload.actions,
+            costs: upload.costs,
+            terminal: upload.terminal,
+            policy_version: upload.policy_version,
+            success: upload.success,
+            trace: upload.trace,
+            purpose: upload.purpose,
+        }
+    }
+}
+
+/// Validates a whole episode against the run's spec and computes its digest: the one check
+/// every episode passes before it is stored, uploaded or streamed. `prefix` names it in
+/// errors (`episodes[3]`).
+pub fn validate(spec: &TaskSpec, draft: Draft, prefix: &str) -> Result<NewEpisode, ApiError> {
+    let (actions, costs, terminal) = (draft.actions, draft.costs, draft.terminal);
+    let episode = match draft.states {
+        States::Rows(rows) => Episode::new(spec, rows, actions, costs, terminal),
+        States::Flat(flat) => Episode::from_flat(spec, flat, actions, costs, terminal),
+    }
+    .map_err(|e| invalid(prefix, &e.field, &e.message))?;
+    check_held(spec, episode.actions(), episode.terminal())
+        .map_err(|e| invalid(prefix, &e.field, &e.message))?;
+    if let Some(rows) = &draft.trace {
+        check_trace(rows, episode.len() + 1).map_err(|(f, m)| invalid(prefix, &f, m))?;
+    }
+    let digest = digest(
+        &episode,
+        draft.policy_version,
+        draft.success,
+        draft.trace.as_deref(),
+        draft.purpose,
+    );
+    Ok(NewEpisode {
+        id: draft.id,
+        episode,
+        policy_version: draft.policy_version,
+        success: draft.success,
+        trace: draft.trace,
+        purpose: draft.purpose,
+        digest,
+    })
+}
+
+/// Validates one uploaded episode against the run's spec (see [`validate`]).
 pub fn validate_upload(
     spec: &TaskSpec,
     upload: EpisodeUpload,
     prefix: &str,
 ) -> Result<NewEpisode, ApiError> {
-    let episode = Episode::new(
-        spec,
-        upload.states,
-        upload.actions,
-        upload.costs,
-        upload.terminal,
-    )
-    .map_err(|e| invalid(prefix, &e.field, &e.message))?;
-    check_held(spec, episode.actions(), episode.terminal())
-        .map_err(|e| invalid(prefix, &e.field, &e.message))?;
-    assemble(
-        upload.id.to_string(),
-        episode,
-        upload.policy_version,
-        upload.success,
-        upload.trace,
-        upload.purpose,
-        prefix,
-    )
-}
-
-/// Checks the trace and computes the digest of an already validated episode.
-pub fn assemble(
-    id: String,
-    episode: Episode,
-    policy_version: Option<u64>,
-    success: Option<bool>,
-    trace: Option<Vec<Vec<f32>>>,
-    purpose: Purpose,
-    prefix: &str,
-) -> Result<NewEpisode, ApiError> {
-    if let Some(rows) = &trace {
-        check_trace(rows, episode.len() + 1).map_err(|(f, m)| invalid(prefix, &f, m))?;
-    }
-    let digest = digest(&episode, policy_version, success, trace.as_deref(), purpose);
-    Ok(NewEpisode {
-        id,
-        episode,
-        policy_version,
-        success,
-        trace,
-        purpose,
-        digest,
-    })
+    validate(spec, upload.into(), prefix)
 }
 
 /// Checks a single state: its size and that every value is finite.

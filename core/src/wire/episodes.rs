@@ -100,9 +100,20 @@ pub struct EpisodeStatus {
     /// The episode id.
     pub id: String,
     /// `stored` (new) or `duplicate` (already stored with the same content).
-    pub status: String,
+    pub status: StoredAs,
     /// Its index within the run.
     pub index: u64,
+}
+
+/// How an episode the server answers for is stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "lowercase")]
+pub enum StoredAs {
+    /// Newly stored by this request.
+    Stored,
+    /// Already stored with the same content.
+    Duplicate,
 }
 
 /// The answer of an upload, sent after the commit.
@@ -201,6 +212,29 @@ mod tests {
         }
         assert!(serde_json::from_str::<Purpose>("\"greedy\"").is_err());
         assert_eq!(Purpose::parse("Explore"), None);
+    }
+
+    #[test]
+    fn an_episode_status_reads_and_writes_its_status_as_a_lower_case_name() {
+        let status = EpisodeStatus {
+            id: "e".into(),
+            status: StoredAs::Duplicate,
+            index: 4,
+        };
+        let json = serde_json::to_value(&status).unwrap();
+        assert_eq!(
+            json,
+            serde_json::json!({"id": "e", "status": "duplicate", "index": 4})
+        );
+        assert_eq!(
+            serde_json::from_value::<EpisodeStatus>(json).unwrap(),
+            status
+        );
+        assert_eq!(
+            serde_json::to_string(&StoredAs::Stored).unwrap(),
+            "\"stored\""
+        );
+        assert!(serde_json::from_str::<StoredAs>("\"Stored\"").is_err());
     }
 
     #[test]

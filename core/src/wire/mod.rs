@@ -33,7 +33,7 @@ pub use deployment::{
     Serving, assign,
 };
 pub use episodes::{
-    EpisodeDetail, EpisodeList, EpisodeStatus, EpisodeSummary, EpisodeUpload, Purpose,
+    EpisodeDetail, EpisodeList, EpisodeStatus, EpisodeSummary, EpisodeUpload, Purpose, StoredAs,
     UploadRequest, UploadResult,
 };
 pub use errors::{ErrorBody, is_transient};

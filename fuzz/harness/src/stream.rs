@@ -3,7 +3,7 @@
 //! `seq`, `server::ingest::check_step` and `check_state`), and assembled into episodes by the
 //! writer's rules (`begin` opens, a step is appended at the committed count, resent if equal,
 //! refused if different or leaving a gap; `end` builds the episode with
-//! `Episode::from_flat`, `check_held` and `server::ingest::assemble`), with the session's ledger: an `end`
+//! `server::ingest::validate`, the one check of a whole episode), with the session's ledger: an `end`
 //! is refused while a step of its episode was refused on the connection since its last
 //! `begin` (frames that do not decode are skipped here, where the session also counts them as
 //! refused steps). An in-memory store stands in for the database.
@@ -19,10 +19,9 @@
 
 use std::collections::{HashMap, HashSet};
 
-use qbatch_core::decisions::check_held;
+use qbatch_core::TaskSpec;
 use qbatch_core::spec::limits::MAX_EPISODE_STEPS;
 use qbatch_core::wire::{AgentMessage, EpisodeUpload, Purpose, WS_PROTOCOL};
-use qbatch_core::{Episode, TaskSpec};
 use server::ingest::{self, NewEpisode};
 use uuid::Uuid;
 
@@ -285,19 +284,18 @@ impl<'a> Connection<'a> {
             costs.push(*cost);
         }
         states.extend(final_state);
-        let valid = Episode::from_flat(self.spec, states, actions, costs, terminal).ok()?;
-        check_held(self.spec, valid.actions(), valid.terminal()).ok()?;
-        let prefix = "";
-        ingest::assemble(
-            episode.to_string(),
-            valid,
-            open.policy_version,
+        let draft = ingest::Draft {
+            id: episode.to_string(),
+            states: ingest::States::Flat(states),
+            actions,
+            costs,
+            terminal,
+            policy_version: open.policy_version,
             success,
             trace,
-            open.purpose,
-            prefix,
-        )
-        .ok()
+            purpose: open.purpose,
+        };
+        ingest::validate(self.spec, draft, "").ok()
     }
 
     /// A stored episode is its committed steps, and has the HTTP upload's digest.

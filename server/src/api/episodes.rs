@@ -11,7 +11,7 @@ use crate::db;
 use crate::error::{ApiError, ApiJson, ApiPath, ApiQuery, ErrorBody};
 use crate::ingest;
 use crate::state::AppState;
-use qbatch_core::wire::{EpisodeDetail, EpisodeList, UploadRequest, UploadResult};
+use qbatch_core::wire::{EpisodeDetail, EpisodeList, StoredAs, UploadRequest, UploadResult};
 
 /// Most episodes in one listing page.
 pub const MAX_PAGE: u32 = 1000;
@@ -63,7 +63,10 @@ pub async fn upload(
         .store_episodes(id, valid)
         .await
         .map_err(|e| e.into_api(state.settings.limits.retry_after))?;
-    let stored = statuses.iter().filter(|s| s.status == "stored").count() as u64;
+    let stored = statuses
+        .iter()
+        .filter(|s| s.status == StoredAs::Stored)
+        .count() as u64;
     Ok(Json(UploadResult {
         stored,
         duplicates: statuses.len() as u64 - stored,

@@ -31,7 +31,7 @@ use crate::state::AppState;
         qbatch_core::wire::EpisodeStatus, qbatch_core::wire::EpisodeSummary, qbatch_core::wire::EpisodeList,
         qbatch_core::wire::EpisodeDetail, qbatch_core::wire::MetricEntry, qbatch_core::wire::MetricList,
         qbatch_core::wire::VersionList, qbatch_core::wire::VersionStats, qbatch_core::wire::VersionPurposeStats,
-        qbatch_core::wire::Purpose,
+        qbatch_core::wire::Purpose, qbatch_core::wire::StoredAs,
         qbatch_core::wire::PolicySummary, qbatch_core::wire::PolicyList, qbatch_core::wire::MetricEvent,
         qbatch_core::wire::PolicyEvent, super::runs::TokenRotated,
         qbatch_core::wire::AssignmentAnswer, qbatch_core::wire::Assignment, qbatch_core::wire::Role,

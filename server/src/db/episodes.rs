@@ -454,8 +454,29 @@ pub async fn open_for_agent(
 mod tests {
     use super::*;
     use crate::db::runs::{NewRun, insert as insert_run};
-    use crate::ingest::assemble;
+    use crate::ingest::{Draft, States, validate};
     use qbatch_core::presets;
+
+    /// An explore episode of flat states, without version, outcome or trace.
+    fn draft(
+        id: String,
+        states: Vec<f32>,
+        actions: Vec<u32>,
+        costs: Vec<f32>,
+        terminal: bool,
+    ) -> Draft {
+        Draft {
+            id,
+            states: States::Flat(states),
+            actions,
+            costs,
+            terminal,
+            policy_version: None,
+            success: None,
+            trace: None,
+            purpose: Purpose::Explore,
+        }
+    }
 
     /// A fresh store in a temporary directory (removed when it is dropped) with one run `id`.
     async fn store_with_run(spec: &TaskSpec, id: &str) -> (tempfile::TempDir, crate::db::Store) {
@@ -489,8 +510,8 @@ mod tests {
                 .map(|k| (k as f32 * 0.01 + i as f32).sin())
                 .collect();
             let actions: Vec<u32> = (0..70).map(|k| (k + i) % 3).collect();
-            let ep = Episode::from_flat(&spec, states, actions, vec![0.01; 70], false).unwrap();
-            let ep = assemble(format!("e{i}"), ep, None, None, None, Purpose::Explore, "").unwrap();
+            let ep = draft(format!("e{i}"), states, actions, vec![0.01; 70], false);
+            let ep = validate(&spec, ep, "").unwrap();
             insert(&mut store.writer, "run", u64::from(i), &ep)
                 .await
                 .unwrap();
@@ -521,15 +542,14 @@ mod tests {
         let (_dir, mut store) = store_with_run(&spec, "held").await;
         // 7 cycles recorded: decisions at cycles 0 and 3, and a truncated one at 6.
         let states: Vec<f32> = (0..8).flat_map(|k| [k as f32, 0.0]).collect();
-        let ep = Episode::from_flat(
-            &spec,
+        let ep = draft(
+            "e0".into(),
             states,
             vec![2, 2, 2, 0, 0, 0, 1],
             vec![1.0; 7],
             false,
-        )
-        .unwrap();
-        let ep = assemble("e0".into(), ep, None, None, None, Purpose::Explore, "").unwrap();
+        );
+        let ep = validate(&spec, ep, "").unwrap();
         insert(&mut store.writer, "held", 0, &ep).await.unwrap();
 
         let loaded = load_for_training(&store.readers, &spec, "held", 1)

@@ -4,7 +4,7 @@
 use sqlx::SqliteConnection;
 
 use super::WriteError;
-use super::store::db_err;
+use super::error::db_err;
 use crate::db::deployments;
 use crate::deployment::transition::{self, Action, Refusal, Stored};
 use qbatch_core::wire::DeploymentEvent;

@@ -5,15 +5,11 @@ use std::collections::{HashMap, HashSet};
 
 use sqlx::SqliteConnection;
 
+use super::error::db_err;
 use super::{Publication, WriteError};
 use crate::db::{deployments, episodes, metrics, policies, runs};
 use crate::ingest::NewEpisode;
-use qbatch_core::wire::{EpisodeStatus, MetricEntry};
-
-/// A database failure as the writer reports it.
-pub(super) fn db_err(e: anyhow::Error) -> WriteError {
-    WriteError::from_db(&e)
-}
+use qbatch_core::wire::{EpisodeStatus, MetricEntry, StoredAs};
 
 /// Inserts a run with its deployment row.
 pub(super) async fn create_run(
@@ -31,12 +27,10 @@ pub(super) async fn episode_count(
     conn: &mut SqliteConnection,
     run_id: &str,
 ) -> Result<u64, WriteError> {
-    let n: Option<i64> = sqlx::query_scalar("SELECT episode_count FROM runs WHERE id = ?")
-        .bind(run_id)
-        .fetch_optional(&mut *conn)
+    runs::episode_count(conn, run_id)
         .await
-        .map_err(|e| db_err(e.into()))?;
-    n.map(|n| n as u64).ok_or(WriteError::UnknownRun)
+        .map_err(db_err)?
+        .ok_or(WriteError::UnknownRun)
 }
 
 /// Refuses a policy version the run has not published.
@@ -214,7 +208,7 @@ impl Seen {
                 }
                 statuses.push(EpisodeStatus {
                     id: ep.id.clone(),
-                    status: "duplicate".into(),
+                    status: StoredAs::Duplicate,
                     index,
                 });
                 continue;
@@ -236,7 +230,7 @@ impl Seen {
             accepted.insert(ep.id.as_str(), (index, &ep.digest));
             statuses.push(EpisodeStatus {
                 id: ep.id.clone(),
-                status: "stored".into(),
+                status: StoredAs::Stored,
                 index,
             });
             new.push((index, ep));
@@ -319,7 +313,6 @@ mod tests {
     use super::*;
     use crate::ingest::validate_upload;
     use crate::writer::test_support::stalled_writer_with_run;
-    use crate::writer::{Change, Command};
     use qbatch_core::wire::EpisodeUpload;
 
     fn episode(id: u128, cost: f32) -> NewEpisode {
@@ -350,24 +343,19 @@ mod tests {
             ("nowhere", vec![episode(5, 0.01)]),
             ("run", vec![episode(6, 0.01), episode(6, 0.01)]),
         ];
-        let mut pending = Vec::new();
-        for (run, eps) in uploads {
-            let queued = w
-                .submit(|r| Command::Change(Change::StoreEpisodes(run.into(), eps, r)))
-                .await
-                .unwrap();
-            pending.push(queued);
-        }
-        let mut answers = Vec::new();
-        for p in pending {
-            answers.push(p.await.unwrap());
-        }
-        let statuses = |k: usize| -> Vec<(String, u64)> {
+        // Queued in order (each is sent at its first poll), then answered together.
+        let answers = futures::future::join_all(
+            uploads
+                .into_iter()
+                .map(|(run, eps)| w.store_episodes(run.into(), eps)),
+        )
+        .await;
+        let statuses = |k: usize| -> Vec<(StoredAs, u64)> {
             let a: &Vec<EpisodeStatus> = answers[k].as_ref().unwrap();
-            a.iter().map(|s| (s.status.clone(), s.index)).collect()
+            a.iter().map(|s| (s.status, s.index)).collect()
         };
-        let stored = |i| ("stored".to_string(), i);
-        let duplicate = |i| ("duplicate".to_string(), i);
+        let stored = |i| (StoredAs::Stored, i);
+        let duplicate = |i| (StoredAs::Duplicate, i);
         assert_eq!(statuses(0), vec![stored(0), stored(1)]);
         assert_eq!(statuses(1), vec![stored(2), duplicate(0)]);
         assert!(matches!(answers[2], Err(WriteError::Conflict { .. })));

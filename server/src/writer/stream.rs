@@ -9,16 +9,16 @@
 
 use std::collections::HashMap;
 
-use qbatch_core::decisions::check_held;
-use qbatch_core::{Episode, EpisodeError};
 use sqlx::SqliteConnection;
 
-use super::store::{check_version, db_err, episode_count};
-use super::{EndWrite, Reply, StepOutcome, StepWrite, WriteError};
+use super::WriteError;
+use super::command::{EndWrite, Reply, StepOutcome, StepWrite};
+use super::error::db_err;
+use super::store::{check_version, episode_count};
 use crate::db::episodes::{self, Begun};
 use crate::db::runs;
 use crate::ingest;
-use qbatch_core::wire::EpisodeStatus;
+use qbatch_core::wire::{EpisodeStatus, StoredAs};
 
 /// Most numbers kept in memory (4 bytes each; a step of a 5-dimensional state is 7): 16 MiB.
 /// Past it the writer forgets every open episode (each is read again on its next message), so
@@ -395,7 +395,7 @@ pub(super) async fn end_episode(
             Found::Stored(index) => {
                 return Ok(EpisodeStatus {
                     id: e.episode_id.clone(),
-                    status: "duplicate".into(),
+                    status: StoredAs::Duplicate,
                     index,
                 });
             }
@@ -413,29 +413,18 @@ pub(super) async fn end_episode(
         ..
     } = kept;
     states.extend(&e.final_state);
-    let refused = |err: EpisodeError| {
-        WriteError::invalid("invalid_episode", err.field.clone(), err.to_string())
+    let draft = ingest::Draft {
+        id: e.episode_id.clone(),
+        states: ingest::States::Flat(states),
+        actions,
+        costs,
+        terminal: e.terminal,
+        policy_version: begun.policy_version,
+        success: e.success,
+        trace: e.trace.clone(),
+        purpose: begun.purpose,
     };
-    let episode =
-        Episode::from_flat(&e.spec, states, actions, costs, e.terminal).map_err(refused)?;
-    check_held(&e.spec, episode.actions(), episode.terminal()).map_err(refused)?;
-    let new = ingest::assemble(
-        e.episode_id.clone(),
-        episode,
-        begun.policy_version,
-        e.success,
-        e.trace.clone(),
-        begun.purpose,
-        "",
-    )
-    .map_err(|err| {
-        let body = err.body();
-        WriteError::Invalid {
-            code: "invalid_episode",
-            field: body.field,
-            detail: body.detail,
-        }
-    })?;
+    let new = ingest::validate(&e.spec, draft, "").map_err(WriteError::refused)?;
     let index = episode_count(conn, &e.run_id).await?;
     episodes::insert(&mut *conn, &e.run_id, index, &new)
         .await
@@ -448,7 +437,7 @@ pub(super) async fn end_episode(
         .map_err(db_err)?;
     Ok(EpisodeStatus {
         id: e.episode_id.clone(),
-        status: "stored".into(),
+        status: StoredAs::Stored,
         index,
     })
 }
@@ -463,8 +452,8 @@ mod tests {
     use super::*;
     use crate::db::runs::NewRun;
     use crate::hub::Hub;
+    use crate::writer::Writer;
     use crate::writer::test_support::stalled_writer_with_run;
-    use crate::writer::{Command, Writer};
 
     fn step(index: u32, cost: f32) -> StepWrite {
         StepWrite {
@@ -478,7 +467,7 @@ mod tests {
     }
 
     async fn append(w: &Writer, s: StepWrite) -> Result<StepOutcome, WriteError> {
-        w.submit(|r| Command::Step(s, r)).await?.await.unwrap()
+        w.step(s).await?.await
     }
 
     async fn started(
@@ -508,6 +497,8 @@ mod tests {
         .unwrap();
         assert_eq!(
             w.begin("run".into(), "a".into(), "ep".into(), Begun::default())
+                .await
+                .unwrap()
                 .await
                 .unwrap(),
             0
@@ -564,8 +555,10 @@ mod tests {
                 trace: None,
             })
             .await
+            .unwrap()
+            .await
             .unwrap();
-        assert_eq!((status.status.as_str(), status.index), ("stored", 0));
+        assert_eq!((status.status, status.index), (StoredAs::Stored, 0));
         assert_eq!(
             append(&w, step(4, 0.01)).await.unwrap(),
             StepOutcome::EpisodeStored
@@ -584,6 +577,8 @@ mod tests {
         let (w, stop, task) = stalled_writer_with_run(&dir.path().join("t.sqlite")).await;
         w.begin("run".into(), "a".into(), "ep".into(), Begun::default())
             .await
+            .unwrap()
+            .await
             .unwrap();
         let sent = [
             step(0, 0.01),
@@ -595,11 +590,11 @@ mod tests {
         ];
         let mut answers = Vec::new();
         for s in sent {
-            answers.push(w.submit(|r| Command::Step(s, r)).await.unwrap());
+            answers.push(w.step(s).await.unwrap());
         }
         let mut outcomes = Vec::new();
         for a in answers {
-            outcomes.push(a.await.unwrap());
+            outcomes.push(a.await);
         }
         let before = w.stats();
         assert!(matches!(outcomes[0], Ok(StepOutcome::Stored)));

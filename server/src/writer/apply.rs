@@ -1,0 +1,205 @@
+//! What each command does inside its own savepoint, and what it leaves to do once the
+//! transaction is committed.
+
+use sqlx::SqliteConnection;
+
+use super::WriteError;
+use super::command::Command;
+use super::deploy::deploy;
+use super::error::db_err;
+use super::group::{Answers, Outcome};
+use super::store::{create_run, publish, store_episodes};
+use super::stream::{OpenEpisodes, append_steps, begin, end_episode};
+use crate::db::tx::Savepoint;
+use crate::db::{deployments, runs};
+use crate::hub::{Hub, ServerEvent};
+use qbatch_core::wire::{EpisodeStatus, MetricEvent, PolicyEvent, StoredAs};
+
+/// Something to do once the transaction is committed.
+pub(super) enum Effect {
+    /// The run's summary changed (the dashboard's live view).
+    RunChanged(String),
+    /// The run has new episodes for its trainer.
+    WakeTrainer(String),
+    /// A server event to broadcast.
+    Event(ServerEvent),
+}
+
+impl Effect {
+    /// Tells the hub.
+    pub(super) fn publish(self, hub: &Hub) {
+        match self {
+            Self::RunChanged(id) => hub.run_changed(&id),
+            Self::WakeTrainer(id) => hub.wake_trainer(&id),
+            Self::Event(ev) => hub.send(ev),
+        }
+    }
+}
+
+/// After an upload that stored something: the run changed and its trainer has new episodes.
+pub(super) fn upload_effects(
+    run_id: String,
+    answer: &Result<Vec<EpisodeStatus>, WriteError>,
+    effects: &mut Vec<Effect>,
+) {
+    if answer
+        .as_ref()
+        .is_ok_and(|s| s.iter().any(|e| e.status == StoredAs::Stored))
+    {
+        effects.push(Effect::RunChanged(run_id.clone()));
+        effects.push(Effect::WakeTrainer(run_id));
+    }
+}
+
+/// Runs one command in a savepoint, rolled back if it fails; its answer waits in `answers`.
+/// The outcome's effects are the command's if it succeeded.
+pub(super) async fn in_savepoint(
+    conn: &mut SqliteConnection,
+    open: &mut OpenEpisodes,
+    command: Command,
+    answers: &mut Answers,
+) -> Outcome {
+    if let Err(e) = Savepoint::Command.open(conn).await {
+        let err = WriteError::from_db(&e);
+        let full = matches!(err, WriteError::StorageFull);
+        command.refuse(err);
+        return Outcome {
+            full,
+            effects: Vec::new(),
+        };
+    }
+    let (err, effects) = run(conn, open, command, answers).await;
+    let end = match err {
+        None => Savepoint::Command.release(conn).await,
+        Some(_) => Savepoint::Command.undo(conn).await,
+    };
+    if let Err(e) = end {
+        // The transaction is broken; the commit will fail and answer everyone with an error.
+        tracing::error!(error = %e, "savepoint failed");
+    }
+    match err {
+        None => Outcome {
+            full: false,
+            effects,
+        },
+        Some(e) => Outcome {
+            full: matches!(e, WriteError::StorageFull),
+            effects: Vec::new(),
+        },
+    }
+}
+
+/// Keeps `result` for `reply`; its error, if any.
+fn answer<T: Send + 'static>(
+    answers: &mut Answers,
+    reply: super::command::Reply<T>,
+    result: Result<T, WriteError>,
+) -> Option<WriteError> {
+    let err = result.as_ref().err().cloned();
+    answers.push(reply, result);
+    err
+}
+
+/// Runs one command; its error, if it failed, and its effects.
+async fn run(
+    conn: &mut SqliteConnection,
+    open: &mut OpenEpisodes,
+    command: Command,
+    answers: &mut Answers,
+) -> (Option<WriteError>, Vec<Effect>) {
+    let mut fx = Vec::new();
+    let err = match command {
+        Command::CreateRun(run, r) => {
+            let res = create_run(conn, &run).await;
+            fx.push(Effect::RunChanged(run.id.clone()));
+            answer(answers, r, res)
+        }
+        Command::StoreEpisodes(run_id, eps, r) => {
+            let res = store_episodes(conn, &run_id, &eps).await;
+            upload_effects(run_id, &res, &mut fx);
+            answer(answers, r, res)
+        }
+        Command::Begin {
+            run_id,
+            agent,
+            episode_id,
+            begun,
+            reply,
+        } => {
+            let res = begin(conn, open, &run_id, &agent, &episode_id, begun).await;
+            answer(answers, reply, res)
+        }
+        Command::Step(step, r) => {
+            // Steps come in batches; one on its own is a batch of one.
+            let (mut stepped, _) = append_steps(conn, open, vec![(step, r)]).await;
+            let (reply, res) = stepped.remove(0);
+            answer(answers, reply, res)
+        }
+        Command::End(end, r) => {
+            let res = end_episode(conn, open, &end).await;
+            if res.as_ref().is_ok_and(|s| s.status == StoredAs::Stored) {
+                fx.push(Effect::RunChanged(end.run_id.clone()));
+                fx.push(Effect::WakeTrainer(end.run_id.clone()));
+            }
+            answer(answers, r, res)
+        }
+        Command::Publish(p, r) => {
+            let res = publish(conn, &p).await;
+            if let Ok(metric) = &res {
+                fx.push(Effect::RunChanged(p.run_id.clone()));
+                fx.push(Effect::Event(ServerEvent::Metric(Box::new(MetricEvent {
+                    run_id: p.run_id.clone(),
+                    metric: metric.clone(),
+                }))));
+                if let (Some((hash, _)), Some(version)) = (&p.policy, p.metric.policy_version) {
+                    fx.push(Effect::Event(ServerEvent::Policy(PolicyEvent {
+                        run_id: p.run_id.clone(),
+                        version,
+                        content_hash: hash.clone(),
+                    })));
+                }
+            }
+            answer(answers, r, res)
+        }
+        Command::TrainerState {
+            run_id,
+            state,
+            detail,
+            reply,
+        } => {
+            let res = runs::set_trainer_state(&mut *conn, &run_id, state, detail.as_deref())
+                .await
+                .map_err(db_err);
+            fx.push(Effect::RunChanged(run_id));
+            answer(answers, reply, res)
+        }
+        Command::SetToken(run_id, digest, r) => {
+            let res = runs::set_token_digest(&mut *conn, &run_id, &digest)
+                .await
+                .map_err(db_err);
+            answer(answers, r, res)
+        }
+        Command::Deploy {
+            run_id,
+            expected,
+            action,
+            reply,
+        } => {
+            let res = deploy(conn, &run_id, expected.as_ref(), &action).await;
+            if let Ok(Some(event)) = &res {
+                fx.push(Effect::RunChanged(run_id));
+                fx.push(Effect::Event(ServerEvent::Deployment(Box::new(
+                    event.clone(),
+                ))));
+            }
+            answer(answers, reply, res)
+        }
+        Command::AgentSlot(run_id, agent, r) => {
+            let res = deployments::slot(conn, &run_id, &agent)
+                .await
+                .map_err(db_err);
+            answer(answers, r, res)
+        }
+    };
+    (err, fx)
+}

@@ -1,0 +1,106 @@
+//! A batch of a group: consecutive streamed steps and uploads, each kind stored with shared
+//! lookups and multi-row inserts instead of statements per command.
+
+use sqlx::SqliteConnection;
+
+use super::WriteError;
+use super::apply::{self, upload_effects};
+use super::command::{Command, Reply, refuse};
+use super::group::{Answers, Outcome};
+use super::store::{Upload, store_uploads};
+use super::stream::{OpenEpisodes, StepRequest, append_steps};
+use crate::db::tx::Savepoint;
+use crate::ingest::NewEpisode;
+use qbatch_core::wire::EpisodeStatus;
+
+/// An upload waiting in the group: its run, its episodes and who waits for the answer.
+pub(super) type PendingUpload = (String, Vec<NewEpisode>, Reply<Vec<EpisodeStatus>>);
+
+/// Answers every upload with `e`.
+pub(super) fn refuse_uploads(uploads: Vec<PendingUpload>, e: &WriteError) {
+    for (_, _, reply) in uploads {
+        refuse(reply, e.clone());
+    }
+}
+
+/// Applies the steps, then the uploads.
+pub(super) async fn apply(
+    conn: &mut SqliteConnection,
+    open: &mut OpenEpisodes,
+    steps: Vec<StepRequest>,
+    uploads: Vec<PendingUpload>,
+    answers: &mut Answers,
+) -> Outcome {
+    if !steps.is_empty() {
+        let (stepped, full) = append_steps(conn, open, steps).await;
+        for (reply, answer) in stepped {
+            answers.push(reply, answer);
+        }
+        if full {
+            refuse_uploads(uploads, &WriteError::StorageFull);
+            return Outcome {
+                full,
+                effects: Vec::new(),
+            };
+        }
+    }
+    apply_uploads(conn, open, uploads, answers).await
+}
+
+/// Applies uploads in one savepoint with one set of lookups and multi-row inserts
+/// ([`store_uploads`]). When the batch fails in the database it is rolled back and each
+/// upload is applied on its own, so one upload's failure is never another's.
+async fn apply_uploads(
+    conn: &mut SqliteConnection,
+    open: &mut OpenEpisodes,
+    uploads: Vec<PendingUpload>,
+    answers: &mut Answers,
+) -> Outcome {
+    let mut outcome = Outcome::default();
+    if uploads.len() > 1 && Savepoint::Uploads.open(conn).await.is_ok() {
+        let batch: Vec<Upload<'_>> = uploads
+            .iter()
+            .map(|(run_id, eps, _)| (run_id.as_str(), eps.as_slice()))
+            .collect();
+        let stored = store_uploads(conn, &batch).await;
+        let released = match &stored {
+            Ok(_) => Savepoint::Uploads.release(conn).await.is_ok(),
+            Err(_) => false,
+        };
+        // SQLITE_FULL rolls the whole transaction back: nothing more may run in this group,
+        // since a new savepoint would open a new transaction without the group's earlier
+        // changes, and the commit would then acknowledge them.
+        if let Err(WriteError::StorageFull) = stored {
+            refuse_uploads(uploads, &WriteError::StorageFull);
+            outcome.full = true;
+            return outcome;
+        }
+        if let (Ok(stored), true) = (stored, released) {
+            for ((run_id, _, reply), answer) in uploads.into_iter().zip(stored) {
+                upload_effects(run_id, &answer, &mut outcome.effects);
+                answers.push(reply, answer);
+            }
+            return outcome;
+        }
+        if Savepoint::Uploads.undo(conn).await.is_err() {
+            // The transaction is gone: refuse the uploads and the rest of the group, as for a
+            // full store (the commit then fails and answers everyone with an error).
+            tracing::error!("the upload batch could not be rolled back; refusing the group");
+            refuse_uploads(uploads, &WriteError::StorageFull);
+            outcome.full = true;
+            return outcome;
+        }
+    }
+    let mut uploads = uploads.into_iter();
+    for (run_id, eps, reply) in uploads.by_ref() {
+        let one = Command::StoreEpisodes(run_id, eps, reply);
+        let applied = apply::in_savepoint(conn, open, one, answers).await;
+        outcome.effects.extend(applied.effects);
+        if applied.full {
+            outcome.full = true;
+            break;
+        }
+    }
+    refuse_uploads(uploads.collect(), &WriteError::StorageFull);
+    outcome
+}

@@ -1,0 +1,161 @@
+//! What the handlers send the writer, and the answer each gets back after the commit.
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::task::{Context, Poll};
+
+use qbatch_core::TaskSpec;
+use tokio::sync::oneshot;
+
+use super::WriteError;
+use crate::db::episodes::Begun;
+use crate::db::runs::{NewRun, TrainerState};
+use crate::deployment::transition::{Action, Stored};
+use crate::ingest::NewEpisode;
+use qbatch_core::wire::{DeploymentEvent, EpisodeStatus, MetricEntry};
+
+/// Where the writer sends a command's answer.
+pub(super) type Reply<T> = oneshot::Sender<Result<T, WriteError>>;
+
+/// An answer still to come (after the commit). A writer that stopped before answering
+/// answers [`WriteError::Closed`].
+pub struct Pending<T>(pub(super) oneshot::Receiver<Result<T, WriteError>>);
+
+impl<T> Future for Pending<T> {
+    type Output = Result<T, WriteError>;
+
+    fn poll(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Self::Output> {
+        Pin::new(&mut self.0)
+            .poll(cx)
+            .map(|r| r.unwrap_or(Err(WriteError::Closed)))
+    }
+}
+
+/// A training iteration to record, with the policy it publishes (none if the fit diverged).
+#[derive(Debug, Clone)]
+pub struct Publication {
+    /// The run.
+    pub run_id: String,
+    /// The iteration's entry (its `time` is set on commit).
+    pub metric: MetricEntry,
+    /// The new version's hash and document JSON; its version is `metric.policy_version`.
+    pub policy: Option<(String, String)>,
+    /// Episodes the phase used (the next phase waits for `episodes_per_phase` more).
+    pub trained_episodes: u64,
+    /// The trainer state to leave: `idle`, or `error` with a detail.
+    pub trainer_state: TrainerState,
+    /// Why, for `error`.
+    pub trainer_detail: Option<String>,
+}
+
+/// A streamed step to append, its state, action and cost already checked against the spec.
+#[derive(Debug, Clone)]
+pub struct StepWrite {
+    /// The run.
+    pub run_id: String,
+    /// The episode.
+    pub episode_id: String,
+    /// The step index.
+    pub index: u32,
+    /// State s_index.
+    pub state: Vec<f32>,
+    /// Action a_index.
+    pub action: u32,
+    /// Cost c_{index+1}.
+    pub cost: f32,
+}
+
+/// What happened to a streamed step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepOutcome {
+    /// Newly committed.
+    Stored,
+    /// The same step was already committed (a resend).
+    Duplicate,
+    /// The episode is already stored whole.
+    EpisodeStored,
+}
+
+/// A streamed episode's end.
+#[derive(Debug, Clone)]
+pub struct EndWrite {
+    /// The run.
+    pub run_id: String,
+    /// The run's spec, to validate the assembled episode.
+    pub spec: Arc<TaskSpec>,
+    /// The episode.
+    pub episode_id: String,
+    /// State s_T.
+    pub final_state: Vec<f32>,
+    /// Whether s_T is terminal.
+    pub terminal: bool,
+    /// Whether it succeeded, if known.
+    pub success: Option<bool>,
+    /// Display rows.
+    pub trace: Option<Vec<Vec<f32>>>,
+}
+
+/// A request to the writer, with where its answer goes.
+pub(super) enum Command {
+    /// Insert a run.
+    CreateRun(Box<NewRun>, Reply<()>),
+    /// Store uploaded episodes of a run, all or none.
+    StoreEpisodes(String, Vec<NewEpisode>, Reply<Vec<EpisodeStatus>>),
+    /// Open a streamed episode; answers its committed step count.
+    Begin {
+        run_id: String,
+        agent: String,
+        episode_id: String,
+        begun: Begun,
+        reply: Reply<u32>,
+    },
+    /// Append a streamed step.
+    Step(StepWrite, Reply<StepOutcome>),
+    /// Close a streamed episode into a stored one.
+    End(EndWrite, Reply<EpisodeStatus>),
+    /// Record an iteration and publish its policy.
+    Publish(Box<Publication>, Reply<MetricEntry>),
+    /// Set a run's trainer state, with a detail for `error`.
+    TrainerState {
+        run_id: String,
+        state: TrainerState,
+        detail: Option<String>,
+        reply: Reply<()>,
+    },
+    /// Replace a run's agent-token digest; answers whether the run exists.
+    SetToken(String, [u8; 32], Reply<bool>),
+    /// Change a run's deployment; answers the event, or `None` when `expected` is given and
+    /// the stored state is no longer that one.
+    Deploy {
+        run_id: String,
+        expected: Option<Stored>,
+        action: Action,
+        reply: Reply<Option<DeploymentEvent>>,
+    },
+    /// Give an agent name its slot in the run (once; later calls answer the same slot).
+    AgentSlot(String, String, Reply<u32>),
+}
+
+impl Command {
+    /// Answers the command with `e` without running it.
+    pub(super) fn refuse(self, e: WriteError) {
+        match self {
+            Self::CreateRun(_, r) => refuse(r, e),
+            Self::StoreEpisodes(_, _, r) => refuse(r, e),
+            Self::Begin { reply, .. } => refuse(reply, e),
+            Self::Step(_, r) => refuse(r, e),
+            Self::End(_, r) => refuse(r, e),
+            Self::Publish(_, r) => refuse(r, e),
+            Self::TrainerState { reply, .. } => refuse(reply, e),
+            Self::SetToken(_, _, r) => refuse(r, e),
+            Self::Deploy { reply, .. } => refuse(reply, e),
+            Self::AgentSlot(_, _, r) => refuse(r, e),
+        }
+    }
+}
+
+/// Sends a refusal; a sender that stopped waiting is no one's loss.
+pub(super) fn refuse<T>(reply: Reply<T>, e: WriteError) {
+    let _ = reply.send(Err(e));
+}

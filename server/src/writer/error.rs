@@ -1,0 +1,116 @@
+//! Why a write was not done, and the API error each reason becomes.
+
+use std::time::Duration;
+
+use crate::error::ApiError;
+
+/// Why a write was not done. Cheap to clone: one commit failure answers many requests.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum WriteError {
+    /// The input conflicts with what is stored (`409`).
+    #[error("{detail}")]
+    Conflict {
+        /// The field to blame.
+        field: Option<String>,
+        /// What conflicts.
+        detail: String,
+    },
+    /// The input refers to something that does not exist or is invalid here (`400`).
+    #[error("{detail}")]
+    Invalid {
+        /// The envelope's error code.
+        code: &'static str,
+        /// The field to blame.
+        field: Option<String>,
+        /// What is wrong.
+        detail: String,
+    },
+    /// No such run (`404`).
+    #[error("no such run")]
+    UnknownRun,
+    /// The queue is full (`503`).
+    #[error("the write queue is full")]
+    Busy,
+    /// The database cannot grow (`507`).
+    #[error("the store is full")]
+    StorageFull,
+    /// The writer has stopped (`503`).
+    #[error("the server is shutting down")]
+    Closed,
+    /// The database failed (`500`).
+    #[error("database failure: {0}")]
+    Failed(String),
+}
+
+impl WriteError {
+    pub(super) fn conflict(field: impl Into<String>, detail: impl Into<String>) -> Self {
+        Self::Conflict {
+            field: Some(field.into()),
+            detail: detail.into(),
+        }
+    }
+
+    pub(super) fn invalid(
+        code: &'static str,
+        field: impl Into<String>,
+        detail: impl Into<String>,
+    ) -> Self {
+        Self::Invalid {
+            code,
+            field: Some(field.into()),
+            detail: detail.into(),
+        }
+    }
+
+    /// Maps a database failure: a full disk or page limit is [`WriteError::StorageFull`].
+    pub(super) fn from_db(e: &anyhow::Error) -> Self {
+        for cause in e.chain() {
+            if let Some(sqlx::Error::Database(d)) = cause.downcast_ref::<sqlx::Error>() {
+                // SQLITE_FULL is 13 (extended codes keep it in the low byte).
+                if d.code()
+                    .and_then(|c| c.parse::<i64>().ok())
+                    .is_some_and(|c| c & 0xff == 13)
+                {
+                    return Self::StorageFull;
+                }
+            }
+        }
+        Self::Failed(format!("{e:#}"))
+    }
+
+    /// A refused episode, from the validation's API error (its code, field and detail).
+    pub(super) fn refused(e: ApiError) -> Self {
+        let body = e.body();
+        Self::Invalid {
+            code: "invalid_episode",
+            field: body.field,
+            detail: body.detail,
+        }
+    }
+
+    /// The API error for this failure, with `retry_after` for load and space refusals.
+    pub fn into_api(self, retry_after: Duration) -> ApiError {
+        match self {
+            Self::Conflict { field, detail } => ApiError::Conflict { field, detail },
+            Self::Invalid {
+                code,
+                field,
+                detail,
+            } => ApiError::Invalid {
+                code,
+                field,
+                detail,
+            },
+            Self::UnknownRun => ApiError::NotFound("no such run".into()),
+            Self::Busy => ApiError::Overloaded("the write queue is full".into(), retry_after),
+            Self::Closed => ApiError::Overloaded("the server is shutting down".into(), retry_after),
+            Self::StorageFull => ApiError::StorageFull(retry_after),
+            Self::Failed(m) => ApiError::Internal(anyhow::anyhow!(m)),
+        }
+    }
+}
+
+/// A database failure as the writer reports it.
+pub(super) fn db_err(e: anyhow::Error) -> WriteError {
+    WriteError::from_db(&e)
+}

@@ -1,0 +1,316 @@
+//! One group: the commands taken from the queue together, applied in one `BEGIN IMMEDIATE`
+//! transaction and committed once; only then is each sender answered.
+//!
+//! Consecutive streamed steps and uploads form a [`Part::Batch`], stored with shared
+//! multi-row statements; every other command is a part of its own, run in its own savepoint
+//! so a refused command does not undo the others. SQLite rolls the whole transaction back on
+//! `SQLITE_FULL`: after that every later part is refused the same way, and the failed commit
+//! is reported as a full store.
+
+use sqlx::SqliteConnection;
+
+use super::apply::{self, Effect};
+use super::batch::{self, PendingUpload};
+use super::command::{Command, Reply};
+use super::faults::WriterFaults;
+use super::stats::{Counters, GroupStats};
+use super::stream::{OpenEpisodes, StepRequest};
+use super::{WriteError, command};
+use crate::db::tx;
+use crate::hub::Hub;
+
+/// Most commands committed in one transaction.
+pub(super) const MAX_GROUP: usize = 512;
+
+/// The answers of a group, to send once its fate is known.
+#[derive(Default)]
+pub(super) struct Answers(Vec<Box<dyn FnOnce(Option<WriteError>) + Send>>);
+
+impl Answers {
+    /// Keeps `result` for `reply`, to send after the commit (or the commit's failure instead).
+    pub(super) fn push<T: Send + 'static>(
+        &mut self,
+        reply: Reply<T>,
+        result: Result<T, WriteError>,
+    ) {
+        self.0.push(Box::new(move |commit_failure| {
+            let _ = reply.send(match commit_failure {
+                Some(e) => Err(e),
+                None => result,
+            });
+        }));
+    }
+
+    /// Sends every answer kept so far, or `failure` instead of each.
+    pub(super) fn send(&mut self, failure: Option<WriteError>) {
+        for answer in self.0.drain(..) {
+            answer(failure.clone());
+        }
+    }
+}
+
+/// A part of a group, applied as one.
+pub(super) enum Part {
+    /// Consecutive streamed steps and uploads (the steps are applied first).
+    Batch(Vec<StepRequest>, Vec<PendingUpload>),
+    /// Any other command.
+    One(Command),
+}
+
+/// Splits a group's commands, in order, into its parts.
+pub(super) fn parts(commands: Vec<Command>) -> Vec<Part> {
+    let mut parts = Vec::new();
+    let (mut steps, mut uploads) = (Vec::new(), Vec::new());
+    for command in commands {
+        match command {
+            Command::Step(step, reply) => steps.push((step, reply)),
+            Command::StoreEpisodes(run_id, eps, reply) => uploads.push((run_id, eps, reply)),
+            other => {
+                if !steps.is_empty() || !uploads.is_empty() {
+                    parts.push(Part::Batch(
+                        std::mem::take(&mut steps),
+                        std::mem::take(&mut uploads),
+                    ));
+                }
+                parts.push(Part::One(other));
+            }
+        }
+    }
+    if !steps.is_empty() || !uploads.is_empty() {
+        parts.push(Part::Batch(steps, uploads));
+    }
+    parts
+}
+
+/// An open transaction of the write connection and what it will answer.
+pub(super) struct Group<'a> {
+    conn: &'a mut SqliteConnection,
+    open: &'a mut OpenEpisodes,
+    answers: Answers,
+    effects: Vec<Effect>,
+    /// The store was found full: the transaction is gone.
+    full: bool,
+    carried: GroupStats,
+}
+
+impl<'a> Group<'a> {
+    /// Opens the transaction for the commands counted in `carried`.
+    pub(super) async fn begin(
+        conn: &'a mut SqliteConnection,
+        open: &'a mut OpenEpisodes,
+        carried: GroupStats,
+    ) -> Result<Self, WriteError> {
+        if let Err(e) = tx::begin_immediate(conn).await {
+            tracing::error!(error = %e, "cannot begin a write transaction");
+            open.forget_all();
+            return Err(WriteError::from_db(&e));
+        }
+        Ok(Self {
+            conn,
+            open,
+            answers: Answers::default(),
+            effects: Vec::new(),
+            full: false,
+            carried,
+        })
+    }
+
+    /// Applies one part inside the transaction; its answers wait for the commit.
+    pub(super) async fn apply(&mut self, part: Part) {
+        if self.full {
+            return refuse(part, WriteError::StorageFull);
+        }
+        let (conn, open, answers) = (&mut *self.conn, &mut *self.open, &mut self.answers);
+        let outcome = match part {
+            Part::Batch(steps, uploads) => batch::apply(conn, open, steps, uploads, answers).await,
+            Part::One(command) => apply::in_savepoint(conn, open, command, answers).await,
+        };
+        self.full = outcome.full;
+        self.effects.extend(outcome.effects);
+    }
+
+    /// Commits: on success every answer and then every effect goes out; on failure the
+    /// transaction is rolled back and everyone is answered with the failure.
+    pub(super) async fn commit(mut self, faults: &WriterFaults, hub: &Hub, counters: &Counters) {
+        faults.before_commit(&mut self.answers).await;
+        match tx::commit(self.conn).await {
+            Ok(()) => {
+                counters.add(&self.carried);
+                self.answers.send(None);
+                for effect in self.effects {
+                    effect.publish(hub);
+                }
+            }
+            Err(e) => {
+                let err = if self.full {
+                    WriteError::StorageFull
+                } else {
+                    WriteError::from_db(&e)
+                };
+                tracing::error!(error = %e, "commit failed; nothing in this group is acknowledged");
+                let _ = tx::rollback(self.conn).await;
+                self.open.forget_all();
+                self.answers.send(Some(err));
+            }
+        }
+    }
+}
+
+/// Answers every command of `part` with `e`.
+pub(super) fn refuse(part: Part, e: WriteError) {
+    match part {
+        Part::Batch(steps, uploads) => {
+            for (_, reply) in steps {
+                command::refuse(reply, e.clone());
+            }
+            batch::refuse_uploads(uploads, &e);
+        }
+        Part::One(command) => command.refuse(e),
+    }
+}
+
+/// What applying a part left: whether the store is full, and what to do after the commit.
+#[derive(Default)]
+pub(super) struct Outcome {
+    /// The store was found full (the transaction is gone).
+    pub full: bool,
+    /// To do once committed.
+    pub effects: Vec<Effect>,
+}
+
+#[cfg(test)]
+mod tests {
+    use tokio::sync::oneshot;
+
+    use super::*;
+    use crate::db::episodes::{self, Begun};
+    use crate::db::runs;
+    use crate::ingest::{NewEpisode, validate_upload};
+    use crate::writer::StepWrite;
+    use crate::writer::test_support::run;
+    use qbatch_core::presets;
+    use qbatch_core::wire::EpisodeUpload;
+
+    fn step(index: u32) -> StepWrite {
+        StepWrite {
+            run_id: "a".into(),
+            episode_id: "ep".into(),
+            index,
+            state: vec![0.5, -0.25],
+            action: 1,
+            cost: 0.01,
+        }
+    }
+
+    fn upload() -> NewEpisode {
+        let upload = EpisodeUpload {
+            id: uuid::Uuid::from_u128(7),
+            states: vec![vec![1.0, 0.0], vec![0.9, 0.5]].into(),
+            actions: vec![1],
+            costs: vec![0.01],
+            terminal: false,
+            policy_version: None,
+            success: None,
+            trace: None,
+            purpose: Default::default(),
+        };
+        validate_upload(&presets::rotate(), upload, "").unwrap()
+    }
+
+    #[test]
+    fn steps_and_uploads_in_a_row_form_one_batch_and_any_other_command_its_own_part() {
+        let (r, _a) = oneshot::channel();
+        let (s0, _b) = oneshot::channel();
+        let (u, _c) = oneshot::channel();
+        let (s1, _d) = oneshot::channel();
+        let commands = vec![
+            Command::Step(step(0), s0),
+            Command::StoreEpisodes("a".into(), vec![upload()], u),
+            Command::AgentSlot("a".into(), "x".into(), r),
+            Command::Step(step(1), s1),
+        ];
+        let shape: Vec<(usize, usize)> = parts(commands)
+            .iter()
+            .map(|p| match p {
+                Part::Batch(steps, uploads) => (steps.len(), uploads.len()),
+                Part::One(_) => (0, 0),
+            })
+            .collect();
+        assert_eq!(shape, vec![(1, 1), (0, 0), (1, 0)]);
+    }
+
+    #[tokio::test]
+    async fn a_group_answers_after_its_commit_and_a_refused_command_loses_none_of_the_others() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut store = crate::db::open(&dir.path().join("t.sqlite"), None)
+            .await
+            .unwrap();
+        let mut open = OpenEpisodes::default();
+        let (create, created) = oneshot::channel();
+        let (nowhere, to_nowhere) = oneshot::channel();
+        let (begin, begun) = oneshot::channel();
+        let (first, first_step) = oneshot::channel();
+        let (gap, gap_step) = oneshot::channel();
+        let (second, second_step) = oneshot::channel();
+        let (slot, slotted) = oneshot::channel();
+        let commands = vec![
+            Command::CreateRun(Box::new(run("a")), create),
+            Command::StoreEpisodes("nowhere".into(), vec![upload()], nowhere),
+            Command::Begin {
+                run_id: "a".into(),
+                agent: "x".into(),
+                episode_id: "ep".into(),
+                begun: Begun::default(),
+                reply: begin,
+            },
+            Command::Step(step(0), first),
+            Command::Step(step(2), gap),
+            Command::Step(step(1), second),
+            Command::AgentSlot("a".into(), "x".into(), slot),
+        ];
+        let counters = Counters::default();
+        let carried = GroupStats::of(&commands);
+        let mut group = Group::begin(&mut store.writer, &mut open, carried)
+            .await
+            .unwrap();
+        for part in parts(commands) {
+            group.apply(part).await;
+        }
+        let mut created = created;
+        assert!(
+            created.try_recv().is_err(),
+            "nothing is answered before the commit"
+        );
+        group
+            .commit(&WriterFaults::default(), &Hub::new(), &counters)
+            .await;
+
+        assert!(created.await.unwrap().is_ok());
+        assert!(matches!(
+            to_nowhere.await.unwrap(),
+            Err(WriteError::UnknownRun)
+        ));
+        assert_eq!(begun.await.unwrap().unwrap(), 0);
+        assert!(first_step.await.unwrap().is_ok());
+        assert!(matches!(
+            gap_step.await.unwrap(),
+            Err(WriteError::Invalid { .. })
+        ));
+        assert!(second_step.await.unwrap().is_ok());
+        assert_eq!(slotted.await.unwrap().unwrap(), 0);
+        let read = counters.read();
+        assert_eq!(
+            (read.commits, read.commands, read.steps, read.episodes),
+            (1, 7, 3, 1)
+        );
+        let readers = &store.readers;
+        assert_eq!(runs::episode_count(readers, "a").await.unwrap(), Some(0));
+        assert_eq!(episodes::open_steps(readers, "ep").await.unwrap().len(), 2);
+        assert_eq!(
+            crate::db::deployments::find_slot(readers, "a", "x")
+                .await
+                .unwrap(),
+            Some(0)
+        );
+    }
+}

@@ -1,0 +1,206 @@
+//! [`Writer`]: the handlers' side of the writer, one method per command.
+
+use std::sync::Arc;
+
+use sqlx::SqliteConnection;
+use tokio::sync::{mpsc, oneshot};
+use tokio_util::sync::CancellationToken;
+
+use super::command::{Command, EndWrite, Pending, Publication, Reply, StepOutcome, StepWrite};
+use super::stats::{Counters, GroupStats};
+use super::{WriteError, WriterFaults, task};
+use crate::db::episodes::Begun;
+use crate::db::runs::{NewRun, TrainerState};
+use crate::deployment::transition::{Action, Stored};
+use crate::hub::Hub;
+use crate::ingest::NewEpisode;
+use qbatch_core::wire::{DeploymentEvent, EpisodeStatus, MetricEntry};
+
+/// The handlers' side of the writer.
+///
+/// Requests either refuse at once when the queue is full ([`WriteError::Busy`]: uploads and
+/// admin changes, answered `503`), or wait for room (back-pressure: streams and the trainer).
+/// The streamed-episode methods only queue, returning the answer to come, so a stream keeps
+/// sending while earlier commands commit; commands run in the order queued.
+#[derive(Clone)]
+pub struct Writer {
+    tx: mpsc::Sender<Command>,
+    counters: Arc<Counters>,
+}
+
+impl Writer {
+    /// Starts the writer task over `conn`. It ends when `stop` is cancelled (or every handle
+    /// is dropped), after committing and answering what was already queued; later commands
+    /// are refused with [`WriteError::Closed`].
+    pub fn start(
+        conn: SqliteConnection,
+        queue: usize,
+        hub: Hub,
+        stop: CancellationToken,
+        ack_before_commit: bool,
+    ) -> (Self, tokio::task::JoinHandle<()>) {
+        let faults = WriterFaults {
+            ack_before_commit,
+            stall: None,
+        };
+        Self::start_with_faults(conn, queue, hub, stop, faults)
+    }
+
+    /// [`Writer::start`] with injected faults (test builds with the `failpoints` feature).
+    pub fn start_with_faults(
+        conn: SqliteConnection,
+        queue: usize,
+        hub: Hub,
+        stop: CancellationToken,
+        faults: WriterFaults,
+    ) -> (Self, tokio::task::JoinHandle<()>) {
+        let (tx, rx) = mpsc::channel(queue.max(1));
+        let counters = Arc::new(Counters::default());
+        // Its own thread and runtime: every statement is an await on SQLite's worker thread,
+        // and on the shared runtime each wake-up queued behind hundreds of socket tasks (a
+        // group of 60 streamed steps took 57 ms to apply under 200 streaming agents).
+        let run = task::run(conn, rx, hub, stop, faults, counters.clone());
+        let task =
+            tokio::task::spawn_blocking(
+                move || match tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                {
+                    Ok(runtime) => runtime.block_on(run),
+                    Err(e) => tracing::error!(error = %e, "cannot start the writer's runtime"),
+                },
+            );
+        (Self { tx, counters }, task)
+    }
+
+    /// Totals of the groups committed so far.
+    pub fn stats(&self) -> GroupStats {
+        self.counters.read()
+    }
+
+    /// Sends a command, refusing at once when the queue is full.
+    async fn try_request<T>(
+        &self,
+        make: impl FnOnce(Reply<T>) -> Command,
+    ) -> Result<T, WriteError> {
+        let (reply, answer) = oneshot::channel();
+        self.tx.try_send(make(reply)).map_err(|e| match e {
+            mpsc::error::TrySendError::Full(_) => WriteError::Busy,
+            mpsc::error::TrySendError::Closed(_) => WriteError::Closed,
+        })?;
+        Pending(answer).await
+    }
+
+    /// Queues a command, waiting for room, and returns its answer to come.
+    async fn queue<T>(
+        &self,
+        make: impl FnOnce(Reply<T>) -> Command,
+    ) -> Result<Pending<T>, WriteError> {
+        let (reply, answer) = oneshot::channel();
+        self.tx
+            .send(make(reply))
+            .await
+            .map_err(|_| WriteError::Closed)?;
+        Ok(Pending(answer))
+    }
+
+    /// Sends a command, waiting for room, and waits for its answer.
+    async fn request<T>(&self, make: impl FnOnce(Reply<T>) -> Command) -> Result<T, WriteError> {
+        self.queue(make).await?.await
+    }
+
+    /// Inserts a run.
+    pub async fn create_run(&self, run: NewRun) -> Result<(), WriteError> {
+        self.try_request(|r| Command::CreateRun(Box::new(run), r))
+            .await
+    }
+
+    /// Stores uploaded episodes (all or none).
+    pub async fn store_episodes(
+        &self,
+        run_id: String,
+        episodes: Vec<NewEpisode>,
+    ) -> Result<Vec<EpisodeStatus>, WriteError> {
+        self.try_request(|r| Command::StoreEpisodes(run_id, episodes, r))
+            .await
+    }
+
+    /// Queues the opening of a streamed episode; its answer is the committed step count.
+    pub async fn begin(
+        &self,
+        run_id: String,
+        agent: String,
+        episode_id: String,
+        begun: Begun,
+    ) -> Result<Pending<u32>, WriteError> {
+        self.queue(|reply| Command::Begin {
+            run_id,
+            agent,
+            episode_id,
+            begun,
+            reply,
+        })
+        .await
+    }
+
+    /// Queues a streamed step.
+    pub async fn step(&self, step: StepWrite) -> Result<Pending<StepOutcome>, WriteError> {
+        self.queue(|r| Command::Step(step, r)).await
+    }
+
+    /// Queues the end of a streamed episode; its answer is the stored episode's status.
+    pub async fn end(&self, end: EndWrite) -> Result<Pending<EpisodeStatus>, WriteError> {
+        self.queue(|r| Command::End(end, r)).await
+    }
+
+    /// Records an iteration and publishes its policy.
+    pub async fn publish(&self, p: Publication) -> Result<MetricEntry, WriteError> {
+        self.request(|r| Command::Publish(Box::new(p), r)).await
+    }
+
+    /// Sets a run's trainer state.
+    pub async fn trainer_state(
+        &self,
+        run_id: &str,
+        state: TrainerState,
+        detail: Option<String>,
+    ) -> Result<(), WriteError> {
+        let run_id = run_id.to_string();
+        self.request(|reply| Command::TrainerState {
+            run_id,
+            state,
+            detail,
+            reply,
+        })
+        .await
+    }
+
+    /// Changes a run's deployment; answers the event, or `None` when `expected` is given and
+    /// the stored state is no longer that one.
+    pub async fn deploy(
+        &self,
+        run_id: String,
+        expected: Option<Stored>,
+        action: Action,
+    ) -> Result<Option<DeploymentEvent>, WriteError> {
+        self.request(|reply| Command::Deploy {
+            run_id,
+            expected,
+            action,
+            reply,
+        })
+        .await
+    }
+
+    /// The agent's slot in the run, given now if it has none.
+    pub async fn agent_slot(&self, run_id: String, agent: String) -> Result<u32, WriteError> {
+        self.try_request(|r| Command::AgentSlot(run_id, agent, r))
+            .await
+    }
+
+    /// Replaces a run's agent-token digest; false if the run does not exist.
+    pub async fn set_token(&self, run_id: String, digest: [u8; 32]) -> Result<bool, WriteError> {
+        self.try_request(|r| Command::SetToken(run_id, digest, r))
+            .await
+    }
+}

@@ -1,0 +1,36 @@
+//! What the writer's tests share.
+
+use qbatch_core::presets;
+use tokio_util::sync::CancellationToken;
+
+use super::{Writer, WriterFaults};
+use crate::db::runs::NewRun;
+use crate::hub::Hub;
+
+/// A writer over a fresh database at `path` with the rotation run `run`, whose groups each
+/// wait 300 ms before their transaction, so everything queued meanwhile joins one group.
+pub async fn stalled_writer_with_run(
+    path: &std::path::Path,
+) -> (Writer, CancellationToken, tokio::task::JoinHandle<()>) {
+    let store = crate::db::open(path, None).await.unwrap();
+    let stop = CancellationToken::new();
+    let faults = WriterFaults {
+        stall: Some(std::time::Duration::from_millis(300)),
+        ..WriterFaults::default()
+    };
+    let (w, task) = Writer::start_with_faults(store.writer, 64, Hub::new(), stop.clone(), faults);
+    w.create_run(run("run")).await.unwrap();
+    (w, stop, task)
+}
+
+/// The rotation run `id`.
+pub fn run(id: &str) -> NewRun {
+    NewRun {
+        id: id.into(),
+        name: "r".into(),
+        spec: presets::rotate(),
+        seed: 1,
+        token_digest: [0; 32],
+        deployment: Default::default(),
+    }
+}
