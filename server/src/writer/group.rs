@@ -185,11 +185,8 @@ mod tests {
     use super::*;
     use crate::db::episodes::{self, Begun};
     use crate::db::runs;
-    use crate::ingest::{NewEpisode, validate_upload};
     use crate::writer::StepWrite;
-    use crate::writer::test_support::run;
-    use qbatch_core::presets;
-    use qbatch_core::wire::EpisodeUpload;
+    use crate::writer::test_support::{episode, run};
 
     fn step(index: u32) -> StepWrite {
         StepWrite {
@@ -202,21 +199,6 @@ mod tests {
         }
     }
 
-    fn upload() -> NewEpisode {
-        let upload = EpisodeUpload {
-            id: uuid::Uuid::from_u128(7),
-            states: vec![vec![1.0, 0.0], vec![0.9, 0.5]].into(),
-            actions: vec![1],
-            costs: vec![0.01],
-            terminal: false,
-            policy_version: None,
-            success: None,
-            trace: None,
-            purpose: Default::default(),
-        };
-        validate_upload(&presets::rotate(), upload, "").unwrap()
-    }
-
     #[test]
     fn steps_and_uploads_in_a_row_form_one_batch_and_any_other_command_its_own_part() {
         let (r, _a) = oneshot::channel();
@@ -225,7 +207,7 @@ mod tests {
         let (s1, _d) = oneshot::channel();
         let commands = vec![
             Command::Step(step(0), s0),
-            Command::StoreEpisodes("a".into(), vec![upload()], u),
+            Command::StoreEpisodes("a".into(), vec![episode(7, 0.01)], u),
             Command::AgentSlot("a".into(), "x".into(), r),
             Command::Step(step(1), s1),
         ];
@@ -255,7 +237,7 @@ mod tests {
         let (slot, slotted) = oneshot::channel();
         let commands = vec![
             Command::CreateRun(Box::new(run("a")), create),
-            Command::StoreEpisodes("nowhere".into(), vec![upload()], nowhere),
+            Command::StoreEpisodes("nowhere".into(), vec![episode(7, 0.01)], nowhere),
             Command::Begin {
                 run_id: "a".into(),
                 agent: "x".into(),

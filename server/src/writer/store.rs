@@ -308,27 +308,8 @@ pub(super) async fn publish(
 
 #[cfg(test)]
 mod tests {
-    use qbatch_core::presets;
-
     use super::*;
-    use crate::ingest::validate_upload;
-    use crate::writer::test_support::stalled_writer_with_run;
-    use qbatch_core::wire::EpisodeUpload;
-
-    fn episode(id: u128, cost: f32) -> NewEpisode {
-        let upload = EpisodeUpload {
-            id: uuid::Uuid::from_u128(id),
-            states: vec![vec![1.0, 0.0], vec![0.9, 0.5]].into(),
-            actions: vec![1],
-            costs: vec![cost],
-            terminal: false,
-            policy_version: None,
-            success: None,
-            trace: None,
-            purpose: Default::default(),
-        };
-        validate_upload(&presets::rotate(), upload, "").unwrap()
-    }
+    use crate::writer::test_support::{episode, stalled_writer_with_run};
 
     #[tokio::test]
     async fn uploads_queued_together_are_stored_in_one_batch_each_all_or_none() {

@@ -1,11 +1,13 @@
 //! What the writer's tests share.
 
 use qbatch_core::presets;
+use qbatch_core::wire::EpisodeUpload;
 use tokio_util::sync::CancellationToken;
 
 use super::{Writer, WriterFaults};
 use crate::db::runs::NewRun;
 use crate::hub::Hub;
+use crate::ingest::{NewEpisode, validate_upload};
 
 /// A writer over a fresh database at `path` with the rotation run `run`, whose groups each
 /// wait 300 ms before their transaction, so everything queued meanwhile joins one group.
@@ -33,4 +35,20 @@ pub fn run(id: &str) -> NewRun {
         token_digest: [0; 32],
         deployment: Default::default(),
     }
+}
+
+/// A validated one-step rotation episode with id `id` and cost `cost`.
+pub fn episode(id: u128, cost: f32) -> NewEpisode {
+    let upload = EpisodeUpload {
+        id: uuid::Uuid::from_u128(id),
+        states: vec![vec![1.0, 0.0], vec![0.9, 0.5]].into(),
+        actions: vec![1],
+        costs: vec![cost],
+        terminal: false,
+        policy_version: None,
+        success: None,
+        trace: None,
+        purpose: Default::default(),
+    };
+    validate_upload(&presets::rotate(), upload, "").unwrap()
 }
