@@ -462,8 +462,29 @@ pub async fn open_for_agent(
 mod tests {
     use super::*;
     use crate::db::runs::{NewRun, insert as insert_run};
-    use crate::ingest::assemble;
-    use qbatch_core::{Episode, TaskSpec, presets};
+    use crate::ingest::{Draft, States, validate};
+    use qbatch_core::{TaskSpec, presets};
+
+    /// An explore episode of flat states, without version, outcome or trace.
+    fn draft(
+        id: String,
+        states: Vec<f32>,
+        actions: Vec<u32>,
+        costs: Vec<f32>,
+        terminal: bool,
+    ) -> Draft {
+        Draft {
+            id,
+            states: States::Flat(states),
+            actions,
+            costs,
+            terminal,
+            policy_version: None,
+            success: None,
+            trace: None,
+            purpose: Purpose::Explore,
+        }
+    }
 
     /// A fresh store in a temporary directory (removed when it is dropped) with one run `id`.
     async fn store_with_run(spec: &TaskSpec, id: &str) -> (tempfile::TempDir, crate::db::Store) {
@@ -497,8 +518,8 @@ mod tests {
                 .map(|k| (k as f32 * 0.01 + i as f32).sin())
                 .collect();
             let actions: Vec<u32> = (0..70).map(|k| (k + i) % 3).collect();
-            let ep = Episode::from_flat(&spec, states, actions, vec![0.01; 70], false).unwrap();
-            let ep = assemble(format!("e{i}"), ep, None, None, None, Purpose::Explore, "").unwrap();
+            let ep = draft(format!("e{i}"), states, actions, vec![0.01; 70], false);
+            let ep = validate(&spec, ep, "").unwrap();
             insert(&mut store.writer, "run", u64::from(i), &ep)
                 .await
                 .unwrap();
