@@ -6,7 +6,6 @@ use std::time::Instant;
 use clap::Args;
 use qbatch_core::fitted_q::network_activations;
 use qbatch_core::kernel::TrainKernel;
-use qbatch_core::scaling::InputScaling;
 use qbatch_core::successor_values::SuccessorValues;
 use qbatch_core::{Mlp, QFunction, UpdateRule};
 use rand::SeedableRng;
@@ -65,7 +64,7 @@ pub fn run(args: &TargetsArgs) -> anyhow::Result<Vec<Value>> {
     )
     .into();
     let packing = Instant::now();
-    let mut values = SuccessorValues::new(&spec, &InputScaling::for_spec(&spec), &episodes);
+    let mut values = SuccessorValues::new(&spec, &spec.input_scaling(), &episodes);
     let packing_ms = packing.elapsed().as_secs_f64() * 1e3;
     let mut out = vec![0.0; values.transitions()];
     let mut figures = Vec::new();

@@ -76,7 +76,7 @@ impl FittedQ {
         let activations = network_activations(spec);
         Self {
             spec: spec.clone(),
-            scaling: InputScaling::for_spec(spec),
+            scaling: spec.input_scaling(),
             kernel: TrainKernel::new(&sizes, &activations, options.threads),
         }
     }
@@ -345,7 +345,7 @@ mod tests {
         .iter()
         .map(|t| t.clamp(range.low, range.high))
         .collect();
-        let scaling = InputScaling::for_spec(&spec);
+        let scaling = spec.input_scaling();
         let mut row = vec![0.0; spec.input_dim()];
         let mut inputs = Vec::new();
         for episode in &episodes {

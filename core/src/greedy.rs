@@ -31,7 +31,7 @@ pub struct GreedyPolicy {
 impl GreedyPolicy {
     /// The greedy policy of `network` for `spec`, labelled `version`.
     pub fn new(spec: &TaskSpec, network: QFunction, version: u64) -> Self {
-        let scaling = InputScaling::for_spec(spec);
+        let scaling = spec.input_scaling();
         Self::from_parts(
             network,
             scaling,
@@ -293,7 +293,8 @@ mod tests {
             assert!((got - want).abs() < 1e-6, "{q:?}");
         }
         let mut input = [0.0; 3];
-        crate::scaling::InputScaling::for_spec(&spec).write(&state, &spec.actions[2], &mut input);
+        spec.input_scaling()
+            .write(&state, &spec.actions[2], &mut input);
         assert!((ensemble.output(&input) - q[2]).abs() < 1e-6);
     }
 

@@ -6,6 +6,7 @@
 //!
 //! Layout:
 //! - [`spec`]: task specs (state bounds, actions, network, γ, rule, K, E, hints), validated once;
+//!   [`spec_patch`]: a spec with some of its fields changed ([`TaskSpec::patched`]);
 //!   [`presets`]: the paper's three tasks as data, under the paper's regime or the project's.
 //! - [`episode`]: stored episodes, validated against a spec; [`rows`]: their states as read
 //!   from JSON, flat.
@@ -39,6 +40,7 @@ pub mod rows;
 pub mod rprop;
 pub mod scaling;
 pub mod spec;
+pub mod spec_patch;
 pub mod successor_values;
 pub mod targets;
 pub mod wire;

@@ -162,7 +162,7 @@ impl PolicyDocument {
             version,
             state_dim: spec.state_dim(),
             actions: spec.actions.clone(),
-            input_scaling: InputScaling::for_spec(spec),
+            input_scaling: spec.input_scaling(),
             layers,
             ensemble: members.collect(),
             decision_cycles: spec.decision_cycles,

@@ -2,8 +2,6 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::spec::TaskSpec;
-
 /// `x' = (x − offset) · scale` per input, for the state followed by the action features.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct InputScaling {
@@ -14,29 +12,20 @@ pub struct InputScaling {
 }
 
 impl InputScaling {
-    /// The scaling of a spec: state dimensions from their bounds, action features from the
-    /// range they span over the action set (a feature constant over the set is only shifted).
-    pub fn for_spec(spec: &TaskSpec) -> Self {
-        let mut offset = Vec::with_capacity(spec.input_dim());
-        let mut scale = Vec::with_capacity(spec.input_dim());
-        let mut push = |low: f32, high: f32| {
-            if high > low {
-                offset.push(0.5 * (low + high));
-                scale.push(2.0 / (high - low));
-            } else {
-                offset.push(low);
-                scale.push(1.0);
-            }
-        };
-        for b in &spec.state_bounds {
-            push(b.low, b.high);
-        }
-        for f in 0..spec.action_dim() {
-            let values = spec.actions.iter().map(|a| a[f]);
-            let low = values.clone().fold(f32::INFINITY, f32::min);
-            let high = values.fold(f32::NEG_INFINITY, f32::max);
-            push(low, high);
-        }
+    /// The scaling of inputs expected in these `(low, high)` ranges, in input order: each range
+    /// maps to [−1, 1]; an empty range (`high <= low`, e.g. a feature constant over the action
+    /// set) is only shifted. [`crate::TaskSpec::input_scaling`] gives a spec's.
+    pub fn from_ranges(ranges: impl IntoIterator<Item = (f32, f32)>) -> Self {
+        let (offset, scale) = ranges
+            .into_iter()
+            .map(|(low, high)| {
+                if high > low {
+                    (0.5 * (low + high), 2.0 / (high - low))
+                } else {
+                    (low, 1.0)
+                }
+            })
+            .unzip();
         Self { offset, scale }
     }
 
@@ -62,13 +51,12 @@ impl InputScaling {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
     use crate::presets;
 
     #[test]
     fn bounds_map_to_minus_one_and_one() {
         let spec = presets::rotate();
-        let s = InputScaling::for_spec(&spec);
+        let s = spec.input_scaling();
         let mut out = [0.0; 3];
         s.write(&[0.0, -2.0 * std::f32::consts::PI], &[0.0], &mut out);
         assert!(out.iter().all(|v| (v + 1.0).abs() < 1e-6), "{out:?}");

@@ -274,6 +274,18 @@ impl TaskSpec {
         }
     }
 
+    /// The scaling of the network's inputs to [−1, 1]: state dimensions from their bounds,
+    /// action features from the range they span over the action set.
+    pub fn input_scaling(&self) -> InputScaling {
+        let state = self.state_bounds.iter().map(|b| (b.low, b.high));
+        let features = (0..self.action_dim()).map(|f| {
+            let values = self.actions.iter().map(|a| a[f]);
+            let low = values.clone().fold(f32::INFINITY, f32::min);
+            (low, values.fold(f32::NEG_INFINITY, f32::max))
+        });
+        InputScaling::from_ranges(state.chain(features))
+    }
+
     /// Layer sizes from input to output, e.g. `[8, 20, 20, 1]`.
     pub fn layer_sizes(&self) -> Vec<usize> {
         let mut sizes = vec![self.input_dim()];
@@ -395,7 +407,7 @@ impl TaskSpec {
     /// The inputs' scaling to [−1, 1] must be finite: finite bounds can still be so wide (or an
     /// action feature's span so narrow) that the offset or the factor overflows an f32.
     fn check_input_scaling(&self) -> Result<(), SpecError> {
-        let scaling = InputScaling::for_spec(self);
+        let scaling = self.input_scaling();
         let bad = scaling
             .offset
             .iter()

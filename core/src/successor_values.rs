@@ -225,7 +225,7 @@ pub(crate) mod tests {
         gamma: f32,
         episodes: &[Episode],
     ) -> Vec<f32> {
-        let scaling = InputScaling::for_spec(spec);
+        let scaling = spec.input_scaling();
         let mut row = vec![0.0; spec.input_dim()];
         let mut all = Vec::new();
         for episode in episodes {
@@ -263,7 +263,7 @@ pub(crate) mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
         for spec in [presets::dribble(), presets::rotate(), presets::pass()] {
             let eps = episodes(&spec, &mut rng);
-            let scaling = InputScaling::for_spec(&spec);
+            let scaling = spec.input_scaling();
             let mut draw = || {
                 Mlp::random(
                     spec.layer_sizes(),
@@ -304,7 +304,7 @@ pub(crate) mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         let spec = presets::dribble();
         let eps = episodes(&spec, &mut rng);
-        let scaling = InputScaling::for_spec(&spec);
+        let scaling = spec.input_scaling();
         let nets: Vec<Mlp> = (0..4)
             .map(|_| {
                 Mlp::random(

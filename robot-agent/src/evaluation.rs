@@ -57,7 +57,7 @@ pub fn policy_from_document(
     doc: &PolicyDocument,
 ) -> anyhow::Result<GreedyPolicy> {
     let mut spec = match patch {
-        Some(patch) => crate::experiment::patch_spec(task_spec, patch)?,
+        Some(patch) => crate::tasks::patched_spec(task_spec, patch)?,
         None => task_spec.clone(),
     };
     if patch.is_none_or(|p| p.get("decision_cycles").is_none()) {

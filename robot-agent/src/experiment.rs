@@ -41,7 +41,7 @@ pub struct ExperimentConfig {
     /// Threads for the fits.
     pub threads: usize,
     /// A JSON merge patch (RFC 7396) applied to the task's spec, e.g.
-    /// `{"fit_start": "warm"}`; `None` keeps the preset. See [`patch_spec`].
+    /// `{"fit_start": "warm"}`; `None` keeps the preset. See [`tasks::patched_spec`].
     pub spec_patch: Option<serde_json::Value>,
 }
 
@@ -84,7 +84,7 @@ pub struct BestPolicy {
 pub fn experiment_spec(task: &dyn Task, config: &ExperimentConfig) -> anyhow::Result<TaskSpec> {
     let preset = config.regime.apply(task.spec().clone());
     let mut spec = match &config.spec_patch {
-        Some(patch) => patch_spec(&preset, patch)?,
+        Some(patch) => tasks::patched_spec(&preset, patch)?,
         None => preset,
     };
     spec.rule = config.rule;
@@ -93,51 +93,6 @@ pub fn experiment_spec(task: &dyn Task, config: &ExperimentConfig) -> anyhow::Re
     }
     spec.validate()?;
     Ok(spec)
-}
-
-/// Applies a JSON merge patch (RFC 7396: objects merge key by key, `null` removes a key, any
-/// other value replaces) to a task's spec and validates the result.
-///
-/// The task's dynamics fix its state size and action set, so a patch may change only the
-/// learner's side (network, γ, loops, epochs, hints, exploration, fit start, target range,
-/// RProp); a patch that changes the state size or the actions is refused.
-pub fn patch_spec(spec: &TaskSpec, patch: &serde_json::Value) -> anyhow::Result<TaskSpec> {
-    anyhow::ensure!(
-        patch.is_object(),
-        "a spec patch must be a JSON object, got {patch}"
-    );
-    let mut value = serde_json::to_value(spec)?;
-    merge_patch(&mut value, patch);
-    let patched: TaskSpec = serde_json::from_value(value)
-        .map_err(|e| anyhow::anyhow!("the patched {} spec does not parse: {e}", spec.name))?;
-    anyhow::ensure!(
-        patched.state_bounds.len() == spec.state_bounds.len() && patched.actions == spec.actions,
-        "a spec patch may not change the {} task's state size or action set",
-        spec.name
-    );
-    patched.validate()?;
-    Ok(patched)
-}
-
-fn merge_patch(target: &mut serde_json::Value, patch: &serde_json::Value) {
-    use serde_json::Value;
-    let Value::Object(changes) = patch else {
-        *target = patch.clone();
-        return;
-    };
-    if !target.is_object() {
-        *target = Value::Object(serde_json::Map::new());
-    }
-    let Value::Object(fields) = target else {
-        unreachable!("made an object above")
-    };
-    for (key, change) in changes {
-        if change.is_null() {
-            fields.remove(key);
-        } else {
-            merge_patch(fields.entry(key.clone()).or_insert(Value::Null), change);
-        }
-    }
 }
 
 /// Runs an experiment, calling `on_iteration` after each iteration; returns the best policy
@@ -220,25 +175,7 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use qbatch_core::presets;
-    use qbatch_core::spec::FitStart;
     use serde_json::json;
-
-    #[test]
-    fn a_spec_patch_changes_only_the_fields_it_names() {
-        let preset = presets::dribble();
-        let patched = patch_spec(
-            &preset,
-            &json!({"fit_start": "warm", "exploration": {"hold_cycles": 10}}),
-        )
-        .unwrap();
-        assert_eq!(patched.fit_start, FitStart::Warm);
-        assert_eq!(patched.exploration.hold_cycles, 10);
-        assert_eq!(patched.exploration.epsilon, preset.exploration.epsilon);
-        assert_eq!(patched.gamma, preset.gamma);
-        let unclipped = patch_spec(&preset, &json!({"target_range": null})).unwrap();
-        assert_eq!(unclipped.target_range, None);
-    }
 
     #[test]
     fn an_experiment_with_held_decisions_learns_from_and_keeps_decision_steps() {
@@ -265,17 +202,5 @@ mod tests {
             ..config
         };
         assert!(run(&bad, |_| {}).is_err());
-    }
-
-    #[test]
-    fn a_spec_patch_may_not_change_the_task_or_break_the_spec() {
-        let preset = presets::pass();
-        let actions = patch_spec(&preset, &json!({"actions": [[0.0, 0.0]]})).unwrap_err();
-        assert!(actions.to_string().contains("action set"), "{actions}");
-        let range = patch_spec(&preset, &json!({"gamma": 2.0})).unwrap_err();
-        assert!(range.to_string().contains("gamma"), "{range}");
-        let shape = patch_spec(&preset, &json!({"loops": "ten"})).unwrap_err();
-        assert!(shape.to_string().contains("does not parse"), "{shape}");
-        assert!(patch_spec(&preset, &json!([1, 2])).is_err());
     }
 }

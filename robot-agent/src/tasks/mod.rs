@@ -127,6 +127,24 @@ pub fn for_evaluation(name: &str, turn_180: bool) -> anyhow::Result<Box<dyn Task
     by_name(name).ok_or_else(|| anyhow::anyhow!("unknown task {name:?}; known: {TASK_NAMES:?}"))
 }
 
+/// A task's spec with a `--spec-patch` applied ([`TaskSpec::patched`]), not yet validated.
+///
+/// The task's dynamics fix its state size and action set, so a patch may change only the
+/// learner's side (network, γ, loops, epochs, hints, exploration, fit start, target range,
+/// RProp, decision cycles); a patch that changes the state size or the actions is refused.
+pub fn patched_spec(spec: &TaskSpec, patch: &serde_json::Value) -> anyhow::Result<TaskSpec> {
+    let fields = patch
+        .as_object()
+        .ok_or_else(|| anyhow::anyhow!("a spec patch must be a JSON object, got {patch}"))?;
+    let patched = spec.patched(fields)?;
+    anyhow::ensure!(
+        patched.state_bounds.len() == spec.state_bounds.len() && patched.actions == spec.actions,
+        "a spec patch may not change the {} task's state size or action set",
+        spec.name
+    );
+    Ok(patched)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -157,5 +175,18 @@ mod tests {
         );
         assert!(for_evaluation("pass", true).is_err());
         assert!(for_evaluation("kick", false).is_err());
+    }
+
+    #[test]
+    fn a_spec_patch_may_not_change_the_task() {
+        use serde_json::json;
+        let preset = qbatch_core::presets::pass();
+        let actions = patched_spec(&preset, &json!({"actions": [[0.0, 0.0]]})).unwrap_err();
+        assert!(actions.to_string().contains("action set"), "{actions}");
+        let shape = patched_spec(&preset, &json!({"loops": "ten"})).unwrap_err();
+        assert!(shape.to_string().starts_with("loops: "), "{shape}");
+        assert!(patched_spec(&preset, &json!([1, 2])).is_err());
+        let warm = patched_spec(&preset, &json!({"fit_start": "warm"})).unwrap();
+        assert_eq!(warm.fit_start, qbatch_core::spec::FitStart::Warm);
     }
 }

@@ -5,7 +5,7 @@ use axum::http::{HeaderMap, StatusCode};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use qbatch_core::presets::{self, Regime};
-use qbatch_core::{TaskSpec, UpdateRule};
+use qbatch_core::{SpecError, TaskSpec, UpdateRule};
 use rand::RngCore;
 use serde::Serialize;
 use utoipa::ToSchema;
@@ -26,6 +26,10 @@ pub fn router() -> Router<AppState> {
 
 fn spec_error(field: impl Into<String>, detail: impl Into<String>) -> ApiError {
     ApiError::invalid("invalid_spec", field, detail)
+}
+
+fn invalid_spec(e: SpecError) -> ApiError {
+    spec_error(e.field.clone(), e.to_string())
 }
 
 /// The spec a creation request describes, validated.
@@ -70,28 +74,7 @@ pub fn build_spec(req: &CreateRun) -> Result<TaskSpec, ApiError> {
                     format!("task: must be one of rotate, dribble, pass, got {task:?}"),
                 )
             })?;
-            let mut value = serde_json::to_value(&preset).map_err(anyhow::Error::from)?;
-            let object = value
-                .as_object_mut()
-                .ok_or_else(|| anyhow::anyhow!("a spec serialises to an object"))?;
-            for (key, v) in &req.overrides {
-                if !object.contains_key(key) || key == "name" {
-                    return Err(spec_error(
-                        key.clone(),
-                        format!("{key}: not a top-level spec field"),
-                    ));
-                }
-                object.insert(key.clone(), v.clone());
-            }
-            let keys: Vec<&String> = req.overrides.keys().collect();
-            serde_json::from_value::<TaskSpec>(value).map_err(|e| {
-                let field = if keys.len() == 1 {
-                    keys[0].clone()
-                } else {
-                    "spec".into()
-                };
-                spec_error(field.clone(), format!("{field}: {e}"))
-            })?
+            preset.patched(&req.overrides).map_err(invalid_spec)?
         }
     };
     if let Some(rule) = &req.rule {
@@ -102,8 +85,7 @@ pub fn build_spec(req: &CreateRun) -> Result<TaskSpec, ApiError> {
             )
         })?;
     }
-    spec.validate()
-        .map_err(|e| spec_error(e.field.clone(), e.to_string()))?;
+    spec.validate().map_err(invalid_spec)?;
     Ok(spec)
 }
 
