@@ -8,7 +8,7 @@
 //! - [`cli`]: the command line (one subcommand per workload).
 //! - [`stats`]: medians, spread and percentiles of timing samples.
 //! - [`data`]: the synthetic pattern sets and episodes the workloads run on.
-//! - [`fit`], [`targets`], [`decision`], [`phase`]: the workloads.
+//! - [`fit`], [`targets`], [`decision`], [`phase`]: the workloads; [`isa`]: their `--isa` choice.
 //! - [`alloc_count`]: the counting global allocator that proves a decision allocates nothing.
 //! - [`load`]: the open-loop load generator (HTTP uploads, WebSocket streams; loopback only),
 //!   also run on its own by the `qbatch-load` binary.
@@ -23,6 +23,7 @@ pub mod decision;
 pub mod fit;
 pub mod harness;
 pub mod ingest;
+pub mod isa;
 pub mod load;
 pub mod memory;
 pub mod phase;

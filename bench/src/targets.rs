@@ -12,8 +12,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
 
-use crate::cli::IsaChoice;
 use crate::data;
+use crate::isa::IsaChoice;
 use crate::stats::{Summary, process_cpu_seconds};
 
 /// Options of `qbatch-bench targets`.

@@ -4,12 +4,9 @@ use std::collections::BTreeMap;
 
 use qbatch_core::decisions::HeldDecision;
 use qbatch_core::{GreedyPolicy, PolicyDocument, TaskSpec};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::robot::QuantisedHandCoded;
-use crate::rollout::{Controller, run_episode};
 use crate::tasks::Task;
 use crate::tasks::runner::{self, EpisodeRun};
 
@@ -87,17 +84,9 @@ pub fn policy_runs(
     policy: &mut GreedyPolicy,
     seeds: &[u64],
 ) -> Vec<EpisodeRun> {
-    let mut unused = ChaCha8Rng::seed_from_u64(0);
     seeds
         .iter()
-        .map(|&s| {
-            let mut controller = Controller::Policy {
-                policy,
-                exploration: qbatch_core::spec::Exploration::epsilon_greedy(0.0),
-                rng: &mut unused,
-            };
-            run_episode(task, s, &mut controller, false).run
-        })
+        .map(|&s| runner::greedy(task, s, policy, false))
         .collect()
 }
 
@@ -117,7 +106,7 @@ pub fn quantised_baseline_runs(task: &mut dyn Task, seeds: &[u64]) -> Vec<Episod
         .map(|&s| {
             let mut held = HeldDecision::new(cycles);
             let mut baseline = QuantisedHandCoded::default();
-            runner::run(task, s, false, |task| {
+            runner::with_rule(task, s, |task| {
                 let action = held.action(|| baseline.choose(task));
                 task.action_control(action)
             })
@@ -136,4 +125,62 @@ pub fn hand_coded_runs(task: &mut dyn Task, seeds: &[u64]) -> Vec<EpisodeRun> {
         .iter()
         .map(|&s| runner::hand_coded(task, s, false))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tasks;
+    use crate::tasks::runner::{Controller, run_episode};
+    use qbatch_core::spec::Exploration;
+    use qbatch_core::{FittedQ, presets};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use serde_json::json;
+
+    fn explore(policy: &mut GreedyPolicy, seed: u64) -> Vec<u32> {
+        let mut task = tasks::by_name("dribble").unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut controller = Controller::Policy {
+            policy,
+            exploration: Exploration::epsilon_greedy(0.0),
+            rng: &mut rng,
+        };
+        run_episode(task.as_mut(), 3, &mut controller, false).actions
+    }
+
+    #[test]
+    fn a_saved_policy_carries_its_decision_cycles_and_eval_honours_them() {
+        let mut spec = presets::dribble();
+        spec.decision_cycles = 4;
+        let learner = FittedQ::new(&spec, Default::default());
+        let network = learner.fresh_network(&mut ChaCha8Rng::seed_from_u64(2));
+        let bytes = serde_json::to_vec(&PolicyDocument::from_network(&spec, &network, 3)).unwrap();
+        let doc = PolicyDocument::decode(&bytes).unwrap();
+        let preset = presets::dribble();
+        // No patch: the document's N is used.
+        let mut saved = policy_from_document(&preset, None, &doc).unwrap();
+        assert_eq!(saved.decision_cycles(), 4);
+        let actions = explore(&mut saved, 1);
+        for block in actions.chunks(4) {
+            assert!(block.iter().all(|&a| a == block[0]), "{actions:?}");
+        }
+        // The evaluation of the saved policy is the evaluation of the policy as learned ...
+        let mut task = tasks::for_evaluation("dribble", true).unwrap();
+        let seeds = start_seeds(7, 6);
+        let as_saved = evaluate_policy(task.as_mut(), &mut saved, &seeds);
+        let mut learned = GreedyPolicy::new(&spec, network.clone(), 3);
+        assert_eq!(
+            as_saved,
+            evaluate_policy(task.as_mut(), &mut learned, &seeds)
+        );
+        // ... and a patch naming N must agree with the document.
+        let patch = json!({"decision_cycles": 4});
+        assert!(policy_from_document(&preset, Some(&patch), &doc).is_ok());
+        let patch = json!({"decision_cycles": 1});
+        let e = policy_from_document(&preset, Some(&patch), &doc).unwrap_err();
+        assert!(e.to_string().contains("every 4 cycles"), "{e}");
+        let patch = json!({"network": {"output_activation": "sigmoid"}});
+        assert!(policy_from_document(&preset, Some(&patch), &doc).is_err());
+    }
 }

@@ -14,7 +14,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::evaluation::{Evaluation, evaluate_policy, start_seeds};
-use crate::rollout::{Controller, run_episode};
+use crate::tasks::runner::{Controller, run_episode};
 use crate::tasks::{self, Task};
 
 /// The settings of one experiment.

@@ -8,10 +8,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use plotters::prelude::*;
 use qbatch_core::{GreedyPolicy, PolicyDocument};
-use rand_chacha::ChaCha8Rng;
 
 use crate::evaluation::start_seeds;
-use crate::rollout::{Controller, run_episode};
 use crate::tasks::runner::{self, EpisodeRun};
 use crate::tasks::{self, Task, TracePoint, dribble::Dribble};
 
@@ -55,15 +53,7 @@ fn both(
     seed: u64,
 ) -> (Option<EpisodeRun>, EpisodeRun) {
     let hand = runner::hand_coded(task, seed, true);
-    let learned = policy.as_mut().map(|p| {
-        let mut unused = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
-        let mut c = Controller::Policy {
-            policy: p,
-            exploration: qbatch_core::spec::Exploration::epsilon_greedy(0.0),
-            rng: &mut unused,
-        };
-        run_episode(task, seed, &mut c, true).run
-    });
+    let learned = policy.as_mut().map(|p| runner::greedy(task, seed, p, true));
     (learned, hand)
 }
 
@@ -341,6 +331,7 @@ mod tests {
     fn learned_policies_are_drawn_beside_the_baselines() {
         use qbatch_core::FittedQ;
         use rand::SeedableRng;
+        use rand_chacha::ChaCha8Rng;
         let dir = tempfile::tempdir().unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let mut path_of = |name: &str| {

@@ -8,7 +8,7 @@
 //! Layout:
 //! - `sim`: robot (and ball) physics; `tasks`: observation, cost, starts and action mapping
 //!   per task, behind the [`tasks::Task`] trait; `controllers`: the hand-coded baselines.
-//! - [`rollout`]: one episode with a controller; [`evaluation`]: a controller on fixed starts.
+//! - [`evaluation`]: a controller on fixed starts (one episode: [`tasks::runner`]).
 //! - [`experiment`]: in-process learning (collect, fit, evaluate); [`compare`]: the paper's
 //!   Fig. 7 protocol for both update rules; [`sweep`]: one experiment per seed, each kept policy
 //!   against the hand-coded controller; [`figures`]: the learned-versus-hand-coded figures.
@@ -24,7 +24,6 @@ pub mod evaluation;
 pub mod experiment;
 pub mod figures;
 pub mod robot;
-pub mod rollout;
 pub mod sim;
 pub mod sweep;
 pub mod tasks;

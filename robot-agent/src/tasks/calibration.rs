@@ -129,7 +129,7 @@ fn calibration_action_set_reach() {
         let mut task = Dribble::fixed_turn(PI);
         let runs: Vec<_> = (1000..1300)
             .map(|seed| {
-                super::runner::run(&mut task, seed, false, |t| {
+                super::runner::with_rule(&mut task, seed, |t| {
                     let obs = t.observation();
                     let (e, vy) = (obs[0], obs[2]);
                     // Straight once on heading; ⟨0, 2, 2⟩ near the end of the turn or while fast;
@@ -275,7 +275,7 @@ fn calibration_pass_scripted_receiver() {
         let hits = seeds
             .iter()
             .filter(|&&seed| {
-                super::runner::run(&mut task, seed, false, |t| {
+                super::runner::with_rule(&mut task, seed, |t| {
                     let a = action(s, &t.observation());
                     t.action_control(a)
                 })

@@ -414,7 +414,7 @@ mod tests {
     fn standing_still_loses_most_passes() {
         let mut task = Pass::new();
         let runs: Vec<_> = (0..100)
-            .map(|s| crate::tasks::runner::run(&mut task, s, false, |t| t.action_control(0)))
+            .map(|s| crate::tasks::runner::with_rule(&mut task, s, |t| t.action_control(0)))
             .collect();
         let s = crate::tasks::runner::summarise(&runs);
         assert!(s.success_rate < 0.3, "{s:?}");
