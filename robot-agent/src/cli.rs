@@ -9,6 +9,7 @@ use qbatch_core::presets::Regime;
 use qbatch_core::{PolicyDocument, UpdateRule};
 use serde_json::json;
 
+use crate::calibration::{self, Calibration};
 use crate::compare::{self, CompareConfig};
 use crate::evaluation::{
     evaluate_hand_coded, evaluate_policy, evaluate_quantised_baseline, policy_from_document,
@@ -217,6 +218,16 @@ enum Command {
         /// Seed of the starts.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+    },
+    /// Runs one of the hand-coded baselines' calibrations (`docs/simulator.md`) and prints its
+    /// figures, one line per setting.
+    Calibrate {
+        /// The calibration.
+        #[arg(value_enum)]
+        which: Calibration,
+        /// At most this many starts per setting (default: the documented counts).
+        #[arg(long)]
+        starts: Option<u64>,
     },
     /// Joins a run on a server: runs the policy version (or the baseline) the server assigns
     /// to each episode every control cycle, records episodes durably and sends them (see
@@ -435,6 +446,10 @@ pub fn main() -> anyhow::Result<()> {
             for path in figures::write_all(&out, &policies, seed)? {
                 println!("{}", path.display());
             }
+            Ok(())
+        }
+        Command::Calibrate { which, starts } => {
+            calibration::run(which, starts, &mut std::io::stdout().lock())?;
             Ok(())
         }
         Command::Run(args) => crate::agent::run_blocking(args),

@@ -11,12 +11,14 @@
 //! - [`evaluation`]: a controller on fixed starts (one episode: [`tasks::runner`]).
 //! - [`experiment`]: in-process learning (collect, fit, evaluate); [`compare`]: the paper's
 //!   Fig. 7 protocol for both update rules; [`sweep`]: one experiment per seed, each kept policy
-//!   against the hand-coded controller; [`figures`]: the learned-versus-hand-coded figures.
+//!   against the hand-coded controller; [`figures`]: the learned-versus-hand-coded figures;
+//!   [`calibration`]: the hand-coded baselines' tuning sweeps (`robot-agent calibrate`).
 //! - [`robot`]: the `Robot` trait (observe, act, reset) and the simulated robot; [`agent`]: the
 //!   networked agent (`robot-agent run`): control loop, outbox, uplink, policy verification.
 //! - [`cli`]: the command line.
 
 pub mod agent;
+pub mod calibration;
 pub mod cli;
 pub mod compare;
 pub mod controllers;

@@ -7,8 +7,6 @@
 //! - [`pass`]: receive a pass (section 4.3).
 //! - [`cost`]: the smooth cost of Eq. 9; [`runner`]: whole episodes and their summaries.
 
-#[cfg(test)]
-mod calibration;
 pub mod cost;
 pub mod dribble;
 pub mod pass;
