@@ -79,10 +79,10 @@ impl DemoArgs {
             anyhow::bail!("--tasks must name at least one of rotate, dribble, pass");
         }
         for t in &self.tasks {
-            if !robot_agent::tasks::TASK_NAMES.contains(&t.as_str()) {
+            if !qbatch_sim::tasks::TASK_NAMES.contains(&t.as_str()) {
                 anyhow::bail!(
                     "--tasks: unknown task {t:?}; known: {:?}",
-                    robot_agent::tasks::TASK_NAMES
+                    qbatch_sim::tasks::TASK_NAMES
                 );
             }
         }

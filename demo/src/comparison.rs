@@ -1,7 +1,7 @@
 //! A learned policy against the task's hand-coded controller on the same starts: the figures,
 //! 95 % intervals of the paired per-start differences, and a one-word verdict.
 
-use robot_agent::tasks::runner::EpisodeRun;
+use qbatch_sim::tasks::runner::EpisodeRun;
 
 /// The normal quantile of a two-sided 95 % interval (the starts number in the tens to hundreds,
 /// where Student's t is within a few percent of it).
@@ -200,7 +200,7 @@ impl Comparison {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use robot_agent::tasks::EpisodeMeasures;
+    use qbatch_sim::tasks::EpisodeMeasures;
 
     fn run(success: bool, cost_per_cycle: f32, steps: usize) -> EpisodeRun {
         EpisodeRun {

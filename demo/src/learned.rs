@@ -10,8 +10,8 @@ use std::sync::Arc;
 use anyhow::Context;
 use qbatch_core::wire::Serving;
 use qbatch_core::{PolicyDocument, TaskSpec};
-use robot_agent::evaluation::{hand_coded_runs, policy_from_document, policy_runs, start_seeds};
-use robot_agent::tasks::runner::EpisodeRun;
+use qbatch_lab::evaluation::{hand_coded_runs, policy_from_document, policy_runs, start_seeds};
+use qbatch_sim::tasks::runner::EpisodeRun;
 
 use crate::admin::Summary;
 use crate::comparison::Comparison;
@@ -199,7 +199,7 @@ impl Evaluator {
         }
         let name = task.to_string();
         let runs = tokio::task::spawn_blocking(move || {
-            let mut sim = robot_agent::tasks::for_evaluation(&name, false)?;
+            let mut sim = qbatch_sim::tasks::for_evaluation(&name, false)?;
             anyhow::Ok(hand_coded_runs(
                 sim.as_mut(),
                 &start_seeds(START_SEED, starts),
@@ -228,7 +228,7 @@ impl Evaluator {
         let comparison = tokio::task::spawn_blocking(move || {
             let mut policy = policy_from_document(&spec, None, &doc)
                 .with_context(|| format!("policy v{} of the {task} run", doc.version))?;
-            let mut sim = robot_agent::tasks::for_evaluation(&task, false)?;
+            let mut sim = qbatch_sim::tasks::for_evaluation(&task, false)?;
             let runs = policy_runs(sim.as_mut(), &mut policy, &start_seeds(START_SEED, starts));
             anyhow::Ok(Comparison::of(doc.version, &runs, &hand))
         })
@@ -258,7 +258,7 @@ async fn fetch_document(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use robot_agent::tasks::EpisodeMeasures;
+    use qbatch_sim::tasks::EpisodeMeasures;
 
     fn runs(successes: usize, cost: f32) -> Vec<EpisodeRun> {
         (0..10)

@@ -1,31 +1,19 @@
-//! robot-agent: the robot side of qbatch.
+//! robot-agent: the robot side of qbatch, the part that runs on a robot.
 //!
-//! It simulates an omnidirectional soccer robot, defines the paper's three learning tasks on
-//! it with their hand-coded baselines, runs in-process learning experiments with the shared
-//! learning library, and (on the network) executes the newest policy every 33 ms control
-//! cycle while streaming its episodes to the server.
+//! It joins a run on the server, executes the newest (or the assigned) policy every 33 ms
+//! control cycle on a [`robot::Robot`] and streams the episodes it records to the server,
+//! keeping each on disk until the server acknowledges it. A real robot implements the
+//! `Robot` trait; [`robot::SimulatedRobot`] runs the simulated tasks of [`qbatch_sim`].
 //!
 //! Layout:
-//! - `sim`: robot (and ball) physics; `tasks`: observation, cost, starts and action mapping
-//!   per task, behind the [`tasks::Task`] trait; `controllers`: the hand-coded baselines.
-//! - [`evaluation`]: a controller on fixed starts (one episode: [`tasks::runner`]).
-//! - [`experiment`]: in-process learning (collect, fit, evaluate); [`compare`]: the paper's
-//!   Fig. 7 protocol for both update rules; [`sweep`]: one experiment per seed, each kept policy
-//!   against the hand-coded controller; [`figures`]: the learned-versus-hand-coded figures;
-//!   [`calibration`]: the hand-coded baselines' tuning sweeps (`robot-agent calibrate`).
-//! - [`robot`]: the `Robot` trait (observe, act, reset) and the simulated robot; [`agent`]: the
-//!   networked agent (`robot-agent run`): control loop, outbox, uplink, policy verification.
+//! - [`robot`]: the `Robot` trait (observe, act, reset) and the simulated robot.
+//! - [`agent`]: the networked agent (`robot-agent run`): control loop, outbox, uplink, policy
+//!   verification.
 //! - [`cli`]: the command line.
+//!
+//! The research bench (in-process learning, evaluation, sweeps, figures, calibration) is the
+//! `qbatch-lab` crate.
 
 pub mod agent;
-pub mod calibration;
 pub mod cli;
-pub mod compare;
-pub mod controllers;
-pub mod evaluation;
-pub mod experiment;
-pub mod figures;
 pub mod robot;
-pub mod sim;
-pub mod sweep;
-pub mod tasks;

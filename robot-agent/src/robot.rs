@@ -3,14 +3,15 @@
 //! The agent's control loop only ever calls [`Robot::reset`] once per episode, then
 //! [`Robot::observe`] and [`Robot::act`] once per 33 ms control cycle. A real robot's software
 //! implements the trait over its own sensors and motor commands (see `docs/real-robot.md`);
-//! [`SimulatedRobot`] implements it over the simulated tasks of [`crate::tasks`].
+//! [`SimulatedRobot`] implements it over the simulated tasks of [`qbatch_sim::tasks`].
 //!
 //! A robot may offer its own controller as the run's baseline ([`Robot::baseline_action`]):
 //! the agent runs it for the episodes the server assigns to the baseline.
 
 use qbatch_core::TaskSpec;
 
-use crate::tasks::{self, Control, Task};
+use qbatch_sim::tasks::quantised::QuantisedHandCoded;
+use qbatch_sim::tasks::{self, Task};
 
 /// What one control cycle cost and whether it ended the episode.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -53,57 +54,6 @@ pub trait Robot: Send {
     /// Called only when [`Robot::has_baseline`]; `None` (the default) means no baseline.
     fn baseline_action(&mut self) -> Option<usize> {
         None
-    }
-}
-
-/// The hand-coded controller through a task's action set: at each decision, the action whose
-/// set-point is nearest to the controller's. Linear velocities are scaled by the set's largest
-/// linear speed and the angular velocity by its largest turn rate, so both kinds of axis weigh
-/// alike (an axis no action moves on is left out). The turn rate the chosen action missed is
-/// carried to the next decision (error diffusion), so a gentle turn, which no action of the
-/// set makes, is made by turning every few decisions instead of never (`docs/deviations.md`).
-#[derive(Clone, Copy, Debug, Default)]
-pub struct QuantisedHandCoded {
-    carried_omega: f32,
-}
-
-impl QuantisedHandCoded {
-    /// Forgets the carried turn rate (at each episode start).
-    pub fn reset(&mut self) {
-        self.carried_omega = 0.0;
-    }
-
-    /// The action for the decision that starts now.
-    pub fn choose(&mut self, task: &mut dyn Task) -> usize {
-        let wanted = task.hand_coded_control();
-        let target = Control {
-            omega: wanted.omega + self.carried_omega,
-            ..wanted
-        };
-        let controls: Vec<Control> = (0..task.spec().actions.len())
-            .map(|i| task.action_control(i))
-            .collect();
-        let linear = controls
-            .iter()
-            .map(|c| c.vx.hypot(c.vy))
-            .fold(0.0f32, f32::max);
-        let angular = controls
-            .iter()
-            .map(|c| c.omega.abs())
-            .fold(0.0f32, f32::max);
-        let scaled = |d: f32, scale: f32| if scale > 1e-6 { d / scale } else { 0.0 };
-        let distance = |c: &Control| {
-            let lin = scaled((c.vx - target.vx).hypot(c.vy - target.vy), linear);
-            let ang = scaled(c.omega - target.omega, angular);
-            lin * lin + ang * ang
-        };
-        let (index, chosen) = controls
-            .iter()
-            .enumerate()
-            .min_by(|a, b| distance(a.1).total_cmp(&distance(b.1)))
-            .map_or((0, Control::default()), |(i, c)| (i, *c));
-        self.carried_omega = (target.omega - chosen.omega).clamp(-angular, angular);
-        index
     }
 }
 
@@ -217,35 +167,6 @@ mod tests {
                 }
             }
             assert!(used.iter().filter(|u| **u).count() >= 2, "{name}: {used:?}");
-        }
-    }
-
-    /// The figures of `docs/deviations.md` (200 starts of seed 7; `robot-agent eval
-    /// --controller baseline`), with some slack: the quantised baseline stays near the
-    /// continuous controller on rotate and pass and is far weaker on dribble.
-    #[test]
-    fn the_quantised_baseline_against_the_continuous_controller() {
-        use crate::evaluation::{evaluate_hand_coded, evaluate_quantised_baseline, start_seeds};
-        let seeds = start_seeds(7, 200);
-        // (task, least quantised success, most quantised cost over the continuous one's)
-        for (name, success, cost_ratio) in [
-            ("rotate", 0.95, 1.6),
-            ("dribble", 0.25, 12.0),
-            ("pass", 0.7, 1.3),
-        ] {
-            let mut task = tasks::by_name(name).unwrap();
-            let continuous = evaluate_hand_coded(task.as_mut(), &seeds);
-            let quantised = evaluate_quantised_baseline(task.as_mut(), &seeds);
-            assert!(quantised.success_rate >= success, "{name}: {quantised:?}");
-            assert!(
-                quantised.success_rate <= continuous.success_rate,
-                "{name}: {quantised:?} {continuous:?}"
-            );
-            let ratio = quantised.mean_cost_per_cycle / continuous.mean_cost_per_cycle;
-            assert!(
-                (1.0..=cost_ratio).contains(&ratio),
-                "{name}: cost ratio {ratio}"
-            );
         }
     }
 

@@ -244,12 +244,12 @@ fn stop_agents(agents: &mut [Agent], limit: Duration) {
 
 fn evaluate(bytes: &[u8], seeds: &[u64]) -> f64 {
     let doc = PolicyDocument::decode(bytes).expect("the server serves valid documents");
-    let mut task = robot_agent::tasks::by_name("rotate").expect("the rotate task");
+    let mut task = qbatch_sim::tasks::by_name("rotate").expect("the rotate task");
     // The run trains in the default regime: its documents hold the ensemble's networks.
     let spec = qbatch_core::presets::by_name("rotate").expect("the rotate preset");
     doc.verify(&spec, None).expect("a rotate policy");
     let mut policy = GreedyPolicy::from_document(&doc).expect("a policy");
-    robot_agent::evaluation::evaluate_policy(task.as_mut(), &mut policy, seeds).success_rate
+    qbatch_lab::evaluation::evaluate_policy(task.as_mut(), &mut policy, seeds).success_rate
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -278,7 +278,7 @@ async fn agents_learn_a_good_rotation_controller_through_the_server() {
         })
         .collect();
 
-    let seeds = robot_agent::evaluation::start_seeds(1000, 50);
+    let seeds = qbatch_lab::evaluation::start_seeds(1000, 50);
     let deadline = Instant::now() + Duration::from_secs(200);
     let mut evaluated = 0u64;
     let mut best = (0u64, 0.0f64);

@@ -19,7 +19,7 @@ use rand_chacha::ChaCha8Rng;
 use super::cost::smooth_cost;
 use super::{Control, EpisodeMeasures, StepResult, Task, TracePoint};
 use crate::controllers::Dribbler;
-use crate::sim::{
+use crate::physics::{
     BallParams, ParamError, Pose, RobotParams, TrackerParams, Vec2, Velocity, World, sign,
     wrap_angle,
 };

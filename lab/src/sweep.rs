@@ -20,7 +20,7 @@ use serde::Serialize;
 
 use crate::evaluation::{Evaluation, evaluate_hand_coded, evaluate_policy, start_seeds};
 use crate::experiment::{self, ExperimentConfig};
-use crate::tasks;
+use qbatch_sim::tasks;
 
 /// The settings of a sweep.
 #[derive(Clone, Debug)]

@@ -1,6 +1,6 @@
 //! Learning tests of the default presets (the ensemble regime), bounded in time: on two seeds
 //! per task the greedy policy must not only get good but stay good from one iteration to the
-//! next, measured as the sweep measures it (`robot_agent::sweep::shares`).
+//! next, measured as the sweep measures it (`qbatch_lab::sweep::shares`).
 //!
 //! Deterministic per seed at one thread; the margins leave room for small numeric differences
 //! between machines.
@@ -8,8 +8,8 @@
 use qbatch_core::UpdateRule;
 use qbatch_core::kernel::simd::ISA_VARIABLE;
 use qbatch_core::presets::Regime;
-use robot_agent::experiment::{ExperimentConfig, run};
-use robot_agent::sweep::{CurvePoint, Shares, shares};
+use qbatch_lab::experiment::{ExperimentConfig, run};
+use qbatch_lab::sweep::{CurvePoint, Shares, shares};
 
 /// The evaluation curve of `iterations` of the task's default preset, on the AVX2 kernel
 /// (`QBATCH_ISA`, pinned before any test learns) so the figures hold on AVX-512 machines too.

@@ -6,10 +6,12 @@
 //! - [`dribble`]: dribble the ball into a new direction (section 4.2).
 //! - [`pass`]: receive a pass (section 4.3).
 //! - [`cost`]: the smooth cost of Eq. 9; [`runner`]: whole episodes and their summaries.
+//! - [`quantised`]: a task's hand-coded controller through the task's own action set.
 
 pub mod cost;
 pub mod dribble;
 pub mod pass;
+pub mod quantised;
 pub mod rotate;
 pub mod runner;
 
@@ -28,7 +30,7 @@ pub struct Control {
     pub omega: f32,
 }
 
-impl From<Control> for crate::sim::Velocity {
+impl From<Control> for crate::physics::Velocity {
     fn from(c: Control) -> Self {
         Self::new(c.vx, c.vy, c.omega)
     }

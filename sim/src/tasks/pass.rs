@@ -24,7 +24,7 @@ use super::cost::smooth_cost;
 use super::{Control, EpisodeMeasures, StepResult, Task, TracePoint};
 use crate::controllers::pass::PassView;
 use crate::controllers::{Receiver, RotationPd};
-use crate::sim::{
+use crate::physics::{
     BallParams, ParamError, Pose, RobotParams, TrackerParams, Vec2, Velocity, World, sign,
     wrap_angle,
 };

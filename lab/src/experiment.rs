@@ -14,8 +14,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::evaluation::{Evaluation, evaluate_policy, start_seeds};
-use crate::tasks::runner::{Controller, run_episode};
-use crate::tasks::{self, Task};
+use qbatch_sim::tasks::runner::{Controller, run_episode};
+use qbatch_sim::tasks::{self, Task};
 
 /// The settings of one experiment.
 #[derive(Clone, Debug)]
@@ -45,7 +45,7 @@ pub struct ExperimentConfig {
     pub spec_patch: Option<serde_json::Value>,
 }
 
-/// One iteration's figures, printed as one JSON line by `robot-agent learn`.
+/// One iteration's figures, printed as one JSON line by `qbatch-lab learn`.
 #[derive(Clone, Debug, Serialize)]
 pub struct IterationReport {
     /// 1-based iteration number.

@@ -9,7 +9,7 @@
 use qbatch_core::UpdateRule;
 use qbatch_core::kernel::simd::ISA_VARIABLE;
 use qbatch_core::presets::Regime;
-use robot_agent::experiment::{ExperimentConfig, IterationReport, run};
+use qbatch_lab::experiment::{ExperimentConfig, IterationReport, run};
 
 /// Pins the AVX2 kernel (`QBATCH_ISA`) before any test learns, so the figures below are the
 /// same on AVX-512 and AVX2 machines (they were measured on AVX2).

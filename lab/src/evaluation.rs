@@ -6,9 +6,9 @@ use qbatch_core::decisions::HeldDecision;
 use qbatch_core::{GreedyPolicy, PolicyDocument, TaskSpec};
 use serde::Serialize;
 
-use crate::robot::QuantisedHandCoded;
-use crate::tasks::Task;
-use crate::tasks::runner::{self, EpisodeRun};
+use qbatch_sim::tasks::Task;
+use qbatch_sim::tasks::quantised::QuantisedHandCoded;
+use qbatch_sim::tasks::runner::{self, EpisodeRun};
 
 /// The start seeds of an evaluation set: `count` starts derived from `seed`, the same for
 /// every controller evaluated with that seed.
@@ -54,7 +54,7 @@ pub fn policy_from_document(
     doc: &PolicyDocument,
 ) -> anyhow::Result<GreedyPolicy> {
     let mut spec = match patch {
-        Some(patch) => crate::tasks::patched_spec(task_spec, patch)?,
+        Some(patch) => qbatch_sim::tasks::patched_spec(task_spec, patch)?,
         None => task_spec.clone(),
     };
     if patch.is_none_or(|p| p.get("decision_cycles").is_none()) {
@@ -130,10 +130,10 @@ pub fn hand_coded_runs(task: &mut dyn Task, seeds: &[u64]) -> Vec<EpisodeRun> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::tasks;
-    use crate::tasks::runner::{Controller, run_episode};
     use qbatch_core::spec::Exploration;
     use qbatch_core::{FittedQ, presets};
+    use qbatch_sim::tasks;
+    use qbatch_sim::tasks::runner::{Controller, run_episode};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
     use serde_json::json;
@@ -182,5 +182,33 @@ mod tests {
         assert!(e.to_string().contains("every 4 cycles"), "{e}");
         let patch = json!({"network": {"output_activation": "sigmoid"}});
         assert!(policy_from_document(&preset, Some(&patch), &doc).is_err());
+    }
+
+    /// The figures of `docs/deviations.md` (200 starts of seed 7; `qbatch-lab eval
+    /// --controller baseline`), with some slack: the quantised baseline stays near the
+    /// continuous controller on rotate and pass and is far weaker on dribble.
+    #[test]
+    fn the_quantised_baseline_against_the_continuous_controller() {
+        let seeds = start_seeds(7, 200);
+        // (task, least quantised success, most quantised cost over the continuous one's)
+        for (name, success, cost_ratio) in [
+            ("rotate", 0.95, 1.6),
+            ("dribble", 0.25, 12.0),
+            ("pass", 0.7, 1.3),
+        ] {
+            let mut task = tasks::by_name(name).unwrap();
+            let continuous = evaluate_hand_coded(task.as_mut(), &seeds);
+            let quantised = evaluate_quantised_baseline(task.as_mut(), &seeds);
+            assert!(quantised.success_rate >= success, "{name}: {quantised:?}");
+            assert!(
+                quantised.success_rate <= continuous.success_rate,
+                "{name}: {quantised:?} {continuous:?}"
+            );
+            let ratio = quantised.mean_cost_per_cycle / continuous.mean_cost_per_cycle;
+            assert!(
+                (1.0..=cost_ratio).contains(&ratio),
+                "{name}: cost ratio {ratio}"
+            );
+        }
     }
 }

@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use super::cost::smooth_cost;
 use super::{Control, EpisodeMeasures, StepResult, Task, TracePoint};
 use crate::controllers::RotationPd;
-use crate::sim::{ParamError, Pose, Robot, RobotParams, Velocity, sign, wrap_angle};
+use crate::physics::{ParamError, Pose, Robot, RobotParams, Velocity, sign, wrap_angle};
 
 /// Base cost C of Eq. 9.
 pub const COST_BASE: f32 = 0.01;

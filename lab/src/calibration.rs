@@ -10,14 +10,14 @@ use std::ops::Range;
 
 use clap::ValueEnum;
 
-use crate::controllers::{Dribbler, Receiver, RotationPd};
 use crate::evaluation::start_seeds;
-use crate::sim::BallParams;
-use crate::tasks::Task;
-use crate::tasks::dribble::Dribble;
-use crate::tasks::pass::Pass;
-use crate::tasks::rotate::Rotate;
-use crate::tasks::runner::{EpisodeRun, Summary, hand_coded, summarise, with_rule};
+use qbatch_sim::controllers::{Dribbler, Receiver, RotationPd};
+use qbatch_sim::physics::BallParams;
+use qbatch_sim::tasks::Task;
+use qbatch_sim::tasks::dribble::Dribble;
+use qbatch_sim::tasks::pass::Pass;
+use qbatch_sim::tasks::rotate::Rotate;
+use qbatch_sim::tasks::runner::{EpisodeRun, Summary, hand_coded, summarise, with_rule};
 
 /// One calibration run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]

@@ -1,5 +1,5 @@
 //! The paper preset reproduces, byte for byte, the policies the project learned before the
-//! ensemble regime existed: the content hashes below were computed by `robot-agent learn` at
+//! ensemble regime existed: the content hashes below were computed by `qbatch-lab learn` at
 //! the commit before the regimes (`--iterations 3 --seed 1 --threads 1 --eval-episodes 10`).
 //!
 //! A hash covers every weight of the kept policy, so any change to what the paper preset
@@ -10,7 +10,7 @@
 use qbatch_core::UpdateRule;
 use qbatch_core::kernel::simd::ISA_VARIABLE;
 use qbatch_core::presets::Regime;
-use robot_agent::experiment::{ExperimentConfig, run};
+use qbatch_lab::experiment::{ExperimentConfig, run};
 
 fn kept_hash(task: &str) -> String {
     let config = ExperimentConfig {

@@ -3,7 +3,7 @@
 
 use qbatch_core::UpdateRule;
 use qbatch_core::presets::Regime;
-use robot_agent::sweep::{self, SweepConfig};
+use qbatch_lab::sweep::{self, SweepConfig};
 
 fn config(task: &str, seeds: &str) -> SweepConfig {
     SweepConfig {

@@ -10,8 +10,8 @@ use plotters::prelude::*;
 use qbatch_core::{GreedyPolicy, PolicyDocument};
 
 use crate::evaluation::start_seeds;
-use crate::tasks::runner::{self, EpisodeRun};
-use crate::tasks::{self, Task, TracePoint, dribble::Dribble};
+use qbatch_sim::tasks::runner::{self, EpisodeRun};
+use qbatch_sim::tasks::{self, Task, TracePoint, dribble::Dribble};
 
 /// Control cycles per second (33 ms cycles).
 const CYCLES_PER_SECOND: f64 = 1.0 / 0.033;
