@@ -4,14 +4,11 @@ use std::collections::BTreeMap;
 
 use qbatch_core::decisions::HeldDecision;
 use qbatch_core::{GreedyPolicy, PolicyDocument, TaskSpec};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::robot::QuantisedHandCoded;
-use crate::rollout::{Controller, run_episode};
-use crate::tasks::Task;
-use crate::tasks::runner::{self, EpisodeRun};
+use qbatch_sim::tasks::Task;
+use qbatch_sim::tasks::quantised::QuantisedHandCoded;
+use qbatch_sim::tasks::runner::{self, EpisodeRun};
 
 /// The start seeds of an evaluation set: `count` starts derived from `seed`, the same for
 /// every controller evaluated with that seed.
@@ -57,7 +54,7 @@ pub fn policy_from_document(
     doc: &PolicyDocument,
 ) -> anyhow::Result<GreedyPolicy> {
     let mut spec = match patch {
-        Some(patch) => crate::experiment::patch_spec(task_spec, patch)?,
+        Some(patch) => qbatch_sim::tasks::patched_spec(task_spec, patch)?,
         None => task_spec.clone(),
     };
     if patch.is_none_or(|p| p.get("decision_cycles").is_none()) {
@@ -87,17 +84,9 @@ pub fn policy_runs(
     policy: &mut GreedyPolicy,
     seeds: &[u64],
 ) -> Vec<EpisodeRun> {
-    let mut unused = ChaCha8Rng::seed_from_u64(0);
     seeds
         .iter()
-        .map(|&s| {
-            let mut controller = Controller::Policy {
-                policy,
-                exploration: qbatch_core::spec::Exploration::epsilon_greedy(0.0),
-                rng: &mut unused,
-            };
-            run_episode(task, s, &mut controller, false).run
-        })
+        .map(|&s| runner::greedy(task, s, policy, false))
         .collect()
 }
 
@@ -117,7 +106,7 @@ pub fn quantised_baseline_runs(task: &mut dyn Task, seeds: &[u64]) -> Vec<Episod
         .map(|&s| {
             let mut held = HeldDecision::new(cycles);
             let mut baseline = QuantisedHandCoded::default();
-            runner::run(task, s, false, |task| {
+            runner::with_rule(task, s, |task| {
                 let action = held.action(|| baseline.choose(task));
                 task.action_control(action)
             })
@@ -136,4 +125,90 @@ pub fn hand_coded_runs(task: &mut dyn Task, seeds: &[u64]) -> Vec<EpisodeRun> {
         .iter()
         .map(|&s| runner::hand_coded(task, s, false))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use qbatch_core::spec::Exploration;
+    use qbatch_core::{FittedQ, presets};
+    use qbatch_sim::tasks;
+    use qbatch_sim::tasks::runner::{Controller, run_episode};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use serde_json::json;
+
+    fn explore(policy: &mut GreedyPolicy, seed: u64) -> Vec<u32> {
+        let mut task = tasks::by_name("dribble").unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut controller = Controller::Policy {
+            policy,
+            exploration: Exploration::epsilon_greedy(0.0),
+            rng: &mut rng,
+        };
+        run_episode(task.as_mut(), 3, &mut controller, false).actions
+    }
+
+    #[test]
+    fn a_saved_policy_carries_its_decision_cycles_and_eval_honours_them() {
+        let mut spec = presets::dribble();
+        spec.decision_cycles = 4;
+        let learner = FittedQ::new(&spec, Default::default());
+        let network = learner.fresh_network(&mut ChaCha8Rng::seed_from_u64(2));
+        let bytes = serde_json::to_vec(&PolicyDocument::from_network(&spec, &network, 3)).unwrap();
+        let doc = PolicyDocument::decode(&bytes).unwrap();
+        let preset = presets::dribble();
+        // No patch: the document's N is used.
+        let mut saved = policy_from_document(&preset, None, &doc).unwrap();
+        assert_eq!(saved.decision_cycles(), 4);
+        let actions = explore(&mut saved, 1);
+        for block in actions.chunks(4) {
+            assert!(block.iter().all(|&a| a == block[0]), "{actions:?}");
+        }
+        // The evaluation of the saved policy is the evaluation of the policy as learned ...
+        let mut task = tasks::for_evaluation("dribble", true).unwrap();
+        let seeds = start_seeds(7, 6);
+        let as_saved = evaluate_policy(task.as_mut(), &mut saved, &seeds);
+        let mut learned = GreedyPolicy::new(&spec, network.clone(), 3);
+        assert_eq!(
+            as_saved,
+            evaluate_policy(task.as_mut(), &mut learned, &seeds)
+        );
+        // ... and a patch naming N must agree with the document.
+        let patch = json!({"decision_cycles": 4});
+        assert!(policy_from_document(&preset, Some(&patch), &doc).is_ok());
+        let patch = json!({"decision_cycles": 1});
+        let e = policy_from_document(&preset, Some(&patch), &doc).unwrap_err();
+        assert!(e.to_string().contains("every 4 cycles"), "{e}");
+        let patch = json!({"network": {"output_activation": "sigmoid"}});
+        assert!(policy_from_document(&preset, Some(&patch), &doc).is_err());
+    }
+
+    /// The figures of `docs/deviations.md` (200 starts of seed 7; `qbatch-lab eval
+    /// --controller baseline`), with some slack: the quantised baseline stays near the
+    /// continuous controller on rotate and pass and is far weaker on dribble.
+    #[test]
+    fn the_quantised_baseline_against_the_continuous_controller() {
+        let seeds = start_seeds(7, 200);
+        // (task, least quantised success, most quantised cost over the continuous one's)
+        for (name, success, cost_ratio) in [
+            ("rotate", 0.95, 1.6),
+            ("dribble", 0.25, 12.0),
+            ("pass", 0.7, 1.3),
+        ] {
+            let mut task = tasks::by_name(name).unwrap();
+            let continuous = evaluate_hand_coded(task.as_mut(), &seeds);
+            let quantised = evaluate_quantised_baseline(task.as_mut(), &seeds);
+            assert!(quantised.success_rate >= success, "{name}: {quantised:?}");
+            assert!(
+                quantised.success_rate <= continuous.success_rate,
+                "{name}: {quantised:?} {continuous:?}"
+            );
+            let ratio = quantised.mean_cost_per_cycle / continuous.mean_cost_per_cycle;
+            assert!(
+                (1.0..=cost_ratio).contains(&ratio),
+                "{name}: cost ratio {ratio}"
+            );
+        }
+    }
 }
