@@ -5,6 +5,15 @@ use std::time::Duration;
 
 use super::uplink::Transport;
 
+/// What the WebSocket carries while an episode runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Stream {
+    /// Each control cycle as it is recorded; the episode's `end` once it is in the outbox.
+    Live,
+    /// Nothing until the episode is finished and in the outbox, then all of it.
+    Episodes,
+}
+
 /// Joins a run on a server and loops: take the episode's assignment, run it, send it.
 #[derive(Clone, Debug, clap::Args)]
 pub struct RunArgs {
@@ -45,6 +54,9 @@ pub struct RunArgs {
     /// How episodes travel to the server.
     #[arg(long, value_enum, default_value = "auto")]
     pub transport: Transport,
+    /// What the WebSocket streams while an episode runs (HTTP always uploads whole episodes).
+    #[arg(long, value_enum, default_value = "live")]
+    pub stream: Stream,
     /// How often to ask for a newer policy and for the run's deployment besides the
     /// WebSocket's pushes, in seconds.
     #[arg(long, default_value_t = 2.0)]
@@ -78,6 +90,7 @@ impl RunArgs {
             episodes_per_version: None,
             stats: None,
             transport: Transport::Auto,
+            stream: Stream::Live,
             poll_interval: 2.0,
             drain_timeout: 30.0,
             seed: None,

@@ -22,6 +22,7 @@ use rand::Rng;
 use tokio::time::{Interval, MissedTickBehavior};
 use uuid::Uuid;
 
+use super::live::LiveSender;
 use super::stats::AgentStats;
 use crate::robot::Robot;
 use qbatch_core::wire::{EpisodeUpload, Purpose};
@@ -142,13 +143,15 @@ impl<R: Rng> Decider<'_, R> {
 }
 
 /// Runs one episode from the start `seed` until a terminal state or the spec's step limit,
-/// and returns it as a record with a fresh episode id.
+/// and returns it as a record with a fresh episode id; `live`, if given, streams its begin
+/// and each recorded cycle as they happen.
 pub async fn run_episode<R: Rng>(
     robot: &mut dyn Robot,
     decider: &mut Decider<'_, R>,
     seed: u64,
     pacer: &mut Pacer,
     stats: &AgentStats,
+    mut live: Option<&mut LiveSender>,
 ) -> EpisodeUpload {
     let max_steps = robot.spec().max_steps as usize;
     let actions = robot.spec().actions.len();
@@ -165,6 +168,9 @@ pub async fn run_episode<R: Rng>(
         trace: None,
         purpose: decider.purpose,
     };
+    if let Some(live) = live.as_deref_mut() {
+        live.begin(record.id, record.policy_version, record.purpose);
+    }
     let mut trace = Vec::with_capacity(max_steps + 1);
     for _ in 0..max_steps {
         if let Some((lateness, missed)) = pacer.next_cycle().await {
@@ -185,6 +191,9 @@ pub async fn run_episode<R: Rng>(
         record.states.push(&state);
         record.actions.push(action as u32);
         record.costs.push(transition.cost);
+        if let Some(live) = live.as_deref_mut() {
+            live.step(&state, action as u32, transition.cost);
+        }
         if transition.terminal {
             record.terminal = true;
             break;
@@ -226,7 +235,15 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let stats = AgentStats::default();
         let mut decider = random_decider(&mut rng, 1);
-        let e = run_episode(&mut robot, &mut decider, 5, &mut Pacer::unpaced(), &stats).await;
+        let e = run_episode(
+            &mut robot,
+            &mut decider,
+            5,
+            &mut Pacer::unpaced(),
+            &stats,
+            None,
+        )
+        .await;
         let spec = robot.spec().clone();
         assert_eq!(e.states.len(), e.actions.len() + 1);
         assert_eq!(e.costs.len(), e.actions.len());
@@ -250,7 +267,15 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let stats = AgentStats::default();
         let mut decider = random_decider(&mut rng, 4);
-        let e = run_episode(&mut robot, &mut decider, 5, &mut Pacer::unpaced(), &stats).await;
+        let e = run_episode(
+            &mut robot,
+            &mut decider,
+            5,
+            &mut Pacer::unpaced(),
+            &stats,
+            None,
+        )
+        .await;
         assert_eq!(e.actions.len(), 70, "every cycle is recorded");
         for decision in e.actions.chunks(4) {
             assert!(
@@ -288,7 +313,15 @@ mod tests {
                 rng: &mut rng,
                 purpose: Purpose::Baseline,
             };
-            let e = run_episode(&mut robot, &mut decider, 9, &mut Pacer::unpaced(), &stats).await;
+            let e = run_episode(
+                &mut robot,
+                &mut decider,
+                9,
+                &mut Pacer::unpaced(),
+                &stats,
+                None,
+            )
+            .await;
             assert_eq!((e.policy_version, e.purpose), (None, Purpose::Baseline));
             assert!(e.actions.iter().all(|&a| (a as usize) < spec.actions.len()));
             qbatch_core::decisions::check_held(&spec, &e.actions, e.terminal).unwrap();
@@ -304,6 +337,47 @@ mod tests {
         }
     }
 
+    #[tokio::test]
+    async fn a_live_episode_hands_over_its_begin_and_every_cycle_as_recorded() {
+        use crate::agent::live::{LiveEvent, channel};
+        let mut robot = SimulatedRobot::by_name("rotate").unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let stats = AgentStats::default();
+        let mut decider = random_decider(&mut rng, 1);
+        let (mut live, mut rx) = channel(256);
+        let e = run_episode(
+            &mut robot,
+            &mut decider,
+            5,
+            &mut Pacer::unpaced(),
+            &stats,
+            Some(&mut live),
+        )
+        .await;
+        assert_eq!(
+            rx.try_recv().unwrap(),
+            LiveEvent::Begin {
+                episode: e.id,
+                policy_version: None,
+                purpose: Purpose::Explore
+            }
+        );
+        for j in 0..e.actions.len() {
+            assert_eq!(
+                rx.try_recv().unwrap(),
+                LiveEvent::Step {
+                    episode: e.id,
+                    index: j as u32,
+                    state: e.states[j].to_vec(),
+                    action: e.actions[j],
+                    cost: e.costs[j],
+                },
+                "cycle {j}"
+            );
+        }
+        assert!(rx.try_recv().is_err(), "one event per cycle, no more");
+    }
+
     #[tokio::test(start_paused = true)]
     async fn a_realtime_episode_takes_one_period_per_cycle() {
         let mut robot = SimulatedRobot::by_name("rotate").unwrap();
@@ -312,7 +386,7 @@ mod tests {
         let mut decider = random_decider(&mut rng, 1);
         let mut pacer = Pacer::realtime(CONTROL_PERIOD);
         let start = tokio::time::Instant::now();
-        let e = run_episode(&mut robot, &mut decider, 5, &mut pacer, &stats).await;
+        let e = run_episode(&mut robot, &mut decider, 5, &mut pacer, &stats, None).await;
         let elapsed = start.elapsed();
         // The first tick is immediate; every later one waits a full period.
         let expected = CONTROL_PERIOD * (e.actions.len() as u32 - 1);

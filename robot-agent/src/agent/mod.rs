@@ -4,9 +4,11 @@
 //! Layout:
 //! - [`args`]: the command-line options; [`run`]: the lifecycle that ties the parts together.
 //! - [`control_loop`]: one episode, one decision per control cycle, paced or not.
+//! - [`live`]: the running episode's cycles, handed from the control loop to the uplink as
+//!   they are recorded, never waiting.
 //! - [`outbox`]: recorded episodes on disk until the server acknowledges them.
-//! - [`uplink`]: WebSocket or HTTP, with backoff; [`ws`]: one WebSocket session;
-//!   [`http`]: the HTTP API; [`backoff`]: retry delays with jitter.
+//! - [`uplink`]: WebSocket or HTTP, with backoff and jitter (backon); [`ws`]: one WebSocket
+//!   session, streaming live steps and the outbox; [`http`]: the HTTP API.
 //! - [`policy_source`]: announced, polled and assigned policy versions, verified before use.
 //! - [`deployment`]: the run's deployment and the agent's slot, pushed and polled;
 //!   [`assignment`]: what each episode runs, decided at its start.
@@ -16,10 +18,10 @@
 
 pub mod args;
 pub mod assignment;
-pub mod backoff;
 pub mod control_loop;
 pub mod deployment;
 pub mod http;
+pub mod live;
 pub mod outbox;
 pub mod policy_source;
 pub mod run;

@@ -1,7 +1,8 @@
 //! `robot-agent run`: the agent's lifecycle. Join the run, then loop (plan the episode from the
-//! run's deployment, take its verified policy, run it, write it to the outbox) while the
-//! uplink sends the outbox, the deployment source follows the run's deployment and the policy
-//! source the versions it names; at the end, send the backlog and write the statistics.
+//! run's deployment, take its verified policy, run it, streaming each cycle to the uplink as it
+//! is recorded, write it to the outbox) while the uplink sends the stream and the outbox, the
+//! deployment source follows the run's deployment and the policy source the versions it names;
+//! at the end, send the backlog and write the statistics.
 
 use std::collections::HashMap;
 use std::collections::hash_map::Entry;
@@ -11,6 +12,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
+use backon::Retryable;
 use qbatch_core::decisions::HeldDecision;
 use qbatch_core::greedy::Explorer;
 use qbatch_core::spec::Exploration;
@@ -22,16 +24,16 @@ use tokio::sync::{mpsc, watch};
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
-use super::args::RunArgs;
+use super::args::{RunArgs, Stream};
 use super::assignment::{Plan, Runs, episodes_recorded, plan, role_name};
-use super::backoff::Backoff;
 use super::control_loop::{CONTROL_PERIOD, Chooser, Decider, Pacer, run_episode};
 use super::deployment::{DeploymentSource, DeploymentWatch};
 use super::http::{RequestError, ServerClient};
+use super::live::{self, LIVE_CAPACITY, LiveSender};
 use super::outbox::Outbox;
 use super::policy_source::{PolicySlot, PolicySource, VerifiedPolicy};
 use super::stats::{AgentStats, StatsReport, write_report};
-use super::uplink::{self, Uplink};
+use super::uplink::{self, Transport, Uplink, retry_delays};
 use super::ws::SessionContext;
 use crate::robot::{Robot, SimulatedRobot};
 
@@ -57,31 +59,33 @@ fn agent_name(args: &RunArgs) -> anyhow::Result<String> {
     Ok(name)
 }
 
-/// Reads the run's spec, retrying while the server is unreachable.
+/// Reads the run's spec, retrying while the server is unreachable (after at most 200 ms at
+/// first, doubling up to 5 s, or the server's `Retry-After`).
 async fn join(
     client: &ServerClient,
     cancel: &CancellationToken,
 ) -> anyhow::Result<Option<TaskSpec>> {
-    let mut backoff = Backoff::new(Duration::from_millis(200), Duration::from_secs(5));
-    let mut rng = ChaCha8Rng::from_os_rng();
-    loop {
-        match client.run_info().await {
-            Ok(info) => return Ok(Some(info.spec)),
-            Err(RequestError::Unavailable {
-                detail,
-                retry_after,
-            }) => {
-                let wait = backoff
-                    .next_delay(&mut rng)
-                    .max(retry_after.unwrap_or_default());
-                tracing::warn!(%detail, retry_in_ms = wait.as_millis() as u64, "the server is not reachable yet");
-                tokio::select! {
-                    _ = cancel.cancelled() => return Ok(None),
-                    _ = tokio::time::sleep(wait) => {}
-                }
-            }
-            Err(e) => return Err(e).context(format!("joining run {}", client.run_id())),
-        }
+    let retry_after = |e: &RequestError| match e {
+        RequestError::Unavailable { retry_after, .. } => Some(retry_after.unwrap_or_default()),
+        _ => None,
+    };
+    let joining = (|| client.run_info())
+        .retry(retry_delays(
+            Duration::from_millis(200),
+            Duration::from_secs(5),
+        ))
+        .sleep(tokio::time::sleep)
+        .when(|e| retry_after(e).is_some())
+        .adjust(move |e, delay| Some(delay?.max(retry_after(e).unwrap_or_default())))
+        .notify(|e, wait| {
+            tracing::warn!(detail = %e, retry_in_ms = wait.as_millis() as u64, "the server is not reachable yet");
+        });
+    tokio::select! {
+        _ = cancel.cancelled() => Ok(None),
+        joined = joining => match joined {
+            Ok(info) => Ok(Some(info.spec)),
+            Err(e) => Err(e).context(format!("joining run {}", client.run_id())),
+        },
     }
 }
 
@@ -201,6 +205,14 @@ pub async fn run(
     let first_episode = episodes_recorded(&args.data_dir)
         .with_context(|| format!("reading recorded.log in {}", args.data_dir.display()))?;
     let (recorded_tx, recorded_rx) = watch::channel(0u64);
+    // Steps stream live over the WebSocket only: HTTP uploads whole episodes.
+    let (live_tx, live_rx) = match (args.stream, args.transport) {
+        (Stream::Live, Transport::Auto | Transport::Ws) => {
+            let (tx, rx) = live::channel(LIVE_CAPACITY);
+            (Some(tx), Some(rx))
+        }
+        (Stream::Episodes, _) | (_, Transport::Http) => (None, None),
+    };
     let ctx = SessionContext {
         outbox: outbox.clone(),
         agent: name.clone(),
@@ -214,6 +226,7 @@ pub async fn run(
         client,
         ctx.clone(),
         args.transport,
+        live_rx,
         seed ^ 0x5eed,
     ));
     let stats_task = args.stats.clone().map(|path| {
@@ -249,9 +262,12 @@ pub async fn run(
             deployment: &mut deployment,
             first_episode,
         },
-        &outbox,
+        Outputs {
+            outbox: &outbox,
+            recorded: &recorded_tx,
+            live: live_tx,
+        },
         &stats,
-        &recorded_tx,
         seed,
         per_version,
         started,
@@ -303,18 +319,27 @@ struct Sources<'a> {
     first_episode: u64,
 }
 
+/// Where the recording loop puts what it records.
+struct Outputs<'a> {
+    /// The durable outbox (and `recorded.log`).
+    outbox: &'a Arc<Outbox>,
+    /// Counts the episodes added to the outbox (wakes the uplink).
+    recorded: &'a watch::Sender<u64>,
+    /// The running episode's cycles, handed to the uplink as they are recorded.
+    live: Option<LiveSender>,
+}
+
 /// The recording loop: at the start of each episode, plan it from the deployment and the
-/// episode counter, wait until its version is verified; run the episode; write it to the
-/// outbox.
+/// episode counter, wait until its version is verified; run the episode, streaming it live;
+/// write it to the outbox.
 #[allow(clippy::too_many_arguments)]
 async fn record(
     args: &RunArgs,
     robot: &mut dyn Robot,
     spec: &TaskSpec,
     sources: Sources<'_>,
-    outbox: &Arc<Outbox>,
+    outputs: Outputs<'_>,
     stats: &Arc<AgentStats>,
-    recorded_tx: &watch::Sender<u64>,
     seed: u64,
     per_version: u64,
     started: Instant,
@@ -326,6 +351,11 @@ async fn record(
         deployment,
         first_episode,
     } = sources;
+    let Outputs {
+        outbox,
+        recorded: recorded_tx,
+        mut live,
+    } = outputs;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut pacer = if args.realtime {
         Pacer::realtime(CONTROL_PERIOD)
@@ -403,7 +433,15 @@ async fn record(
             purpose: plan.purpose,
         };
         let start_seed = decider.rng.random::<u64>();
-        let episode = run_episode(robot, &mut decider, start_seed, &mut pacer, stats).await;
+        let episode = run_episode(
+            robot,
+            &mut decider,
+            start_seed,
+            &mut pacer,
+            stats,
+            live.as_mut(),
+        )
+        .await;
         let (outbox, data_dir) = (outbox.clone(), args.data_dir.clone());
         tokio::task::spawn_blocking(move || {
             outbox.put(&episode)?;

@@ -138,6 +138,7 @@ struct StatsInner {
     refused: Vec<String>,
     ws_sessions: u64,
     http_uploads: u64,
+    live_steps: u64,
 }
 
 /// A snapshot of [`AgentStats`], as `--stats` writes it.
@@ -180,6 +181,8 @@ pub struct StatsReport {
     pub ws_sessions: u64,
     /// Whole-episode HTTP uploads acknowledged.
     pub http_uploads: u64,
+    /// Steps sent over the WebSocket while their episode was running (`--stream live`).
+    pub live_steps: u64,
 }
 
 /// Milliseconds since the Unix epoch.
@@ -246,6 +249,11 @@ impl AgentStats {
         self.with(|s| s.http_uploads += 1);
     }
 
+    /// A step was sent while its episode was running.
+    pub fn live_step(&self) {
+        self.with(|s| s.live_steps += 1);
+    }
+
     /// A policy was refused.
     pub fn refused(&self, why: String) {
         self.with(|s| {
@@ -310,6 +318,7 @@ impl AgentStats {
             policies_refused: s.refused.clone(),
             ws_sessions: s.ws_sessions,
             http_uploads: s.http_uploads,
+            live_steps: s.live_steps,
         })
     }
 }

@@ -1,21 +1,39 @@
 //! The uplink: empties the outbox into the server, over the WebSocket when it is available and
 //! by whole-episode HTTP uploads when it is not, retrying with backoff and jitter while the
-//! server is down.
+//! server is down. While connected over the WebSocket it also streams the running episode's
+//! steps as the control loop records them ([`super::live`]).
 
 use std::time::Duration;
 
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
+use backon::{BackoffBuilder, ExponentialBackoff, ExponentialBuilder};
 use reqwest::header::AUTHORIZATION;
 use tokio::time::Instant;
 use tokio_tungstenite::tungstenite;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_util::sync::CancellationToken;
 
-use super::backoff::Backoff;
 use super::http::{RequestError, ServerClient};
+use super::live::LiveReceiver;
 use super::outbox::Entry;
 use super::ws::{SessionContext, SessionError, run_session};
+
+/// The uplink's retry delays: the first at most 100 ms, doubling up to 5 s.
+const RETRY_FIRST: Duration = Duration::from_millis(100);
+/// The longest retry delay.
+const RETRY_MAX: Duration = Duration::from_secs(5);
+
+/// Exponential retry delays with jitter: the n-th retry waits a random time in
+/// `[cap / 2, cap)`, `cap = min(longest, first · 2^n)`, so many agents reconnecting after a
+/// server restart spread out (backon adds a jitter of up to the base delay, so the base runs
+/// from `first / 2` to `longest / 2`). Retries never stop by themselves.
+pub fn retry_delays(first: Duration, longest: Duration) -> ExponentialBuilder {
+    ExponentialBuilder::new()
+        .with_min_delay(first / 2)
+        .with_max_delay(longest / 2)
+        .with_factor(2.0)
+        .with_jitter()
+        .without_max_times()
+}
 
 /// Most episodes in one HTTP upload.
 pub const HTTP_BATCH: usize = 32;
@@ -49,8 +67,9 @@ pub struct Uplink {
     client: ServerClient,
     ctx: SessionContext,
     transport: Transport,
-    backoff: Backoff,
-    rng: ChaCha8Rng,
+    retry: ExponentialBuilder,
+    delays: ExponentialBackoff,
+    live: Option<LiveReceiver>,
     http_until: Option<Instant>,
 }
 
@@ -61,14 +80,23 @@ enum Connect {
 }
 
 impl Uplink {
-    /// An uplink for `client`'s run, sending from `ctx.outbox`.
-    pub fn new(client: ServerClient, ctx: SessionContext, transport: Transport, seed: u64) -> Self {
+    /// An uplink for `client`'s run, sending from `ctx.outbox` and, over the WebSocket, the
+    /// running episode's steps from `live` (`None`: finished episodes only).
+    pub fn new(
+        client: ServerClient,
+        ctx: SessionContext,
+        transport: Transport,
+        live: Option<LiveReceiver>,
+        seed: u64,
+    ) -> Self {
+        let retry = retry_delays(RETRY_FIRST, RETRY_MAX).with_jitter_seed(seed);
         Self {
             client,
             ctx,
             transport,
-            backoff: Backoff::default(),
-            rng: ChaCha8Rng::seed_from_u64(seed),
+            delays: retry.build(),
+            retry,
+            live,
             http_until: None,
         }
     }
@@ -97,9 +125,13 @@ impl Uplink {
     }
 
     fn retry_delay(&mut self, at_least: Option<Duration>) -> Duration {
-        self.backoff
-            .next_delay(&mut self.rng)
-            .max(at_least.unwrap_or_default())
+        let delay = self.delays.next().unwrap_or(RETRY_MAX);
+        delay.max(at_least.unwrap_or_default())
+    }
+
+    /// Starts the retry delays over after a success.
+    fn reset_delays(&mut self) {
+        self.delays = self.retry.build();
     }
 
     /// One WebSocket connection; returns how long to wait before the next round.
@@ -112,7 +144,7 @@ impl Uplink {
             Connect::Session(Ok(())) => Ok(None),
             Connect::Session(Err(e)) => {
                 if self.ctx.stats.counts().1 > acked_before {
-                    self.backoff.reset();
+                    self.reset_delays();
                 }
                 if let SessionError::Outbox(e) = e {
                     return Err(UplinkError::Outbox(e));
@@ -181,7 +213,7 @@ impl Uplink {
                 use futures::StreamExt;
                 let (sink, stream) = socket.split();
                 Ok(Connect::Session(
-                    run_session(sink, stream, &self.ctx, cancel).await,
+                    run_session(sink, stream, &self.ctx, self.live.as_mut(), cancel).await,
                 ))
             }
         }
@@ -192,6 +224,11 @@ impl Uplink {
         &mut self,
         cancel: &CancellationToken,
     ) -> Result<Option<Duration>, UplinkError> {
+        // HTTP uploads whole episodes: the live steps waiting are dropped (their episodes
+        // are uploaded from the outbox), so a later WebSocket session starts from fresh ones.
+        if let Some(live) = self.live.as_mut() {
+            while live.try_recv().is_ok() {}
+        }
         let pending = self.ctx.outbox.pending()?;
         if pending.is_empty() {
             let mut recorded = self.ctx.recorded.clone();
@@ -222,7 +259,7 @@ impl Uplink {
                     self.ctx.stats.acknowledged(1);
                 }
                 self.ctx.stats.http_upload();
-                self.backoff.reset();
+                self.reset_delays();
                 Ok(None)
             }
             Err(RequestError::Denied { status, detail }) => {
@@ -287,4 +324,40 @@ pub fn waiting(ctx: &SessionContext) -> u64 {
 fn socket_config() -> tungstenite::protocol::WebSocketConfig {
     tungstenite::protocol::WebSocketConfig::default()
         .read_buffer_size(qbatch_core::wire::WS_READ_BUFFER_BYTES)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn retry_delays_stay_within_a_doubling_cap_and_start_over_after_success() {
+        let retry = retry_delays(RETRY_FIRST, RETRY_MAX).with_jitter_seed(7);
+        let mut delays = retry.build();
+        for cap_ms in [100, 200, 400, 800, 1600, 3200, 5000, 5000, 5000] {
+            let cap = Duration::from_millis(cap_ms);
+            let d = delays.next().expect("retries never stop");
+            assert!(
+                cap / 2 <= d && d < cap,
+                "{d:?} outside [{:?}, {cap:?})",
+                cap / 2
+            );
+        }
+        let mut again = retry.build();
+        assert!(again.next().unwrap() < RETRY_FIRST);
+    }
+
+    #[test]
+    fn jitter_spreads_the_agents_retries() {
+        let delays: std::collections::HashSet<Duration> = (0..20)
+            .map(|seed| {
+                retry_delays(RETRY_MAX, RETRY_MAX)
+                    .with_jitter_seed(seed)
+                    .build()
+                    .next()
+                    .unwrap()
+            })
+            .collect();
+        assert!(delays.len() > 15, "{delays:?}");
+    }
 }

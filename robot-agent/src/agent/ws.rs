@@ -1,17 +1,25 @@
-//! One WebSocket session with the server: send the outbox's episodes step by step, delete each
-//! once it is acknowledged, pass policy announcements and the run's deployment on.
+//! One WebSocket session with the server: stream the running episode's steps as they are
+//! recorded, send the outbox's episodes, delete each once it is acknowledged, pass policy
+//! announcements and the run's deployment on.
 //!
 //! The session is generic over a `Sink` and a `Stream` of WebSocket messages so it is tested
-//! with in-memory channels. Episodes are sent oldest first, several in flight at once; each
-//! is `begin`, its steps from the server's committed step count (from `welcome`, read from the
-//! server's database, so a resume after a reconnect or a server restart is exact), then `end`.
+//! with in-memory channels. While an episode runs, the control loop's [`LiveEvent`]s become its
+//! `begin` and its steps, sent as they arrive. Episodes are sent from the outbox oldest first,
+//! several in flight at once; each is `begin`, its steps from the server's committed step
+//! count (from `welcome`, read from the server's database, so a resume after a reconnect or a
+//! server restart is exact), then `end`; an episode already streamed live on this connection
+//! sends only the steps the stream did not carry, then `end`. The live events are taken before
+//! each look at the outbox, so an episode's live `begin` never follows its outbox entry. Steps
+//! of an episode begun before this connection (or one the server already has open) are not
+//! streamed: the outbox resumes it from the committed count once it is finished.
+//!
 //! The server acknowledges cumulatively by sequence number after it committed; an episode is
 //! deleted from the outbox when its `end` is acknowledged, unless one of its messages was
 //! refused as invalid (then it moves to `rejected/`, at that ack or when its `end` is
 //! refused). A transient refusal (overload, full disk) ends the session, and the uplink
 //! reconnects after a backoff.
 
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -22,6 +30,7 @@ use tokio_util::sync::CancellationToken;
 use uuid::Uuid;
 
 use super::deployment::KnownDeployment;
+use super::live::{LiveEvent, LiveReceiver};
 use super::outbox::{Entry, Outbox};
 use super::stats::AgentStats;
 use qbatch_core::wire::{AgentMessage, PolicyRef, ServerMessage, WS_PROTOCOL, is_transient};
@@ -65,10 +74,19 @@ pub enum SessionError {
     Outbox(#[from] std::io::Error),
 }
 
+/// An outbox episode whose `end` was sent and not yet answered.
 struct InFlight {
     entry: Entry,
-    first_seq: u64,
     end_seq: u64,
+    refused: Option<String>,
+}
+
+/// An episode streamed live on this connection whose outbox entry is not sent yet.
+#[derive(Default)]
+struct Live {
+    /// Steps sent: the next index.
+    steps: u32,
+    /// The first refusal of one of its messages.
     refused: Option<String>,
 }
 
@@ -104,30 +122,36 @@ where
     }
 }
 
-/// Runs one session until cancelled (`Ok`) or the connection ends or fails (`Err`).
-pub async fn run_session<S, R, E>(
-    mut sink: S,
-    mut stream: R,
+/// The next live event; never, once the channel is closed (taken away) or absent.
+async fn next_live(live: &mut Option<&mut LiveReceiver>) -> Option<LiveEvent> {
+    match live {
+        Some(rx) => rx.recv().await,
+        None => std::future::pending().await,
+    }
+}
+
+/// Sends `hello` and reads `welcome`: this agent's open episodes and their committed steps.
+async fn greet<S, R, E>(
+    sink: &mut S,
+    stream: &mut R,
     ctx: &SessionContext,
-    cancel: &CancellationToken,
-) -> Result<(), SessionError>
+) -> Result<HashMap<Uuid, u32>, SessionError>
 where
     S: Sink<Message> + Unpin,
     S::Error: std::fmt::Display,
     R: Stream<Item = Result<Message, E>> + Unpin,
     E: std::fmt::Display,
 {
-    let disconnected = |e: S::Error| SessionError::Disconnected(e.to_string());
     sink.send(encode(&AgentMessage::Hello {
         protocol: WS_PROTOCOL,
         agent: ctx.agent.clone(),
     }))
     .await
-    .map_err(disconnected)?;
-    let welcome = tokio::time::timeout(WELCOME_TIMEOUT, next_server_message(&mut stream))
+    .map_err(|e| SessionError::Disconnected(e.to_string()))?;
+    let welcome = tokio::time::timeout(WELCOME_TIMEOUT, next_server_message(stream))
         .await
         .map_err(|_| SessionError::Unavailable("no welcome in time".into()))??;
-    let mut committed: HashMap<Uuid, u32> = match welcome {
+    match welcome {
         ServerMessage::Welcome {
             protocol,
             policy,
@@ -142,97 +166,50 @@ where
             if let Some(p) = policy {
                 let _ = ctx.announcements.try_send(p);
             }
-            open_episodes
+            Ok(open_episodes
                 .into_iter()
                 .filter_map(|o| Some((Uuid::parse_str(&o.episode).ok()?, o.committed_steps)))
-                .collect()
+                .collect())
         }
         ServerMessage::Error { error, detail, .. } => {
-            return Err(SessionError::Refused(format!("{error}: {detail}")));
+            Err(SessionError::Refused(format!("{error}: {detail}")))
         }
-        other => {
-            return Err(SessionError::Refused(format!(
-                "expected welcome, got {other:?}"
-            )));
-        }
-    };
+        other => Err(SessionError::Refused(format!(
+            "expected welcome, got {other:?}"
+        ))),
+    }
+}
+
+/// Runs one session until cancelled (`Ok`) or the connection ends or fails (`Err`), streaming
+/// the events of `live`, if given, as they arrive.
+pub async fn run_session<S, R, E>(
+    mut sink: S,
+    mut stream: R,
+    ctx: &SessionContext,
+    mut live: Option<&mut LiveReceiver>,
+    cancel: &CancellationToken,
+) -> Result<(), SessionError>
+where
+    S: Sink<Message> + Unpin,
+    S::Error: std::fmt::Display,
+    R: Stream<Item = Result<Message, E>> + Unpin,
+    E: std::fmt::Display,
+{
+    let committed = greet(&mut sink, &mut stream, ctx).await?;
     ctx.stats.ws_session();
+    let mut out = Outgoing::new(sink, ctx, committed);
     let mut recorded = ctx.recorded.clone();
-    let mut seq = 0u64;
-    let mut in_flight: VecDeque<InFlight> = VecDeque::new();
-    let mut sent: HashSet<Uuid> = HashSet::new();
     let mut more = true;
     loop {
-        // Fill the window with the oldest episodes not yet sent on this connection.
-        if more && in_flight.len() < ctx.window {
-            let pending: Vec<Entry> = ctx
-                .outbox
-                .pending()?
-                .into_iter()
-                .filter(|e| !sent.contains(&e.id))
-                .collect();
-            let mut added = false;
-            for entry in pending {
-                if in_flight.len() >= ctx.window {
-                    break;
-                }
-                let episode = ctx.outbox.load(&entry)?;
-                let first_seq = seq + 1;
-                let from = committed.remove(&episode.id).unwrap_or(0) as usize;
-                seq += 1;
-                sink.feed(encode(&AgentMessage::Begin {
-                    seq,
-                    episode: episode.id,
-                    policy_version: episode.policy_version,
-                    purpose: episode.purpose,
-                }))
-                .await
-                .map_err(disconnected)?;
-                for index in from.min(episode.steps())..episode.steps() {
-                    seq += 1;
-                    sink.feed(encode(&AgentMessage::Step {
-                        seq,
-                        episode: episode.id,
-                        index: index as u32,
-                        state: episode.states.row(index).to_vec(),
-                        action: episode.actions[index],
-                        cost: episode.costs[index],
-                    }))
-                    .await
-                    .map_err(disconnected)?;
-                }
-                seq += 1;
-                sink.feed(encode(&AgentMessage::End {
-                    seq,
-                    episode: episode.id,
-                    final_state: episode
-                        .states
-                        .last()
-                        .map(<[f32]>::to_vec)
-                        .unwrap_or_default(),
-                    terminal: episode.terminal,
-                    success: episode.success,
-                    trace: episode.trace.clone(),
-                }))
-                .await
-                .map_err(disconnected)?;
-                sent.insert(entry.id);
-                in_flight.push_back(InFlight {
-                    entry,
-                    first_seq,
-                    end_seq: seq,
-                    refused: None,
-                });
-                added = true;
-            }
-            if added {
-                sink.flush().await.map_err(disconnected)?;
-            }
+        if more && out.has_room() {
+            // Live events first: an episode's live begin never follows its outbox entry.
+            out.take_live(&mut live).await?;
+            out.fill().await?;
             more = false;
         }
         tokio::select! {
             _ = cancel.cancelled() => {
-                let _ = sink.send(Message::Close(None)).await;
+                let _ = out.sink.send(Message::Close(None)).await;
                 return Ok(());
             }
             changed = recorded.changed() => {
@@ -242,46 +219,21 @@ where
                 }
                 more = true;
             }
-            msg = next_server_message(&mut stream) => match msg? {
-                ServerMessage::Ack { seq: acked } => {
-                    while in_flight.front().is_some_and(|f| f.end_seq <= acked) {
-                        let done = in_flight.pop_front().expect("checked non-empty");
-                        sent.remove(&done.entry.id);
-                        match done.refused {
-                            None => {
-                                ctx.outbox.remove(&done.entry)?;
-                                ctx.stats.acknowledged(1);
-                            }
-                            Some(reason) => {
-                                tracing::error!(episode = %done.entry.id, %reason, "the server refused an episode; kept in rejected/");
-                                ctx.outbox.reject(&done.entry, &reason)?;
-                                ctx.stats.rejected();
-                            }
-                        }
-                        more = true;
-                    }
+            event = next_live(&mut live) => match event {
+                Some(event) => {
+                    out.live(event).await?;
+                    out.take_live(&mut live).await?;
                 }
+                None => live = None,
+            },
+            msg = next_server_message(&mut stream) => match msg? {
+                ServerMessage::Ack { seq } => more |= out.acknowledged(seq)?,
                 ServerMessage::Error { seq: Some(s), error, detail, field } => {
                     if is_transient(&error) {
                         return Err(SessionError::Unavailable(format!("{error}: {detail}")));
                     }
-                    match in_flight.iter().position(|f| f.first_seq <= s && s <= f.end_seq) {
-                        Some(i) => {
-                            let f = &mut in_flight[i];
-                            f.refused.get_or_insert_with(|| format!("{error} ({}): {detail}", field.unwrap_or_default()));
-                            // A refused end is the episode's last answer: no ack of its seq follows.
-                            if s == f.end_seq {
-                                let done = in_flight.remove(i).expect("found above");
-                                sent.remove(&done.entry.id);
-                                let reason = done.refused.unwrap_or_default();
-                                tracing::error!(episode = %done.entry.id, %reason, "the server refused an episode; kept in rejected/");
-                                ctx.outbox.reject(&done.entry, &reason)?;
-                                ctx.stats.rejected();
-                                more = true;
-                            }
-                        }
-                        None => tracing::warn!(seq = s, %error, %detail, "refusal of an unknown message"),
-                    }
+                    let reason = format!("{error} ({}): {detail}", field.unwrap_or_default());
+                    more |= out.refused(s, reason)?;
                 }
                 ServerMessage::Error { seq: None, error, detail, .. } => {
                     return Err(if is_transient(&error) {
@@ -304,6 +256,264 @@ where
     }
 }
 
+/// What one connection has sent and waits for.
+struct Outgoing<'a, S> {
+    sink: S,
+    ctx: &'a SessionContext,
+    /// The last sequence number sent.
+    seq: u64,
+    /// This agent's open episodes and their committed steps, from `welcome`.
+    committed: HashMap<Uuid, u32>,
+    /// Outbox episodes whose `end` was sent, in `seq` order.
+    in_flight: VecDeque<InFlight>,
+    /// The ids in `in_flight`.
+    sent: HashSet<Uuid>,
+    /// Episodes streamed live, until their outbox entry is sent.
+    live: HashMap<Uuid, Live>,
+    /// The first `seq` of each run of consecutive messages about one episode, so a refusal
+    /// names its episode although live steps interleave with the outbox's episodes.
+    owners: BTreeMap<u64, Uuid>,
+}
+
+impl<'a, S> Outgoing<'a, S>
+where
+    S: Sink<Message> + Unpin,
+    S::Error: std::fmt::Display,
+{
+    fn new(sink: S, ctx: &'a SessionContext, committed: HashMap<Uuid, u32>) -> Self {
+        Self {
+            sink,
+            ctx,
+            seq: 0,
+            committed,
+            in_flight: VecDeque::new(),
+            sent: HashSet::new(),
+            live: HashMap::new(),
+            owners: BTreeMap::new(),
+        }
+    }
+
+    fn has_room(&self) -> bool {
+        self.in_flight.len() < self.ctx.window
+    }
+
+    /// Queues one message about `episode` (sent at the next flush), numbered.
+    async fn feed(
+        &mut self,
+        episode: Uuid,
+        message: impl FnOnce(u64) -> AgentMessage,
+    ) -> Result<u64, SessionError> {
+        self.seq += 1;
+        if self.owners.last_key_value().map(|(_, id)| *id) != Some(episode) {
+            self.owners.insert(self.seq, episode);
+        }
+        self.sink
+            .feed(encode(&message(self.seq)))
+            .await
+            .map_err(|e| SessionError::Disconnected(e.to_string()))?;
+        Ok(self.seq)
+    }
+
+    async fn flush(&mut self) -> Result<(), SessionError> {
+        self.sink
+            .flush()
+            .await
+            .map_err(|e| SessionError::Disconnected(e.to_string()))
+    }
+
+    /// Sends one live event: a `begin` opens the episode's live stream unless the episode is
+    /// already known on this connection (open on the server, or sent from the outbox); a
+    /// step goes out if it is the next one of a live episode.
+    async fn live(&mut self, event: LiveEvent) -> Result<(), SessionError> {
+        match event {
+            LiveEvent::Begin {
+                episode,
+                policy_version,
+                purpose,
+            } => {
+                let known = self.committed.contains_key(&episode)
+                    || self.sent.contains(&episode)
+                    || self.live.contains_key(&episode);
+                if known {
+                    return Ok(());
+                }
+                self.feed(episode, |seq| AgentMessage::Begin {
+                    seq,
+                    episode,
+                    policy_version,
+                    purpose,
+                })
+                .await?;
+                self.live.insert(episode, Live::default());
+            }
+            LiveEvent::Step {
+                episode,
+                index,
+                state,
+                action,
+                cost,
+            } => {
+                if self.live.get(&episode).is_none_or(|l| l.steps != index) {
+                    return Ok(());
+                }
+                self.feed(episode, |seq| AgentMessage::Step {
+                    seq,
+                    episode,
+                    index,
+                    state,
+                    action,
+                    cost,
+                })
+                .await?;
+                if let Some(l) = self.live.get_mut(&episode) {
+                    l.steps += 1;
+                }
+                self.ctx.stats.live_step();
+            }
+        }
+        Ok(())
+    }
+
+    /// Sends every live event waiting, then flushes.
+    async fn take_live(
+        &mut self,
+        live: &mut Option<&mut LiveReceiver>,
+    ) -> Result<(), SessionError> {
+        if let Some(rx) = live.as_deref_mut() {
+            while let Ok(event) = rx.try_recv() {
+                self.live(event).await?;
+            }
+        }
+        self.flush().await
+    }
+
+    /// Fills the window with the oldest outbox episodes not yet sent on this connection.
+    async fn fill(&mut self) -> Result<(), SessionError> {
+        let pending = self.ctx.outbox.pending()?;
+        let mut added = false;
+        for entry in pending {
+            if !self.has_room() {
+                break;
+            }
+            if self.sent.contains(&entry.id) {
+                continue;
+            }
+            self.send_episode(entry).await?;
+            added = true;
+        }
+        if added {
+            self.flush().await?;
+        }
+        Ok(())
+    }
+
+    /// Sends an outbox episode: what this connection has not sent of it, then its `end`.
+    async fn send_episode(&mut self, entry: Entry) -> Result<(), SessionError> {
+        let episode = self.ctx.outbox.load(&entry)?;
+        let id = episode.id;
+        let (from, refused) = match self.live.remove(&id) {
+            Some(live) => (live.steps as usize, live.refused),
+            None => {
+                let from = self.committed.remove(&id).unwrap_or(0) as usize;
+                self.feed(id, |seq| AgentMessage::Begin {
+                    seq,
+                    episode: id,
+                    policy_version: episode.policy_version,
+                    purpose: episode.purpose,
+                })
+                .await?;
+                (from, None)
+            }
+        };
+        for index in from.min(episode.steps())..episode.steps() {
+            self.feed(id, |seq| AgentMessage::Step {
+                seq,
+                episode: id,
+                index: index as u32,
+                state: episode.states.row(index).to_vec(),
+                action: episode.actions[index],
+                cost: episode.costs[index],
+            })
+            .await?;
+        }
+        let end_seq = self
+            .feed(id, |seq| AgentMessage::End {
+                seq,
+                episode: id,
+                final_state: episode
+                    .states
+                    .last()
+                    .map(<[f32]>::to_vec)
+                    .unwrap_or_default(),
+                terminal: episode.terminal,
+                success: episode.success,
+                trace: episode.trace.clone(),
+            })
+            .await?;
+        self.sent.insert(id);
+        self.in_flight.push_back(InFlight {
+            entry,
+            end_seq,
+            refused,
+        });
+        Ok(())
+    }
+
+    /// The server committed everything up to `acked`: the episodes whose `end` that covers
+    /// leave the outbox (or move to `rejected/`). Whether the window has room again.
+    fn acknowledged(&mut self, acked: u64) -> Result<bool, SessionError> {
+        let mut freed = false;
+        while self.in_flight.front().is_some_and(|f| f.end_seq <= acked) {
+            let done = self.in_flight.pop_front().expect("checked non-empty");
+            match &done.refused {
+                None => {
+                    self.ctx.outbox.remove(&done.entry)?;
+                    self.ctx.stats.acknowledged(1);
+                }
+                Some(reason) => self.reject(&done.entry, reason)?,
+            }
+            self.forget(done.entry.id);
+            freed = true;
+        }
+        Ok(freed)
+    }
+
+    /// The server refused message `seq` as invalid: its episode is kept aside once answered
+    /// (at once, if the refused message is its `end`). Whether the window has room again.
+    fn refused(&mut self, seq: u64, reason: String) -> Result<bool, SessionError> {
+        let owner = self.owners.range(..=seq).next_back().map(|(_, id)| *id);
+        if let Some(i) = owner.and_then(|id| self.in_flight.iter().position(|f| f.entry.id == id)) {
+            let f = &mut self.in_flight[i];
+            f.refused.get_or_insert(reason);
+            // A refused end is the episode's last answer: no ack of its seq follows.
+            if seq == f.end_seq {
+                let done = self.in_flight.remove(i).expect("found above");
+                self.reject(&done.entry, done.refused.as_deref().unwrap_or_default())?;
+                self.forget(done.entry.id);
+                return Ok(true);
+            }
+        } else if let Some(live) = owner.and_then(|id| self.live.get_mut(&id)) {
+            live.refused.get_or_insert(reason);
+        } else {
+            tracing::warn!(seq, %reason, "refusal of an unknown message");
+        }
+        Ok(false)
+    }
+
+    fn reject(&self, entry: &Entry, reason: &str) -> Result<(), SessionError> {
+        tracing::error!(episode = %entry.id, %reason, "the server refused an episode; kept in rejected/");
+        self.ctx.outbox.reject(entry, reason)?;
+        self.ctx.stats.rejected();
+        Ok(())
+    }
+
+    /// Drops what is kept about an answered episode.
+    fn forget(&mut self, id: Uuid) {
+        self.sent.remove(&id);
+        self.owners.retain(|_, owner| *owner != id);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -315,7 +525,7 @@ mod tests {
         _dir: tempfile::TempDir,
         announced: mpsc::Receiver<PolicyRef>,
         deployments: mpsc::Receiver<KnownDeployment>,
-        _recorded: watch::Sender<u64>,
+        recorded: watch::Sender<u64>,
     }
 
     impl Harness {
@@ -350,7 +560,7 @@ mod tests {
             _dir: dir,
             announced,
             deployments,
-            _recorded: rec_tx,
+            recorded: rec_tx,
         }
     }
 
@@ -397,11 +607,217 @@ mod tests {
         ctx: SessionContext,
         cancel: CancellationToken,
     ) -> (Channels, tokio::task::JoinHandle<Result<(), SessionError>>) {
+        spawn_live_session(ctx, None, cancel)
+    }
+
+    fn spawn_live_session(
+        ctx: SessionContext,
+        mut live: Option<LiveReceiver>,
+        cancel: CancellationToken,
+    ) -> (Channels, tokio::task::JoinHandle<Result<(), SessionError>>) {
         let (to_server, from_agent) = fmpsc::unbounded::<Message>();
         let (to_agent, from_server) = fmpsc::unbounded::<Result<Message, String>>();
-        let task =
-            tokio::spawn(async move { run_session(to_server, from_server, &ctx, &cancel).await });
+        let task = tokio::spawn(async move {
+            run_session(to_server, from_server, &ctx, live.as_mut(), &cancel).await
+        });
         ((from_agent, to_agent), task)
+    }
+
+    /// The next message the agent sends, within 5 s.
+    async fn next_sent(from_agent: &mut fmpsc::UnboundedReceiver<Message>) -> AgentMessage {
+        let m = tokio::time::timeout(Duration::from_secs(5), from_agent.next())
+            .await
+            .expect("the agent sends within 5 s")
+            .expect("the session is open");
+        agent_msg(m)
+    }
+
+    /// (seq, index) of a step, or a panic naming what was sent instead.
+    fn step_of(m: &AgentMessage) -> (u64, u32) {
+        match m {
+            AgentMessage::Step { seq, index, .. } => (*seq, *index),
+            other => panic!("expected a step, got {other:?}"),
+        }
+    }
+
+    /// Streams `steps` cycles of `e` live (its begin first).
+    fn stream_live(tx: &mut crate::agent::live::LiveSender, e: &EpisodeUpload, steps: usize) {
+        tx.begin(e.id, e.policy_version, e.purpose);
+        for j in 0..steps {
+            tx.step(&e.states[j], e.actions[j], e.costs[j]);
+        }
+    }
+
+    #[tokio::test]
+    async fn a_live_episode_streams_its_steps_as_recorded_and_sends_only_the_rest_when_finished() {
+        let h = harness(4);
+        let e = episode(5);
+        let (mut live, rx) = crate::agent::live::channel(64);
+        let cancel = CancellationToken::new();
+        let ((mut from_agent, to_agent), task) =
+            spawn_live_session(h.ctx.clone(), Some(rx), cancel.clone());
+        from_agent.next().await.unwrap();
+        to_agent
+            .unbounded_send(server_text(&welcome(vec![], None)))
+            .unwrap();
+        // Three cycles recorded, the episode still running: begin and three steps go out.
+        stream_live(&mut live, &e, 3);
+        assert!(matches!(
+            next_sent(&mut from_agent).await,
+            AgentMessage::Begin { seq: 1, episode, policy_version: Some(1), .. } if episode == e.id
+        ));
+        for i in 0..3u32 {
+            match next_sent(&mut from_agent).await {
+                AgentMessage::Step {
+                    seq,
+                    episode,
+                    index,
+                    state,
+                    ..
+                } => {
+                    assert_eq!((seq, index, episode), (u64::from(i) + 2, i, e.id));
+                    assert_eq!(state, e.states[i as usize]);
+                }
+                other => panic!("expected a step, got {other:?}"),
+            }
+        }
+        assert!(h.ctx.outbox.is_empty().unwrap(), "nothing finished yet");
+        // The episode finishes (two more cycles, not streamed) and reaches the outbox.
+        h.ctx.outbox.put(&e).unwrap();
+        h.recorded.send_modify(|n| *n += 1);
+        assert_eq!(step_of(&next_sent(&mut from_agent).await), (5, 3));
+        assert_eq!(step_of(&next_sent(&mut from_agent).await), (6, 4));
+        assert!(matches!(
+            next_sent(&mut from_agent).await,
+            AgentMessage::End { seq: 7, episode, .. } if episode == e.id
+        ));
+        to_agent
+            .unbounded_send(server_text(&ServerMessage::Ack { seq: 7 }))
+            .unwrap();
+        assert!(h.outbox_drains().await);
+        let report = h.ctx.stats.report("a", "r", false, 0);
+        assert_eq!((report.episodes_acknowledged, report.live_steps), (1, 3));
+        cancel.cancel();
+        task.await.unwrap().unwrap();
+    }
+
+    #[tokio::test]
+    async fn a_refused_live_step_is_charged_to_its_episode_not_to_the_backlog_around_it() {
+        let h = harness(4);
+        let backlog = episode(1);
+        h.ctx.outbox.put(&backlog).unwrap();
+        let running = episode(2);
+        let (mut live, rx) = crate::agent::live::channel(64);
+        let cancel = CancellationToken::new();
+        let ((mut from_agent, to_agent), task) =
+            spawn_live_session(h.ctx.clone(), Some(rx), cancel.clone());
+        from_agent.next().await.unwrap();
+        to_agent
+            .unbounded_send(server_text(&welcome(vec![], None)))
+            .unwrap();
+        // The backlog episode: begin 1, step 2, end 3.
+        for _ in 0..3 {
+            next_sent(&mut from_agent).await;
+        }
+        // The running episode, live: begin 4, step 5, refused.
+        stream_live(&mut live, &running, 1);
+        assert!(matches!(
+            next_sent(&mut from_agent).await,
+            AgentMessage::Begin { seq: 4, .. }
+        ));
+        assert_eq!(step_of(&next_sent(&mut from_agent).await), (5, 0));
+        to_agent
+            .unbounded_send(server_text(&ServerMessage::Error {
+                seq: Some(5),
+                error: "invalid_message".into(),
+                detail: "state[0]: must be a finite number".into(),
+                field: Some("state".into()),
+            }))
+            .unwrap();
+        to_agent
+            .unbounded_send(server_text(&ServerMessage::Ack { seq: 3 }))
+            .unwrap();
+        // Finished: the step the stream carried is not sent again.
+        h.ctx.outbox.put(&running).unwrap();
+        h.recorded.send_modify(|n| *n += 1);
+        assert_eq!(step_of(&next_sent(&mut from_agent).await), (6, 1));
+        assert!(matches!(
+            next_sent(&mut from_agent).await,
+            AgentMessage::End { seq: 7, .. }
+        ));
+        to_agent
+            .unbounded_send(server_text(&ServerMessage::Ack { seq: 7 }))
+            .unwrap();
+        assert!(h.outbox_drains().await);
+        let report = h.ctx.stats.report("a", "r", false, 0);
+        assert_eq!(
+            (report.episodes_acknowledged, report.episodes_rejected),
+            (1, 1),
+            "the backlog episode is stored, the running one kept aside"
+        );
+        let rejected = std::fs::read_dir(h._dir.path().join("rejected"))
+            .unwrap()
+            .map(|f| f.unwrap().file_name().to_string_lossy().into_owned())
+            .collect::<Vec<_>>();
+        assert!(
+            rejected.iter().any(|n| n.contains(&running.id.to_string())),
+            "{rejected:?}"
+        );
+        cancel.cancel();
+        task.await.unwrap().unwrap();
+    }
+
+    #[tokio::test]
+    async fn an_episode_begun_before_the_connection_is_resumed_from_the_outbox_not_streamed() {
+        let h = harness(4);
+        let (mut live, mut rx) = crate::agent::live::channel(64);
+        // An episode whose begin went out on an earlier connection...
+        let earlier = episode(6);
+        stream_live(&mut live, &earlier, 4);
+        assert!(matches!(rx.try_recv(), Ok(LiveEvent::Begin { .. })));
+        // ... and one the server already holds open.
+        let reopened = episode(3);
+        stream_live(&mut live, &reopened, 2);
+        let cancel = CancellationToken::new();
+        let ((mut from_agent, to_agent), task) =
+            spawn_live_session(h.ctx.clone(), Some(rx), cancel.clone());
+        from_agent.next().await.unwrap();
+        let open = |e: &EpisodeUpload, committed_steps| OpenEpisode {
+            episode: e.id.to_string(),
+            committed_steps,
+            policy_version: Some(1),
+            purpose: Default::default(),
+        };
+        to_agent
+            .unbounded_send(server_text(&welcome(
+                vec![open(&earlier, 2), open(&reopened, 1)],
+                None,
+            )))
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        assert!(from_agent.try_recv().is_err(), "nothing streamed");
+        h.ctx.outbox.put(&earlier).unwrap();
+        h.recorded.send_modify(|n| *n += 1);
+        assert!(matches!(
+            next_sent(&mut from_agent).await,
+            AgentMessage::Begin { seq: 1, .. }
+        ));
+        let indices: Vec<u32> = [
+            next_sent(&mut from_agent).await,
+            next_sent(&mut from_agent).await,
+            next_sent(&mut from_agent).await,
+            next_sent(&mut from_agent).await,
+        ]
+        .iter()
+        .map(|m| step_of(m).1)
+        .collect();
+        assert_eq!(indices, vec![2, 3, 4, 5], "from the committed count");
+        assert!(matches!(
+            next_sent(&mut from_agent).await,
+            AgentMessage::End { seq: 6, .. }
+        ));
+        cancel.cancel();
+        task.await.unwrap().unwrap();
     }
 
     #[tokio::test]
