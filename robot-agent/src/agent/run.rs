@@ -1,8 +1,8 @@
 //! `robot-agent run`: the agent's lifecycle. Join the run, then loop (plan the episode from the
-//! run's deployment, take its verified policy, run it, streaming each cycle to the uplink as it
-//! is recorded, write it to the outbox) while the uplink sends the stream and the outbox, the
-//! deployment source follows the run's deployment and the policy source the versions it names;
-//! at the end, send the backlog and write the statistics.
+//! run's deployment, take its verified policy, run it (with `--stream live`, handing each cycle
+//! to the uplink as it is recorded), write it to the outbox) while the uplink sends the outbox
+//! (and the live cycles), the deployment source follows the run's deployment and the policy
+//! source the versions it names; at the end, send the backlog and write the statistics.
 
 use std::collections::HashMap;
 use std::collections::hash_map::Entry;

@@ -1,7 +1,7 @@
 //! The uplink: empties the outbox into the server, over the WebSocket when it is available and
 //! by whole-episode HTTP uploads when it is not, retrying with backoff and jitter while the
-//! server is down. While connected over the WebSocket it also streams the running episode's
-//! steps as the control loop records them ([`super::live`]).
+//! server is down. With `--stream live`, while connected over the WebSocket it also streams the
+//! running episode's steps as the control loop records them ([`super::live`]).
 
 use std::time::Duration;
 
