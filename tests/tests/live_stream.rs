@@ -12,126 +12,77 @@
 //! Quiet unless `TEST_LOG=1`; the logs are in the temporary directory printed on failure.
 
 use std::collections::BTreeSet;
-use std::net::SocketAddr;
-use std::path::PathBuf;
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use futures::{SinkExt, StreamExt};
 use qbatch_core::wire::{AgentMessage, ServerMessage, WS_PROTOCOL};
 use qbatch_e2e::fault_proxy::{FaultConfig, FaultProxy};
-use qbatch_e2e::{ChildGuard, build_binaries, free_port, wait_healthy};
-use serde_json::{Value, json};
+use qbatch_e2e::{AgentProcess, Api, Server, ServerOptions};
+use serde_json::json;
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
-const ADMIN: &str = "qbatch_admin_e2e_live";
 /// Cycles of a rotation episode.
 const ROTATE_STEPS: usize = 70;
 
-/// A server on a fresh database, an HTTP client of it and a run to stream into.
+/// A server on a fresh database, a client of its API and a run to stream into.
 struct Setup {
-    _dir: tempfile::TempDir,
-    root: PathBuf,
-    profile: PathBuf,
-    addr: SocketAddr,
-    _server: ChildGuard,
-    http: reqwest::Client,
+    server: Server,
+    api: Api,
     run: String,
     token: String,
 }
 
 impl Setup {
     async fn start() -> Self {
-        let profile = build_binaries(&["server", "robot-agent"]);
-        let dir = tempfile::tempdir().expect("a temp dir");
-        let root = dir.path().to_path_buf();
-        let addr = SocketAddr::from(([127, 0, 0, 1], free_port()));
-        let mut cmd = Command::new(profile.join("qbatch-server"));
-        cmd.arg("--db")
-            .arg(root.join("server.sqlite"))
-            .arg("--bind")
-            .arg(addr.to_string())
-            .arg("--admin-token")
-            .arg(ADMIN);
-        let server = ChildGuard::spawn("qbatch-server", &mut cmd, Some(&root.join("server.log")));
-        wait_healthy(addr, Duration::from_secs(60));
-        let http = reqwest::Client::new();
+        let server = Server::start(ServerOptions::default());
+        let api = server.api();
         // No phase within the test: the trainer stays out of the way of the timing.
-        let created: Value = http
-            .post(format!("http://{addr}/api/runs"))
-            .bearer_auth(ADMIN)
-            .json(&json!({"task": "rotate", "seed": 4, "episodes_per_phase": 50}))
-            .send()
-            .await
-            .expect("POST /api/runs")
-            .json()
-            .await
-            .expect("a JSON answer");
+        let (run, token) = api
+            .create_run(json!({"task": "rotate", "seed": 4, "episodes_per_phase": 50}))
+            .await;
         Self {
-            _dir: dir,
-            root,
-            profile,
-            addr,
-            _server: server,
-            http,
-            run: created["id"].as_str().expect("a run id").into(),
-            token: created["agent_token"].as_str().expect("a token").into(),
+            server,
+            api,
+            run,
+            token,
         }
     }
 
-    /// A real-time agent named `agent-1` recording `episodes` episodes through `base`.
-    fn agent(&self, base: &str, episodes: u32) -> ChildGuard {
-        let mut cmd = Command::new(self.profile.join("robot-agent"));
-        cmd.arg("run")
-            .arg("--server")
-            .arg(base)
-            .arg("--run")
-            .arg(&self.run)
-            .arg("--data-dir")
-            .arg(self.agent_dir())
-            .arg("--name")
-            .arg("agent-1")
-            .arg("--stats")
-            .arg(self.root.join("agent-stats.json"))
-            .arg("--seed")
-            .arg("1")
-            .arg("--realtime")
-            .arg("--stream")
-            .arg("live")
-            .arg("--episodes")
-            .arg(episodes.to_string())
-            .arg("--episodes-per-version")
-            .arg("0")
-            .env("QBATCH_AGENT_TOKEN", &self.token)
-            .env("RUST_LOG", "info");
-        ChildGuard::spawn("robot-agent", &mut cmd, Some(&self.root.join("agent.log")))
+    /// Where the logs are, for failure messages.
+    fn logs(&self) -> String {
+        self.server.dir.path().display().to_string()
     }
 
-    fn agent_dir(&self) -> PathBuf {
-        self.root.join("agent")
-    }
-
-    /// The ids the agent wrote to its outbox, in order (`recorded.log`).
-    fn recorded(&self) -> Vec<String> {
-        std::fs::read_to_string(self.agent_dir().join("recorded.log"))
-            .unwrap_or_default()
-            .lines()
-            .map(str::to_string)
-            .collect()
-    }
-
-    fn stats(&self) -> Value {
-        let path = self.root.join("agent-stats.json");
-        let text = std::fs::read_to_string(&path)
-            .unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
-        serde_json::from_str(&text).expect("statistics are JSON")
+    /// A real-time agent named `agent-1` streaming `episodes` episodes live through `base`.
+    fn agent(&self, base: &str, episodes: u32) -> AgentProcess {
+        let episodes = episodes.to_string();
+        let mut agent = AgentProcess::new(
+            self.server.dir.path(),
+            "agent-1",
+            base,
+            &self.run,
+            &self.token,
+            &[
+                "--seed",
+                "1",
+                "--realtime",
+                "--stream",
+                "live",
+                "--episodes",
+                &episodes,
+                "--episodes-per-version",
+                "0",
+            ],
+        );
+        agent.start(&[]);
+        agent
     }
 
     /// The agent's episodes the server holds open, with their committed steps: the
     /// `welcome` of a session under the agent's name, straight to the server.
     async fn open_episodes(&self) -> Vec<(String, u32)> {
-        let url = format!("ws://{}/api/runs/{}/ws", self.addr, self.run);
+        let url = format!("ws://{}/api/runs/{}/ws", self.server.addr, self.run);
         let mut request = url.into_client_request().expect("a WebSocket request");
         request.headers_mut().insert(
             "authorization",
@@ -167,11 +118,11 @@ impl Setup {
     /// Polls until the server holds committed steps of an episode the agent has not finished
     /// (checked in that order, so the steps were there before the episode was recorded);
     /// returns that episode's id and committed steps.
-    async fn running_episode_on_the_server(&self, agent: &mut ChildGuard) -> (String, u32) {
+    async fn running_episode_on_the_server(&self, agent: &mut AgentProcess) -> (String, u32) {
         let deadline = Instant::now() + Duration::from_secs(30);
         loop {
             let open = self.open_episodes().await;
-            let recorded = self.recorded();
+            let recorded = agent.recorded_ids();
             if let Some((id, steps)) = open
                 .into_iter()
                 .find(|(id, steps)| *steps > 0 && !recorded.contains(id))
@@ -181,61 +132,33 @@ impl Setup {
             assert!(
                 Instant::now() < deadline && agent.is_running(),
                 "the server never held steps of a running episode (logs in {})",
-                self.root.display()
+                self.logs()
             );
             tokio::time::sleep(Duration::from_millis(200)).await;
         }
     }
 
-    async fn stored_ids(&self) -> Vec<String> {
-        let v: Value = self
-            .http
-            .get(format!(
-                "http://{}/api/runs/{}/episodes?limit=1000",
-                self.addr, self.run
-            ))
-            .send()
-            .await
-            .expect("GET episodes")
-            .json()
-            .await
-            .expect("a JSON answer");
-        v["episodes"]
-            .as_array()
-            .expect("an episode list")
-            .iter()
-            .map(|e| e["id"].as_str().expect("an id").to_string())
-            .collect()
-    }
-
     async fn stored_steps(&self, id: &str) -> usize {
-        let v: Value = self
-            .http
-            .get(format!(
-                "http://{}/api/runs/{}/episodes/{id}",
-                self.addr, self.run
-            ))
-            .send()
-            .await
-            .expect("GET an episode")
-            .json()
-            .await
-            .expect("a JSON answer");
-        v["actions"].as_array().map_or(0, Vec::len)
+        let e = self
+            .api
+            .get_json(&format!("/api/runs/{}/episodes/{id}", self.run))
+            .await;
+        e["actions"].as_array().map_or(0, Vec::len)
     }
 
     /// Waits for the agent to finish, then checks that the server stores exactly what it
     /// recorded, each episode once and whole.
-    async fn finishes_and_everything_is_stored(&self, agent: &mut ChildGuard, episodes: usize) {
-        let status = agent.wait_timeout(Duration::from_secs(60));
-        assert!(
-            status.is_some_and(|s| s.success()),
-            "the agent did not finish: {status:?} (logs in {})",
-            self.root.display()
+    async fn finishes_and_everything_is_stored(&self, agent: &mut AgentProcess, episodes: usize) {
+        let status = agent.wait_exit(Duration::from_secs(60));
+        assert_eq!(
+            status,
+            Some(true),
+            "the agent did not finish (logs in {})",
+            self.logs()
         );
-        let recorded = self.recorded();
+        let recorded = agent.recorded_ids();
         assert_eq!(recorded.len(), episodes, "{recorded:?}");
-        let stored = self.stored_ids().await;
+        let stored = self.api.episode_ids(&self.run).await;
         let stored_set: BTreeSet<&String> = stored.iter().collect();
         assert_eq!(stored.len(), stored_set.len(), "no episode is stored twice");
         assert_eq!(
@@ -246,28 +169,27 @@ impl Setup {
         for id in &recorded {
             assert_eq!(self.stored_steps(id).await, ROTATE_STEPS, "episode {id}");
         }
-        let s = self.stats();
+        let s = agent.read_stats();
         assert_eq!(s["outbox_pending"], 0, "{s}");
         assert_eq!(s["episodes_rejected"], 0, "{s}");
         assert!(s["live_steps"].as_u64().unwrap_or(0) > 0, "{s}");
     }
 }
 
-fn base(addr: SocketAddr) -> String {
-    format!("http://{addr}")
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_server_holds_a_running_episodes_first_steps_before_the_agent_finishes_it() {
     let setup = Setup::start().await;
-    let mut agent = setup.agent(&base(setup.addr), 2);
+    let mut agent = setup.agent(&setup.server.base(), 2);
     let (id, steps) = setup.running_episode_on_the_server(&mut agent).await;
     assert!(
         (steps as usize) < ROTATE_STEPS,
         "{id}: {steps} steps open while it runs"
     );
     setup.finishes_and_everything_is_stored(&mut agent, 2).await;
-    assert!(setup.recorded().contains(&id), "{id} was recorded after");
+    assert!(
+        agent.recorded_ids().contains(&id),
+        "{id} was recorded after"
+    );
     assert!(
         setup.open_episodes().await.is_empty(),
         "no episode is left open"
@@ -278,7 +200,7 @@ async fn the_server_holds_a_running_episodes_first_steps_before_the_agent_finish
 async fn a_link_dropped_mid_episode_loses_nothing() {
     let setup = Setup::start().await;
     let proxy = FaultProxy::start(
-        setup.addr,
+        setup.server.addr,
         FaultConfig {
             reset_probability: 1.0,
             reset_after_ms: 1200..1500,
@@ -304,7 +226,7 @@ async fn a_link_dropped_mid_episode_loses_nothing() {
     }
     proxy.set_faults(false);
     setup.finishes_and_everything_is_stored(&mut agent, 3).await;
-    let s = setup.stats();
+    let s = agent.read_stats();
     assert!(
         s["ws_sessions"].as_u64().unwrap_or(0) >= 2,
         "reconnected: {s}"
