@@ -314,11 +314,6 @@ pub fn spawn(uplink: Uplink) -> UplinkHandle {
     UplinkHandle { cancel, task }
 }
 
-/// Shared outbox counters for the drain: how many episodes still wait.
-pub fn waiting(ctx: &SessionContext) -> u64 {
-    ctx.outbox.len().map(|n| n as u64).unwrap_or(u64::MAX)
-}
-
 /// The protocol's small read buffer, not tungstenite's default (the connection also turns
 /// Nagle's delay off for the small steps).
 fn socket_config() -> tungstenite::protocol::WebSocketConfig {
