@@ -69,6 +69,16 @@ pub enum AgentMessage {
         #[serde(default)]
         trace: Option<Vec<Vec<f32>>>,
     },
+    /// An open episode that will never end: the recorder that ran it stopped before its end
+    /// (an agent that crashed mid-episode sends this for its open episodes that are not in
+    /// its outbox). The server drops its streamed steps; an episode that is not open is
+    /// acknowledged as it is.
+    Abandon {
+        /// Per-connection sequence number.
+        seq: u64,
+        /// The episode.
+        episode: Uuid,
+    },
 }
 
 /// An episode left open by this agent, with its committed step count (from the database).

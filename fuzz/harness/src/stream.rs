@@ -81,7 +81,9 @@ pub fn ws_stream(data: &[u8]) -> Verdict {
 
 fn check_round_trip(msg: &AgentMessage) {
     let finite = match msg {
-        AgentMessage::Hello { .. } | AgentMessage::Begin { .. } => true,
+        AgentMessage::Hello { .. } | AgentMessage::Begin { .. } | AgentMessage::Abandon { .. } => {
+            true
+        }
         AgentMessage::Step { state, cost, .. } => all_finite(state) && cost.is_finite(),
         AgentMessage::End {
             final_state, trace, ..
@@ -127,7 +129,7 @@ impl<'a> Connection<'a> {
                 return;
             }
             _ if self.agent.is_none() => return,
-            AgentMessage::Begin { seq, .. } => *seq,
+            AgentMessage::Begin { seq, .. } | AgentMessage::Abandon { seq, .. } => *seq,
             AgentMessage::Step {
                 seq,
                 episode,
@@ -189,6 +191,10 @@ impl<'a> Connection<'a> {
     fn store(&mut self, msg: AgentMessage) -> bool {
         match msg {
             AgentMessage::Hello { .. } => false,
+            AgentMessage::Abandon { episode, .. } => {
+                self.open.remove(&episode);
+                true
+            }
             AgentMessage::Begin {
                 episode,
                 policy_version,

@@ -55,10 +55,9 @@ pub struct RunArgs {
     #[arg(long, value_enum, default_value = "auto")]
     pub transport: Transport,
     /// What the WebSocket streams while an episode runs (HTTP always uploads whole episodes).
-    /// `episodes` is the default while the server keeps the streamed prefix of an episode whose
-    /// agent crashed before its end as an open episode for good (nothing in the protocol lets
-    /// an agent drop it).
-    #[arg(long, value_enum, default_value = "episodes")]
+    /// An episode whose recorder stopped before its end (a crash) is abandoned on the server
+    /// by the next session: its steps are in no outbox.
+    #[arg(long, value_enum, default_value = "live")]
     pub stream: Stream,
     /// How often to ask for a newer policy and for the run's deployment besides the
     /// WebSocket's pushes, in seconds.
@@ -93,7 +92,7 @@ impl RunArgs {
             episodes_per_version: None,
             stats: None,
             transport: Transport::Auto,
-            stream: Stream::Episodes,
+            stream: Stream::Live,
             poll_interval: 2.0,
             drain_timeout: 30.0,
             seed: None,

@@ -221,6 +221,7 @@ pub async fn run(
         deployments: deployment_tx,
         recorded: recorded_rx,
         window: WS_WINDOW,
+        begun_live: Arc::default(),
     };
     let uplink = uplink::spawn(Uplink::new(
         client,

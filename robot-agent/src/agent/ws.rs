@@ -20,7 +20,7 @@
 //! reconnects after a backoff.
 
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use futures::{Sink, SinkExt, Stream, StreamExt};
@@ -55,6 +55,9 @@ pub struct SessionContext {
     pub recorded: watch::Receiver<u64>,
     /// Most episodes sent and not yet acknowledged.
     pub window: usize,
+    /// Episodes this process began streaming live, until their end is answered: open on the
+    /// server, they are not abandoned although their outbox entry may not exist yet.
+    pub begun_live: Arc<Mutex<HashSet<Uuid>>>,
 }
 
 /// Why a session ended.
@@ -198,6 +201,7 @@ where
     let committed = greet(&mut sink, &mut stream, ctx).await?;
     ctx.stats.ws_session();
     let mut out = Outgoing::new(sink, ctx, committed);
+    out.abandon_orphans().await?;
     let mut recorded = ctx.recorded.clone();
     let mut more = true;
     loop {
@@ -345,6 +349,7 @@ where
                 })
                 .await?;
                 self.live.insert(episode, Live::default());
+                self.begun_live().insert(episode);
             }
             LiveEvent::Step {
                 episode,
@@ -511,6 +516,39 @@ where
     fn forget(&mut self, id: Uuid) {
         self.sent.remove(&id);
         self.owners.retain(|_, owner| *owner != id);
+        self.begun_live().remove(&id);
+    }
+
+    fn begun_live(&self) -> std::sync::MutexGuard<'_, HashSet<Uuid>> {
+        self.ctx
+            .begun_live
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Abandons this agent's open episodes that nothing here will finish: neither in the
+    /// outbox nor begun live by this process. A recorder that stopped mid-episode (a crash, a
+    /// power cut) left them; their steps are not kept anywhere else.
+    async fn abandon_orphans(&mut self) -> Result<(), SessionError> {
+        let kept: HashSet<Uuid> = self.ctx.outbox.pending()?.iter().map(|e| e.id).collect();
+        let orphans: Vec<Uuid> = {
+            let begun = self.begun_live();
+            self.committed
+                .keys()
+                .filter(|id| !kept.contains(id) && !begun.contains(id))
+                .copied()
+                .collect()
+        };
+        for &episode in &orphans {
+            tracing::warn!(%episode, "abandoning an open episode this agent cannot finish");
+            self.committed.remove(&episode);
+            self.feed(episode, |seq| AgentMessage::Abandon { seq, episode })
+                .await?;
+        }
+        if !orphans.is_empty() {
+            self.flush().await?;
+        }
+        Ok(())
     }
 }
 
@@ -549,6 +587,7 @@ mod tests {
         let (rec_tx, rec_rx) = watch::channel(0);
         Harness {
             ctx: SessionContext {
+                begun_live: Arc::default(),
                 outbox: Arc::new(outbox),
                 agent: "robot-1".into(),
                 stats: Arc::new(AgentStats::default()),
@@ -778,6 +817,13 @@ mod tests {
         // ... and one the server already holds open.
         let reopened = episode(3);
         stream_live(&mut live, &reopened, 2);
+        // Both were begun live by this process (on that earlier connection), so they are not
+        // abandoned.
+        h.ctx
+            .begun_live
+            .lock()
+            .unwrap()
+            .extend([earlier.id, reopened.id]);
         let cancel = CancellationToken::new();
         let ((mut from_agent, to_agent), task) =
             spawn_live_session(h.ctx.clone(), Some(rx), cancel.clone());
@@ -877,6 +923,56 @@ mod tests {
         assert_eq!(h.ctx.stats.counts().1, 1);
         cancel.cancel();
         assert!(task.await.unwrap().is_ok());
+    }
+
+    #[tokio::test]
+    async fn open_episodes_no_outbox_or_live_recording_will_finish_are_abandoned() {
+        let h = harness(4);
+        let kept = episode(3);
+        h.ctx.outbox.put(&kept).unwrap();
+        let orphan = Uuid::new_v4();
+        let recording = Uuid::new_v4();
+        h.ctx.begun_live.lock().unwrap().insert(recording);
+        let open = |id: Uuid| OpenEpisode {
+            episode: id.to_string(),
+            committed_steps: 2,
+            policy_version: None,
+            purpose: Default::default(),
+        };
+        let cancel = CancellationToken::new();
+        let ((mut from_agent, to_agent), task) = spawn_session(h.ctx.clone(), cancel.clone());
+        from_agent.next().await.unwrap();
+        to_agent
+            .unbounded_send(server_text(&welcome(
+                vec![open(kept.id), open(orphan), open(recording)],
+                None,
+            )))
+            .unwrap();
+        // Every abandon goes before anything else, so the begin at seq 2 shows the orphan was
+        // the only one: the outbox episode resumes at its committed step, the episode being
+        // recorded live is left alone.
+        assert_eq!(
+            next_sent(&mut from_agent).await,
+            AgentMessage::Abandon {
+                seq: 1,
+                episode: orphan
+            }
+        );
+        assert!(matches!(
+            next_sent(&mut from_agent).await,
+            AgentMessage::Begin { seq: 2, episode, .. } if episode == kept.id
+        ));
+        assert_eq!(step_of(&next_sent(&mut from_agent).await), (3, 2));
+        assert!(matches!(
+            next_sent(&mut from_agent).await,
+            AgentMessage::End { seq: 4, episode, .. } if episode == kept.id
+        ));
+        to_agent
+            .unbounded_send(server_text(&ServerMessage::Ack { seq: 4 }))
+            .unwrap();
+        assert!(h.outbox_drains().await);
+        cancel.cancel();
+        task.await.unwrap().unwrap();
     }
 
     #[tokio::test]

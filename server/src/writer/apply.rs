@@ -9,7 +9,7 @@ use super::deploy::deploy;
 use super::error::db_err;
 use super::group::{Answers, Outcome};
 use super::store::{create_run, publish, store_episodes};
-use super::stream::{OpenEpisodes, append_steps, begin, end_episode};
+use super::stream::{OpenEpisodes, abandon, append_steps, begin, end_episode};
 use crate::db::tx::Savepoint;
 use crate::db::{deployments, runs};
 use crate::hub::{Hub, ServerEvent};
@@ -141,6 +141,10 @@ async fn run(
                 fx.push(Effect::RunChanged(end.run_id.clone()));
                 fx.push(Effect::WakeTrainer(end.run_id.clone()));
             }
+            answer(answers, r, res)
+        }
+        Command::Abandon(run_id, episode_id, r) => {
+            let res = abandon(conn, open, &run_id, &episode_id).await;
             answer(answers, r, res)
         }
         Command::Publish(p, r) => {

@@ -114,6 +114,8 @@ pub(super) enum Command {
     Step(StepWrite, Reply<StepOutcome>),
     /// Close a streamed episode into a stored one.
     End(EndWrite, Reply<EpisodeStatus>),
+    /// Drop a streamed episode that will never end (run id, episode id).
+    Abandon(String, String, Reply<()>),
     /// Record an iteration and publish its policy.
     Publish(Box<Publication>, Reply<MetricEntry>),
     /// Set a run's trainer state, with a detail for `error`.
@@ -146,6 +148,7 @@ impl Command {
             Self::Begin { reply, .. } => refuse(reply, e),
             Self::Step(_, r) => refuse(r, e),
             Self::End(_, r) => refuse(r, e),
+            Self::Abandon(_, _, r) => refuse(r, e),
             Self::Publish(_, r) => refuse(r, e),
             Self::TrainerState { reply, .. } => refuse(reply, e),
             Self::SetToken(_, _, r) => refuse(r, e),

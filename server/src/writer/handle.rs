@@ -153,6 +153,16 @@ impl Writer {
         self.queue(|r| Command::End(end, r)).await
     }
 
+    /// Queues dropping a streamed episode of the run that will never end.
+    pub async fn abandon(
+        &self,
+        run_id: String,
+        episode_id: String,
+    ) -> Result<Pending<()>, WriteError> {
+        self.queue(|r| Command::Abandon(run_id, episode_id, r))
+            .await
+    }
+
     /// Records an iteration and publishes its policy.
     pub async fn publish(&self, p: Publication) -> Result<MetricEntry, WriteError> {
         self.request(|r| Command::Publish(Box::new(p), r)).await

@@ -382,6 +382,31 @@ async fn check_step(
     Ok(Verdict::Insert)
 }
 
+/// Drops a streamed episode of `run_id` that will never end, with its steps; nothing to do
+/// when it is not open (stored, dropped before, or never begun).
+pub(super) async fn abandon(
+    conn: &mut SqliteConnection,
+    open: &mut OpenEpisodes,
+    run_id: &str,
+    episode_id: &str,
+) -> Result<(), WriteError> {
+    let Some(found) = episodes::open_find(&mut *conn, episode_id)
+        .await
+        .map_err(db_err)?
+    else {
+        open.take(episode_id);
+        return Ok(());
+    };
+    if found.run_id != run_id {
+        return Err(open_elsewhere());
+    }
+    episodes::open_delete(conn, episode_id)
+        .await
+        .map_err(db_err)?;
+    open.take(episode_id);
+    Ok(())
+}
+
 /// Closes a streamed episode into a stored one (or answers the stored one for a resend).
 pub(super) async fn end_episode(
     conn: &mut SqliteConnection,

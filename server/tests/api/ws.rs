@@ -488,3 +488,88 @@ async fn a_streamed_episode_keeps_the_purpose_given_at_begin() {
     let stored = json_of(app.episode(&run.id, id).await, 200).await;
     assert_eq!(stored["purpose"], "baseline");
 }
+
+#[tokio::test]
+async fn an_abandoned_episode_is_dropped_with_its_steps_and_can_be_begun_afresh() {
+    let app = TestApp::spawn().await;
+    let run = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100}))
+        .await;
+    let other = app
+        .new_run(&json!({"task": "rotate", "episodes_per_phase": 100}))
+        .await;
+    let e = episode(8, 8);
+    let id = e["id"].as_str().unwrap().to_string();
+
+    let mut s = connect(&app, &run.id, Some(&run.token), None)
+        .await
+        .unwrap();
+    hello(&mut s, "robot-1").await;
+    send(&mut s, json!({"type": "begin", "seq": 1, "episode": id})).await;
+    for j in 0..3 {
+        send(&mut s, step(2 + j as u64, &id, j, &e)).await;
+    }
+    wait_ack(&mut s, 4).await;
+    drop(s);
+
+    // The restarted agent finds the episode open and abandons it.
+    let mut s = connect(&app, &run.id, Some(&run.token), None)
+        .await
+        .unwrap();
+    let w = hello(&mut s, "robot-1").await;
+    assert_eq!(w["open_episodes"][0]["committed_steps"], 3, "{w}");
+    send(&mut s, json!({"type": "abandon", "seq": 1, "episode": id})).await;
+    wait_ack(&mut s, 1).await;
+    // Abandoning what is not open (any more, or ever) is acknowledged as it is.
+    send(&mut s, json!({"type": "abandon", "seq": 2, "episode": id})).await;
+    let unknown = "5b0f4a3e-0000-4000-8000-000000000001";
+    send(
+        &mut s,
+        json!({"type": "abandon", "seq": 3, "episode": unknown}),
+    )
+    .await;
+    wait_ack(&mut s, 3).await;
+    drop(s);
+
+    let mut s = connect(&app, &run.id, Some(&run.token), None)
+        .await
+        .unwrap();
+    let w = hello(&mut s, "robot-1").await;
+    assert_eq!(w["open_episodes"], json!([]), "nothing is left open: {w}");
+    let summary = app.run(&run.id).await;
+    assert_eq!(summary["episodes"], 0, "nothing was stored");
+    // Begun again, the same id starts from step 0 and is stored whole.
+    send(&mut s, json!({"type": "begin", "seq": 1, "episode": id})).await;
+    for j in 0..8 {
+        send(&mut s, step(2 + j as u64, &id, j, &e)).await;
+    }
+    send(
+        &mut s,
+        json!({"type": "end", "seq": 10, "episode": id, "final_state": e["states"][8],
+               "terminal": e["terminal"]}),
+    )
+    .await;
+    wait_ack(&mut s, 10).await;
+    assert_eq!(app.run(&run.id).await["episodes"], 1);
+    drop(s);
+
+    // An episode open in another run is not this run's to abandon.
+    let f = episode(4, 9);
+    let fid = f["id"].as_str().unwrap().to_string();
+    let mut t = connect(&app, &other.id, Some(&other.token), None)
+        .await
+        .unwrap();
+    hello(&mut t, "robot-2").await;
+    send(&mut t, json!({"type": "begin", "seq": 1, "episode": fid})).await;
+    wait_ack(&mut t, 1).await;
+    let mut s = connect(&app, &run.id, Some(&run.token), None)
+        .await
+        .unwrap();
+    hello(&mut s, "robot-1").await;
+    send(&mut s, json!({"type": "abandon", "seq": 1, "episode": fid})).await;
+    let refused = recv(&mut s).await;
+    assert_eq!(refused["type"], "error", "{refused}");
+    assert_eq!(refused["error"], "conflict", "{refused}");
+    assert_eq!(refused["seq"], 1, "{refused}");
+    drop(t);
+}

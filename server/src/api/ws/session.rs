@@ -222,6 +222,7 @@ impl Session {
                 };
                 self.end(conn, seq, episode, end).await
             }
+            AgentMessage::Abandon { seq, episode } => self.abandon(conn, seq, episode).await,
         };
         match queued {
             Ok(ack) => {
@@ -317,6 +318,17 @@ impl Session {
             }
             writer.end(end).await?.await
         }))
+    }
+
+    /// `abandon`: the writer drops the open episode and its steps.
+    async fn abandon(&self, conn: &mut Connection, seq: u64, episode: Uuid) -> Queued {
+        accept_seq(conn, seq)?;
+        let answer = self
+            .writer
+            .abandon(self.run_id.clone(), episode.to_string())
+            .await
+            .map_err(|e| Box::new(write_error(seq, e)))?;
+        Ok(acked(seq, answer))
     }
 
     /// Pushes a policy or deployment change of this run to a welcomed agent; false if the
