@@ -26,7 +26,7 @@ impl TrainerFaults {
     pub fn new(failpoints: Failpoints) -> Self {
         Self {
             failpoints,
-            fits_started: AtomicU64::new(0),
+            ..Self::default()
         }
     }
 

@@ -205,14 +205,17 @@ impl Trainer {
         }
 
         let publication = publish::publication(&iteration, &fitted)?;
-        let version = publication.metric.policy_version;
-        let published = publication.policy.is_some();
+        // The version, when the publication holds a policy (a diverged one keeps the last).
+        let published = publication
+            .policy
+            .as_ref()
+            .and(publication.metric.policy_version);
         h.writer
             .publish(publication)
             .await
             .map_err(|e| anyhow!("recording iteration {}: {e}", iteration.number))?;
         let iteration = iteration.number;
-        match version.filter(|_| published) {
+        match published {
             Some(version) => {
                 tracing::info!(run = %run_id, iteration, version, fit_seconds = fitted.seconds, "policy published");
                 Ok(Step::Published { iteration, version })

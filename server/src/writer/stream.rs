@@ -390,11 +390,12 @@ pub(super) async fn abandon(
     run_id: &str,
     episode_id: &str,
 ) -> Result<(), WriteError> {
+    // Forgetting is always safe: what is kept is read again from the tables when needed.
+    open.take(episode_id);
     let Some(found) = episodes::open_find(&mut *conn, episode_id)
         .await
         .map_err(db_err)?
     else {
-        open.take(episode_id);
         return Ok(());
     };
     if found.run_id != run_id {
@@ -402,9 +403,7 @@ pub(super) async fn abandon(
     }
     episodes::open_delete(conn, episode_id)
         .await
-        .map_err(db_err)?;
-    open.take(episode_id);
-    Ok(())
+        .map_err(db_err)
 }
 
 /// Closes a streamed episode into a stored one (or answers the stored one for a resend).
