@@ -227,8 +227,8 @@ async fn write(
         token_digest: [0; 32],
         deployment: Default::default(),
     };
-    runs::insert(&mut store.writer, &run).await?;
-    let mut tx = store.writer.begin().await?;
+    runs::insert(&mut store.writer.conn, &run).await?;
+    let mut tx = store.writer.conn.begin().await?;
     for (index, episode) in stored.iter().enumerate() {
         let mut digest = [0u8; 32];
         digest[..8].copy_from_slice(&(index as u64).to_le_bytes());

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::Context;
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use crate::load::Shape;
 
@@ -41,7 +41,7 @@ pub async fn insert(
 ) -> anyhow::Result<RawFigure> {
     let rows_per_commit = rows_per_commit.max(1);
     let mut store = server::db::open(path, None).await?;
-    let conn = &mut store.writer;
+    let conn = &mut store.writer.conn;
     let spec = crate::data::dribble_spec();
     let run = server::db::runs::NewRun {
         id: uuid::Uuid::new_v4().to_string(),
@@ -84,9 +84,9 @@ pub async fn insert(
             .bind(&states[..])
             .bind(&actions[..])
             .bind(&costs[..])
-            .bind(false)
+            .bind(0i64)
             .bind(None::<i64>)
-            .bind(None::<bool>)
+            .bind(None::<i64>)
             .bind(None::<String>)
             .bind(shape.steps as f64 * 0.01)
             .execute(&mut *conn)
@@ -99,7 +99,7 @@ pub async fn insert(
         commit_seconds += commit.elapsed().as_secs_f64();
     }
     let seconds = began.elapsed().as_secs_f64();
-    server::db::close(store.writer).await;
+    store.writer.close().await;
     store.readers.close().await;
     Ok(RawFigure {
         rows,
@@ -109,7 +109,7 @@ pub async fn insert(
     })
 }
 
-async fn exec(conn: &mut SqliteConnection, sql: &str) -> anyhow::Result<()> {
+async fn exec(conn: &mut AnyConnection, sql: &str) -> anyhow::Result<()> {
     sqlx::query(sql)
         .execute(conn)
         .await

@@ -8,7 +8,7 @@ use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use sqlx::SqlitePool;
+use sqlx::AnyPool;
 use tokio::sync::{Notify, broadcast};
 use tokio_util::sync::CancellationToken;
 
@@ -131,7 +131,7 @@ impl Hub {
     }
 
     /// Sends the summaries of dirty runs every [`RUN_EVENT_PERIOD`] until cancelled.
-    pub async fn send_run_summaries(self, readers: SqlitePool, cancel: CancellationToken) {
+    pub async fn send_run_summaries(self, readers: AnyPool, cancel: CancellationToken) {
         let mut tick = tokio::time::interval(RUN_EVENT_PERIOD);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         loop {

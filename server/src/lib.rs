@@ -60,9 +60,10 @@ impl Application {
         }
         let store = db::open(&settings.database, settings.max_db_pages).await?;
         tracing::info!(
-            sqlite = %store.sqlite_version,
-            database = %settings.database.display(),
-            "store open (WAL, synchronous=FULL)"
+            engine = store.engine.name(),
+            version = %store.version,
+            database = %settings.database,
+            "store open"
         );
         let listener = match TcpListener::bind(settings.bind).await {
             Ok(listener) => listener,
@@ -83,13 +84,14 @@ impl Application {
         );
         let handles = state::Handles {
             readers: store.readers,
+            engine: store.engine,
             writer,
             hub,
             cancel: CancellationToken::new(),
             tracker: TaskTracker::new(),
         };
         let trainer = trainer::Trainer::new(handles.clone(), (&settings).into());
-        let state = AppState::new(handles, settings, trainer, store.sqlite_version.into());
+        let state = AppState::new(handles, settings, trainer, store.version.into());
         for id in db::runs::ids(&state.readers).await? {
             state.trainer.start_job(&id);
             state.hub.review(&id);
@@ -131,9 +133,9 @@ impl Application {
         self.state.writer.clone()
     }
 
-    /// The bundled SQLite version.
-    pub fn sqlite_version(&self) -> &str {
-        &self.state.sqlite_version
+    /// The database engine's version.
+    pub fn database_version(&self) -> &str {
+        &self.state.database_version
     }
 
     /// Serves until `shutdown` completes; then stops the trainer jobs and WebSocket sessions,

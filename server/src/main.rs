@@ -11,9 +11,10 @@ use server::{Application, Settings};
 #[derive(Debug, Parser)]
 #[command(version, about)]
 struct Args {
-    /// The SQLite database file (created when missing).
+    /// The database: an SQLite file (created when missing; `sqlite://FILE` also works) or a
+    /// PostgreSQL URL (`postgres://USER@HOST:PORT/DB`), which several instances can share.
     #[arg(long, env = "QBATCH_DB", default_value = "./qbatch.sqlite")]
-    db: PathBuf,
+    db: String,
     /// The address to listen on.
     #[arg(long, env = "QBATCH_BIND", default_value = "127.0.0.1:8080")]
     bind: SocketAddr,
@@ -85,7 +86,7 @@ async fn serve() -> anyhow::Result<()> {
             anyhow::bail!("{flag} must be a finite number of at least {min}, got {value}");
         }
     }
-    let mut settings = Settings::for_database(args.db);
+    let mut settings = Settings::for_database(server::db::Target::parse(&args.db));
     settings.bind = args.bind;
     settings.admin_token = admin_token;
     settings.web_dir = args.web_dir;

@@ -8,8 +8,8 @@ use std::time::Duration;
 /// Everything [`crate::Application::build`] needs.
 #[derive(Clone, Debug)]
 pub struct Settings {
-    /// The SQLite database file (created when missing).
-    pub database: PathBuf,
+    /// The database: an SQLite file (created when missing) or a PostgreSQL URL.
+    pub database: crate::db::Target,
     /// The address to listen on; port 0 picks a free port.
     pub bind: SocketAddr,
     /// The admin token (creating runs). Kept only as a digest once the server is built.
@@ -196,7 +196,7 @@ impl Default for Limits {
 
 impl Settings {
     /// Defaults for a database file, on loopback port 0: what tests start from.
-    pub fn for_database(database: impl Into<PathBuf>) -> Self {
+    pub fn for_database(database: impl Into<crate::db::Target>) -> Self {
         Self {
             database: database.into(),
             bind: SocketAddr::from(([127, 0, 0, 1], 0)),

@@ -5,12 +5,13 @@ use std::sync::{Arc, RwLock};
 
 use axum::http::HeaderMap;
 use qbatch_core::TaskSpec;
-use sqlx::SqlitePool;
+use sqlx::AnyPool;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
 use crate::auth::{self, RateLimiter};
 use crate::db;
+use crate::db::Engine;
 use crate::error::ApiError;
 use crate::hub::Hub;
 use crate::settings::Settings;
@@ -21,7 +22,7 @@ use crate::writer::Writer;
 #[derive(Clone)]
 pub struct AppState {
     /// Read-only connections.
-    pub readers: SqlitePool,
+    pub readers: AnyPool,
     /// The group-commit writer.
     pub writer: Writer,
     /// Events for the dashboard and agents.
@@ -38,8 +39,10 @@ pub struct AppState {
     pub cancel: CancellationToken,
     /// Long-lived tasks (WebSocket sessions, trainer jobs) to wait for at shutdown.
     pub tracker: TaskTracker,
-    /// The bundled SQLite version.
-    pub sqlite_version: Arc<str>,
+    /// The database engine.
+    pub engine: Engine,
+    /// Its version (the bundled SQLite library's, or the PostgreSQL server's).
+    pub database_version: Arc<str>,
     /// Run specs by id (specs never change, so this cache never goes stale).
     specs: Arc<RwLock<HashMap<String, Arc<TaskSpec>>>>,
 }
@@ -58,7 +61,9 @@ pub struct AgentAccess {
 #[derive(Clone)]
 pub struct Handles {
     /// Read-only connections.
-    pub readers: SqlitePool,
+    pub readers: AnyPool,
+    /// The database engine behind them.
+    pub engine: Engine,
     /// The group-commit writer.
     pub writer: Writer,
     /// Events for the dashboard and agents.
@@ -75,13 +80,14 @@ impl AppState {
         handles: Handles,
         mut settings: Settings,
         trainer: Trainer,
-        sqlite_version: Arc<str>,
+        database_version: Arc<str>,
     ) -> Self {
         let admin_digest = auth::digest(&settings.admin_token);
         settings.admin_token.clear();
         let limits = settings.limits;
         let Handles {
             readers,
+            engine,
             writer,
             hub,
             cancel,
@@ -100,7 +106,8 @@ impl AppState {
             trainer,
             cancel,
             tracker,
-            sqlite_version,
+            engine,
+            database_version,
             specs: Arc::default(),
         }
     }

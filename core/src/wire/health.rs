@@ -10,6 +10,11 @@ pub struct Health {
     pub status: String,
     /// The server's version.
     pub version: String,
-    /// The bundled SQLite library's version.
-    pub sqlite_version: String,
+    /// The database engine: `sqlite` or `postgres`.
+    pub database: String,
+    /// The engine's version (the bundled SQLite library's, or the PostgreSQL server's).
+    pub database_version: String,
+    /// The bundled SQLite library's version, on SQLite.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sqlite_version: Option<String>,
 }

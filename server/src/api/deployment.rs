@@ -8,7 +8,7 @@ use axum::http::HeaderMap;
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::Deserialize;
-use sqlx::SqlitePool;
+use sqlx::AnyPool;
 use utoipa::IntoParams;
 
 use crate::db;
@@ -81,7 +81,7 @@ pub async fn assignment(
 
 /// The agent's slot (given now on its first call) and the run's stored deployment.
 pub async fn slot_and_deployment(
-    readers: &SqlitePool,
+    readers: &AnyPool,
     writer: &Writer,
     run_id: &str,
     agent: &str,

@@ -1,4 +1,4 @@
-//! `/healthz`: liveness, with the bundled SQLite version.
+//! `/healthz`: liveness, with the database engine and its version.
 
 use axum::extract::State;
 use axum::routing::get;
@@ -20,6 +20,9 @@ pub async fn health(State(state): State<AppState>) -> Result<Json<Health>, ApiEr
     Ok(Json(Health {
         status: "ok".into(),
         version: env!("CARGO_PKG_VERSION").into(),
-        sqlite_version: state.sqlite_version.to_string(),
+        database: state.engine.name().into(),
+        database_version: state.database_version.to_string(),
+        sqlite_version: (state.engine == crate::db::Engine::Sqlite)
+            .then(|| state.database_version.to_string()),
     }))
 }

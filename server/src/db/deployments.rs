@@ -1,9 +1,9 @@
 //! Deployments: each run's champion, challenger and pin, its deployment events, its agents'
 //! slots, and the measurements the promotion rule reads.
 
-use sqlx::{Row, SqliteConnection, SqliteExecutor};
+use sqlx::{AnyConnection, AnyExecutor, Row};
 
-use super::NOW;
+use super::sql::now;
 use super::versions::MEASURED_COLUMNS;
 use crate::deployment::rule::Measured;
 use crate::deployment::transition::{EventDraft, Stored};
@@ -13,11 +13,11 @@ use qbatch_core::wire::{
 
 /// Adds a new run's deployment row (no champion yet).
 pub async fn insert(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     run_id: &str,
     config: &DeploymentConfig,
 ) -> anyhow::Result<()> {
-    sqlx::query("INSERT INTO deployments (run_id, config) VALUES (?, ?)")
+    sqlx::query("INSERT INTO deployments (run_id, config) VALUES ($1, $2)")
         .bind(run_id)
         .bind(serde_json::to_string(config)?)
         .execute(e)
@@ -25,17 +25,17 @@ pub async fn insert(
     Ok(())
 }
 
-fn version(row: &sqlx::sqlite::SqliteRow, column: &str) -> anyhow::Result<Option<u64>> {
+fn version(row: &sqlx::any::AnyRow, column: &str) -> anyhow::Result<Option<u64>> {
     Ok(row.try_get::<Option<i64>, _>(column)?.map(|v| v as u64))
 }
 
 /// The run's deployment as stored, with its newest published version; `None` for no run.
-pub async fn get(conn: &mut SqliteConnection, run_id: &str) -> anyhow::Result<Option<Stored>> {
+pub async fn get(conn: &mut AnyConnection, run_id: &str) -> anyhow::Result<Option<Stored>> {
     let row = sqlx::query(
         "SELECT d.config, d.champion, d.challenger, d.pinned, d.last_trialled,
                 (SELECT MAX(version) FROM policies WHERE run_id = d.run_id) AS newest,
                 (SELECT COUNT(*) FROM deployment_events WHERE run_id = d.run_id) AS revision
-         FROM deployments d WHERE d.run_id = ?",
+         FROM deployments d WHERE d.run_id = $1",
     )
     .bind(run_id)
     .fetch_optional(&mut *conn)
@@ -56,12 +56,12 @@ pub async fn get(conn: &mut SqliteConnection, run_id: &str) -> anyhow::Result<Op
 }
 
 /// Writes the state of `stored` (its settings and newest version are not stored here).
-pub async fn set(e: impl SqliteExecutor<'_>, run_id: &str, stored: &Stored) -> anyhow::Result<()> {
+pub async fn set(e: impl AnyExecutor<'_>, run_id: &str, stored: &Stored) -> anyhow::Result<()> {
     let d = &stored.deployment;
     let as_i64 = |v: Option<u64>| v.map(|v| v as i64);
     sqlx::query(
-        "UPDATE deployments SET champion = ?, challenger = ?, pinned = ?, last_trialled = ?
-         WHERE run_id = ?",
+        "UPDATE deployments SET champion = $1, challenger = $2, pinned = $3, last_trialled = $4
+         WHERE run_id = $5",
     )
     .bind(as_i64(d.champion))
     .bind(as_i64(d.challenger))
@@ -76,7 +76,7 @@ pub async fn set(e: impl SqliteExecutor<'_>, run_id: &str, stored: &Stored) -> a
 const EVENT_COLUMNS: &str = "run_id, seq, kind, version, previous_champion, champion, actor,
     figures, episodes, created_at";
 
-fn event(row: &sqlx::sqlite::SqliteRow) -> anyhow::Result<DeploymentEvent> {
+fn event(row: &sqlx::any::AnyRow) -> anyhow::Result<DeploymentEvent> {
     let kind: String = row.try_get("kind")?;
     let figures: Option<String> = row.try_get("figures")?;
     Ok(DeploymentEvent {
@@ -96,7 +96,7 @@ fn event(row: &sqlx::sqlite::SqliteRow) -> anyhow::Result<DeploymentEvent> {
 
 /// Appends an event (numbered after the run's last one, with its stored episode count).
 pub async fn append_event(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     run_id: &str,
     draft: &EventDraft,
 ) -> anyhow::Result<DeploymentEvent> {
@@ -108,9 +108,9 @@ pub async fn append_event(
     let as_i64 = |v: Option<u64>| v.map(|v| v as i64);
     let row = sqlx::query(&format!(
         "INSERT INTO deployment_events ({EVENT_COLUMNS})
-         VALUES (?1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM deployment_events WHERE run_id = ?1),
-                 ?2, ?3, ?4, ?5, ?6, ?7,
-                 (SELECT episode_count FROM runs WHERE id = ?1), {NOW})
+         VALUES ($1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM deployment_events WHERE run_id = $1),
+                 $2, $3, $4, $5, $6, $7,
+                 (SELECT episode_count FROM runs WHERE id = $1), $8)
          RETURNING {EVENT_COLUMNS}"
     ))
     .bind(run_id)
@@ -120,18 +120,16 @@ pub async fn append_event(
     .bind(as_i64(draft.champion))
     .bind(draft.actor)
     .bind(figures)
+    .bind(now())
     .fetch_one(&mut *conn)
     .await?;
     event(&row)
 }
 
 /// The run's events, oldest first.
-pub async fn events(
-    e: impl SqliteExecutor<'_>,
-    run_id: &str,
-) -> anyhow::Result<Vec<DeploymentEvent>> {
+pub async fn events(e: impl AnyExecutor<'_>, run_id: &str) -> anyhow::Result<Vec<DeploymentEvent>> {
     let rows = sqlx::query(&format!(
-        "SELECT {EVENT_COLUMNS} FROM deployment_events WHERE run_id = ? ORDER BY seq"
+        "SELECT {EVENT_COLUMNS} FROM deployment_events WHERE run_id = $1 ORDER BY seq"
     ))
     .bind(run_id)
     .fetch_all(e)
@@ -141,13 +139,10 @@ pub async fn events(
 
 /// The champions in the order they took over, with rollbacks undone: the last is the
 /// champion, the one before it the version a rollback restores.
-pub async fn champion_history(
-    e: impl SqliteExecutor<'_>,
-    run_id: &str,
-) -> anyhow::Result<Vec<u64>> {
+pub async fn champion_history(e: impl AnyExecutor<'_>, run_id: &str) -> anyhow::Result<Vec<u64>> {
     let rows = sqlx::query(
         "SELECT kind, champion FROM deployment_events
-         WHERE run_id = ? AND kind IN ('promote', 'rollback') ORDER BY seq",
+         WHERE run_id = $1 AND kind IN ('promote', 'rollback') ORDER BY seq",
     )
     .bind(run_id)
     .fetch_all(e)
@@ -166,12 +161,12 @@ pub async fn champion_history(
 
 /// The agent's slot, if it has one.
 pub async fn find_slot(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     run_id: &str,
     agent: &str,
 ) -> anyhow::Result<Option<u32>> {
     let slot: Option<i64> =
-        sqlx::query_scalar("SELECT slot FROM agent_slots WHERE run_id = ? AND agent = ?")
+        sqlx::query_scalar("SELECT slot FROM agent_slots WHERE run_id = $1 AND agent = $2")
             .bind(run_id)
             .bind(agent)
             .fetch_optional(e)
@@ -180,30 +175,42 @@ pub async fn find_slot(
 }
 
 /// The agent's slot, given now (the next free number) if it has none.
-pub async fn slot(conn: &mut SqliteConnection, run_id: &str, agent: &str) -> anyhow::Result<u32> {
+///
+/// Another server instance may take the same free number at the same moment: the insert then
+/// does nothing, and the next attempt counts that instance's committed slot.
+pub async fn slot(conn: &mut AnyConnection, run_id: &str, agent: &str) -> anyhow::Result<u32> {
+    for _ in 0..3 {
+        give_slot(&mut *conn, run_id, agent).await?;
+        if let Some(slot) = find_slot(&mut *conn, run_id, agent).await? {
+            return Ok(slot);
+        }
+    }
+    anyhow::bail!("the slot of agent {agent} was not stored")
+}
+
+async fn give_slot(conn: &mut AnyConnection, run_id: &str, agent: &str) -> anyhow::Result<()> {
     sqlx::query(
-        "INSERT OR IGNORE INTO agent_slots (run_id, agent, slot)
-         VALUES (?1, ?2, (SELECT COUNT(*) FROM agent_slots WHERE run_id = ?1))",
+        "INSERT INTO agent_slots (run_id, agent, slot)
+         VALUES ($1, $2, (SELECT COUNT(*) FROM agent_slots WHERE run_id = $1))
+         ON CONFLICT DO NOTHING",
     )
     .bind(run_id)
     .bind(agent)
     .execute(&mut *conn)
     .await?;
-    find_slot(&mut *conn, run_id, agent)
-        .await?
-        .ok_or_else(|| anyhow::anyhow!("the slot of agent {agent} was not stored"))
+    Ok(())
 }
 
 /// What the run's episodes of `purpose` measured (of `version` only, when given).
 pub async fn measured(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     run_id: &str,
     version: Option<u64>,
     purpose: Purpose,
 ) -> anyhow::Result<Measured> {
     let row = sqlx::query(&format!(
         "SELECT {MEASURED_COLUMNS} FROM episodes e
-         WHERE e.run_id = ?1 AND e.purpose = ?2 AND (?3 IS NULL OR e.policy_version = ?3)"
+         WHERE e.run_id = $1 AND e.purpose = $2 AND ($3 IS NULL OR e.policy_version = $3)"
     ))
     .bind(run_id)
     .bind(purpose.as_str())
@@ -214,16 +221,15 @@ pub async fn measured(
 }
 
 /// The run's agents (by slot) with the version and purpose of the episode each is streaming.
-pub async fn agents(
-    e: impl SqliteExecutor<'_>,
-    run_id: &str,
-) -> anyhow::Result<Vec<AgentActivity>> {
+pub async fn agents(e: impl AnyExecutor<'_>, run_id: &str) -> anyhow::Result<Vec<AgentActivity>> {
     let rows = sqlx::query(
         "SELECT s.agent, s.slot, o.policy_version, o.purpose
          FROM agent_slots s
-         LEFT JOIN open_episodes o ON o.run_id = s.run_id AND o.agent = s.agent
-         WHERE s.run_id = ?
-         GROUP BY s.agent
+         LEFT JOIN open_episodes o ON o.id = (
+             SELECT id FROM open_episodes
+             WHERE run_id = s.run_id AND agent = s.agent
+             ORDER BY created_at DESC, id DESC LIMIT 1)
+         WHERE s.run_id = $1
          ORDER BY s.slot",
     )
     .bind(run_id)

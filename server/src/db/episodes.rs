@@ -4,11 +4,12 @@
 use std::collections::{HashMap, HashSet};
 
 use anyhow::anyhow;
-use sqlx::sqlite::SqliteRow;
-use sqlx::{Row, SqliteConnection, SqliteExecutor};
+use sqlx::any::AnyRow;
+use sqlx::{AnyConnection, AnyExecutor, Row};
 
 use super::codec::{pack_f32, pack_u32, unpack_f32, unpack_u32};
-use super::{NOW, fetch_in};
+use super::fetch_in;
+use super::sql::{flag, now, optional_flag, values};
 use crate::ingest::NewEpisode;
 use qbatch_core::wire::{EpisodeDetail, EpisodeSummary, OpenEpisode, Purpose};
 
@@ -26,8 +27,8 @@ pub struct Known {
 }
 
 /// The stored episode with this id, if any (in any run).
-pub async fn find(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option<Known>> {
-    let row = sqlx::query("SELECT run_id, idx, digest, steps FROM episodes WHERE id = ?")
+pub async fn find(e: impl AnyExecutor<'_>, id: &str) -> anyhow::Result<Option<Known>> {
+    let row = sqlx::query("SELECT run_id, idx, digest, steps FROM episodes WHERE id = $1")
         .bind(id)
         .fetch_optional(e)
         .await?;
@@ -36,7 +37,7 @@ pub async fn find(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option
 
 /// The stored episodes among `ids` (in any run), by id: one query for a whole upload.
 pub async fn find_many(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     ids: &[&str],
 ) -> anyhow::Result<HashMap<String, Known>> {
     let select = "SELECT id, run_id, idx, digest, steps FROM episodes WHERE id";
@@ -46,7 +47,7 @@ pub async fn find_many(
         .collect()
 }
 
-fn known(r: &SqliteRow) -> anyhow::Result<Known> {
+fn known(r: &AnyRow) -> anyhow::Result<Known> {
     Ok(Known {
         run_id: r.try_get("run_id")?,
         index: r.try_get::<i64, _>("idx")? as u64,
@@ -57,7 +58,7 @@ fn known(r: &SqliteRow) -> anyhow::Result<Known> {
 
 /// Stores a validated episode at `index` of the run.
 pub async fn insert(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     run_id: &str,
     index: u64,
     ep: &NewEpisode,
@@ -68,7 +69,7 @@ pub async fn insert(
 /// Stores validated episodes, each with its run and index, with one statement (at most
 /// [`EPISODES_PER_INSERT`]).
 pub async fn insert_many(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     rows: &[(&str, u64, &NewEpisode)],
 ) -> anyhow::Result<()> {
     anyhow::ensure!(
@@ -76,76 +77,77 @@ pub async fn insert_many(
         "{} episodes in one insert",
         rows.len()
     );
-    let mut insert = sqlx::QueryBuilder::new(
+    let sql = format!(
         "INSERT INTO episodes (id, run_id, idx, digest, steps, state_dim, states, actions, costs,
-             terminal, policy_version, success, trace, cost_sum, purpose, created_at) ",
+             terminal, policy_version, success, trace, cost_sum, purpose, created_at) VALUES {}",
+        values(rows.len(), 16, 1)
     );
     let traces = rows
         .iter()
         .map(|(_, _, ep)| ep.trace.as_ref().map(serde_json::to_string).transpose())
         .collect::<Result<Vec<_>, _>>()?;
-    insert.push_values(
-        rows.iter().zip(traces),
-        |mut row, (&(run_id, index, ep), trace)| {
-            let cost_sum: f64 = ep.episode.costs().iter().map(|&c| f64::from(c)).sum();
-            row.push_bind(ep.id.as_str())
-                .push_bind(run_id)
-                .push_bind(index as i64)
-                .push_bind(&ep.digest[..])
-                .push_bind(ep.episode.len() as i64)
-                .push_bind(ep.episode.state_dim() as i64)
-                .push_bind(pack_f32(ep.episode.states()))
-                .push_bind(pack_u32(ep.episode.actions()))
-                .push_bind(pack_f32(ep.episode.costs()))
-                .push_bind(ep.episode.terminal())
-                .push_bind(ep.policy_version.map(|v| v as i64))
-                .push_bind(ep.success)
-                .push_bind(trace)
-                .push_bind(cost_sum)
-                .push_bind(ep.purpose.as_str())
-                .push(NOW);
-        },
-    );
-    insert.build().execute(e).await?;
+    let created_at = now();
+    let mut insert = sqlx::query(&sql);
+    for (&(run_id, index, ep), trace) in rows.iter().zip(traces) {
+        let cost_sum: f64 = ep.episode.costs().iter().map(|&c| f64::from(c)).sum();
+        insert = insert
+            .bind(ep.id.as_str())
+            .bind(run_id)
+            .bind(index as i64)
+            .bind(&ep.digest[..])
+            .bind(ep.episode.len() as i64)
+            .bind(ep.episode.state_dim() as i64)
+            .bind(pack_f32(ep.episode.states()))
+            .bind(pack_u32(ep.episode.actions()))
+            .bind(pack_f32(ep.episode.costs()))
+            .bind(i64::from(ep.episode.terminal()))
+            .bind(ep.policy_version.map(|v| v as i64))
+            .bind(ep.success.map(i64::from))
+            .bind(trace)
+            .bind(cost_sum)
+            .bind(ep.purpose.as_str())
+            .bind(created_at.clone());
+    }
+    insert.execute(e).await?;
     Ok(())
 }
 
 /// Most episodes [`insert_many`] takes (15 parameters each, far under SQLite's limit).
 pub const EPISODES_PER_INSERT: usize = 64;
 
-fn purpose(r: &SqliteRow) -> anyhow::Result<Purpose> {
+fn purpose(r: &AnyRow) -> anyhow::Result<Purpose> {
     let name: String = r.try_get("purpose")?;
     Purpose::parse(&name).ok_or_else(|| anyhow!("unknown stored purpose {name:?}"))
 }
 
-fn summary(r: &SqliteRow) -> anyhow::Result<EpisodeSummary> {
+fn summary(r: &AnyRow) -> anyhow::Result<EpisodeSummary> {
     let steps = r.try_get::<i64, _>("steps")? as u64;
     let cost_sum: f64 = r.try_get("cost_sum")?;
     Ok(EpisodeSummary {
         id: r.try_get("id")?,
         index: r.try_get::<i64, _>("idx")? as u64,
         steps,
-        terminal: r.try_get("terminal")?,
+        terminal: flag(r, "terminal")?,
         policy_version: r
             .try_get::<Option<i64>, _>("policy_version")?
             .map(|v| v as u64),
         purpose: purpose(r)?,
         mean_cost: cost_sum / steps.max(1) as f64,
-        success: r.try_get("success")?,
+        success: optional_flag(r, "success")?,
         created_at: r.try_get("created_at")?,
     })
 }
 
 /// Up to `limit` episodes of the run with an index below `before`, newest first.
 pub async fn list(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     run_id: &str,
     limit: u32,
     before: Option<u64>,
 ) -> anyhow::Result<Vec<EpisodeSummary>> {
     let rows = sqlx::query(
         "SELECT id, idx, steps, terminal, policy_version, cost_sum, success, purpose, created_at
-         FROM episodes WHERE run_id = ? AND idx < ? ORDER BY idx DESC LIMIT ?",
+         FROM episodes WHERE run_id = $1 AND idx < $2 ORDER BY idx DESC LIMIT $3",
     )
     .bind(run_id)
     .bind(before.map_or(i64::MAX, |b| b.min(i64::MAX as u64) as i64))
@@ -155,20 +157,20 @@ pub async fn list(
     rows.iter().map(summary).collect()
 }
 
-fn blob_f32(r: &SqliteRow, col: &str) -> anyhow::Result<Vec<f32>> {
+fn blob_f32(r: &AnyRow, col: &str) -> anyhow::Result<Vec<f32>> {
     unpack_f32(&r.try_get::<Vec<u8>, _>(col)?).ok_or_else(|| anyhow!("corrupt {col} blob"))
 }
 
 /// The full stored episode of the run with this id.
 pub async fn detail(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     run_id: &str,
     id: &str,
 ) -> anyhow::Result<Option<EpisodeDetail>> {
     let row = sqlx::query(
         "SELECT id, idx, state_dim, states, actions, costs, terminal, policy_version, success, trace,
                 purpose
-         FROM episodes WHERE run_id = ? AND id = ?",
+         FROM episodes WHERE run_id = $1 AND id = $2",
     )
     .bind(run_id)
     .bind(id)
@@ -185,11 +187,11 @@ pub async fn detail(
         actions: unpack_u32(&r.try_get::<Vec<u8>, _>("actions")?)
             .ok_or_else(|| anyhow!("corrupt actions blob"))?,
         costs: blob_f32(&r, "costs")?,
-        terminal: r.try_get("terminal")?,
+        terminal: flag(&r, "terminal")?,
         policy_version: r
             .try_get::<Option<i64>, _>("policy_version")?
             .map(|v| v as u64),
-        success: r.try_get("success")?,
+        success: optional_flag(&r, "success")?,
         trace: trace.map(|t| serde_json::from_str(&t)).transpose()?,
         purpose: purpose(&r)?,
     }))
@@ -212,13 +214,13 @@ pub struct Recorded {
 
 /// The run's first `count` stored episodes, as recorded, in storage order.
 pub async fn load_recorded(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     run_id: &str,
     count: u64,
 ) -> anyhow::Result<Vec<Recorded>> {
     let rows = sqlx::query(
         "SELECT idx, states, actions, costs, terminal FROM episodes
-         WHERE run_id = ? AND idx < ? ORDER BY idx",
+         WHERE run_id = $1 AND idx < $2 ORDER BY idx",
     )
     .bind(run_id)
     .bind(count as i64)
@@ -233,7 +235,7 @@ pub async fn load_recorded(
                 actions: unpack_u32(&r.try_get::<Vec<u8>, _>("actions")?)
                     .ok_or_else(|| anyhow!("corrupt actions blob of stored episode {index}"))?,
                 costs: blob_f32(r, "costs")?,
-                terminal: r.try_get("terminal")?,
+                terminal: flag(r, "terminal")?,
             })
         })
         .collect()
@@ -268,16 +270,18 @@ impl Collected {
 
 /// Measures the run's episodes with index in `[from, to)` produced by `version`.
 pub async fn collected_with(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     run_id: &str,
     from: u64,
     to: u64,
     version: Option<u64>,
 ) -> anyhow::Result<Collected> {
     let r = sqlx::query(
-        "SELECT COUNT(*) AS n, COALESCE(SUM(steps), 0) AS steps, COALESCE(SUM(cost_sum), 0.0) AS cost,
-                COUNT(success) AS reported, COALESCE(SUM(success), 0) AS succeeded
-         FROM episodes WHERE run_id = ? AND idx >= ? AND idx < ? AND policy_version IS ?",
+        "SELECT COUNT(*) AS n, CAST(COALESCE(SUM(steps), 0) AS BIGINT) AS steps,
+                COALESCE(SUM(cost_sum), 0.0) AS cost, COUNT(success) AS reported,
+                CAST(COALESCE(SUM(success), 0) AS BIGINT) AS succeeded
+         FROM episodes
+         WHERE run_id = $1 AND idx >= $2 AND idx < $3 AND policy_version IS NOT DISTINCT FROM $4",
     )
     .bind(run_id)
     .bind(from as i64)
@@ -314,7 +318,7 @@ pub struct OpenRow {
     pub begun: Begun,
 }
 
-fn begun(r: &SqliteRow) -> anyhow::Result<Begun> {
+fn begun(r: &AnyRow) -> anyhow::Result<Begun> {
     Ok(Begun {
         policy_version: r
             .try_get::<Option<i64>, _>("policy_version")?
@@ -324,11 +328,12 @@ fn begun(r: &SqliteRow) -> anyhow::Result<Begun> {
 }
 
 /// The open episode with this id.
-pub async fn open_find(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option<OpenRow>> {
-    let row = sqlx::query("SELECT run_id, policy_version, purpose FROM open_episodes WHERE id = ?")
-        .bind(id)
-        .fetch_optional(e)
-        .await?;
+pub async fn open_find(e: impl AnyExecutor<'_>, id: &str) -> anyhow::Result<Option<OpenRow>> {
+    let row =
+        sqlx::query("SELECT run_id, policy_version, purpose FROM open_episodes WHERE id = $1")
+            .bind(id)
+            .fetch_optional(e)
+            .await?;
     row.map(|r| {
         Ok(OpenRow {
             run_id: r.try_get("run_id")?,
@@ -339,28 +344,29 @@ pub async fn open_find(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<O
 }
 
 /// The ids among `ids` of episodes being streamed: one query for a whole upload.
-pub async fn open_ids(e: impl SqliteExecutor<'_>, ids: &[&str]) -> anyhow::Result<HashSet<String>> {
+pub async fn open_ids(e: impl AnyExecutor<'_>, ids: &[&str]) -> anyhow::Result<HashSet<String>> {
     let rows = fetch_in(e, "SELECT id FROM open_episodes WHERE id", ids).await?;
     rows.iter().map(|r| Ok(r.try_get("id")?)).collect()
 }
 
 /// Opens an episode.
 pub async fn open_insert(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     id: &str,
     run_id: &str,
     agent: &str,
     begun: Begun,
 ) -> anyhow::Result<()> {
-    sqlx::query(&format!(
+    sqlx::query(
         "INSERT INTO open_episodes (id, run_id, agent, policy_version, purpose, created_at)
-         VALUES (?, ?, ?, ?, ?, {NOW})"
-    ))
+         VALUES ($1, $2, $3, $4, $5, $6)",
+    )
     .bind(id)
     .bind(run_id)
     .bind(agent)
     .bind(begun.policy_version.map(|v| v as i64))
     .bind(begun.purpose.as_str())
+    .bind(now())
     .execute(e)
     .await?;
     Ok(())
@@ -369,7 +375,7 @@ pub async fn open_insert(
 /// One committed step: state, action, cost.
 pub type StepRow = (Vec<f32>, u32, f32);
 
-fn step_row(r: &SqliteRow) -> anyhow::Result<StepRow> {
+fn step_row(r: &AnyRow) -> anyhow::Result<StepRow> {
     Ok((
         blob_f32(r, "state")?,
         r.try_get::<i64, _>("action")? as u32,
@@ -382,7 +388,7 @@ pub type NewStep<'a> = (&'a str, u32, &'a [f32], u32, f32);
 
 /// Appends steps with one statement (at most [`STEPS_PER_INSERT`]).
 pub async fn open_steps_insert(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     steps: &[NewStep<'_>],
 ) -> anyhow::Result<()> {
     anyhow::ensure!(
@@ -390,16 +396,20 @@ pub async fn open_steps_insert(
         "{} steps in one insert",
         steps.len()
     );
-    let mut insert =
-        sqlx::QueryBuilder::new("INSERT INTO open_steps (episode_id, step, state, action, cost) ");
-    insert.push_values(steps, |mut row, &(id, index, state, action, cost)| {
-        row.push_bind(id)
-            .push_bind(i64::from(index))
-            .push_bind(pack_f32(state))
-            .push_bind(i64::from(action))
-            .push_bind(f64::from(cost));
-    });
-    insert.build().execute(e).await?;
+    let sql = format!(
+        "INSERT INTO open_steps (episode_id, step, state, action, cost) VALUES {}",
+        values(steps.len(), 5, 1)
+    );
+    let mut insert = sqlx::query(&sql);
+    for &(id, index, state, action, cost) in steps {
+        insert = insert
+            .bind(id)
+            .bind(i64::from(index))
+            .bind(pack_f32(state))
+            .bind(i64::from(action))
+            .bind(f64::from(cost));
+    }
+    insert.execute(e).await?;
     Ok(())
 }
 
@@ -407,9 +417,9 @@ pub async fn open_steps_insert(
 pub const STEPS_PER_INSERT: usize = 200;
 
 /// Every committed step of an open episode, in order.
-pub async fn open_steps(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Vec<StepRow>> {
+pub async fn open_steps(e: impl AnyExecutor<'_>, id: &str) -> anyhow::Result<Vec<StepRow>> {
     let rows = sqlx::query(
-        "SELECT state, action, cost FROM open_steps WHERE episode_id = ? ORDER BY step",
+        "SELECT state, action, cost FROM open_steps WHERE episode_id = $1 ORDER BY step",
     )
     .bind(id)
     .fetch_all(e)
@@ -418,12 +428,12 @@ pub async fn open_steps(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<
 }
 
 /// Deletes an open episode and its steps.
-pub async fn open_delete(conn: &mut SqliteConnection, id: &str) -> anyhow::Result<()> {
-    sqlx::query("DELETE FROM open_steps WHERE episode_id = ?")
+pub async fn open_delete(conn: &mut AnyConnection, id: &str) -> anyhow::Result<()> {
+    sqlx::query("DELETE FROM open_steps WHERE episode_id = $1")
         .bind(id)
         .execute(&mut *conn)
         .await?;
-    sqlx::query("DELETE FROM open_episodes WHERE id = ?")
+    sqlx::query("DELETE FROM open_episodes WHERE id = $1")
         .bind(id)
         .execute(&mut *conn)
         .await?;
@@ -432,14 +442,14 @@ pub async fn open_delete(conn: &mut SqliteConnection, id: &str) -> anyhow::Resul
 
 /// The agent's open episodes in the run, with their committed step counts.
 pub async fn open_for_agent(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     run_id: &str,
     agent: &str,
 ) -> anyhow::Result<Vec<OpenEpisode>> {
     let rows = sqlx::query(
         "SELECT o.id, o.policy_version, o.purpose,
                 (SELECT COUNT(*) FROM open_steps s WHERE s.episode_id = o.id) AS steps
-         FROM open_episodes o WHERE o.run_id = ? AND o.agent = ? ORDER BY o.created_at, o.rowid",
+         FROM open_episodes o WHERE o.run_id = $1 AND o.agent = $2 ORDER BY o.created_at, o.id",
     )
     .bind(run_id)
     .bind(agent)
@@ -500,7 +510,7 @@ mod tests {
             token_digest: [0; 32],
             deployment: Default::default(),
         };
-        insert_run(&mut store.writer, &run).await.unwrap();
+        insert_run(&mut store.writer.conn, &run).await.unwrap();
         (dir, store)
     }
 
@@ -510,7 +520,7 @@ mod tests {
         let (_dir, mut store) = store_with_run(&spec, "run").await;
         // 286 rotation episodes of 70 steps: 20,020 transitions.
         sqlx::query("BEGIN")
-            .execute(&mut store.writer)
+            .execute(&mut store.writer.conn)
             .await
             .unwrap();
         for i in 0..286u32 {
@@ -520,12 +530,12 @@ mod tests {
             let actions: Vec<u32> = (0..70).map(|k| (k + i) % 3).collect();
             let ep = draft(format!("e{i}"), states, actions, vec![0.01; 70], false);
             let ep = validate(&spec, ep, "").unwrap();
-            insert(&mut store.writer, "run", u64::from(i), &ep)
+            insert(&mut store.writer.conn, "run", u64::from(i), &ep)
                 .await
                 .unwrap();
         }
         sqlx::query("COMMIT")
-            .execute(&mut store.writer)
+            .execute(&mut store.writer.conn)
             .await
             .unwrap();
 

@@ -1,23 +1,22 @@
 //! The `metrics` table: the learning curve, one row per training iteration.
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::{Row, SqliteExecutor};
+use sqlx::any::AnyRow;
+use sqlx::{AnyExecutor, Row};
 
 use qbatch_core::wire::MetricEntry;
 
-/// Inserts an iteration's entry; `time` is set by the database.
+/// Inserts an iteration's entry, timed now.
 pub async fn insert(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     run_id: &str,
     m: &MetricEntry,
 ) -> anyhow::Result<String> {
-    let time: String = sqlx::query_scalar(&format!(
+    let time: String = sqlx::query_scalar(
         "INSERT INTO metrics (run_id, iteration, policy_version, episodes, transitions,
              mean_cost_per_cycle, success_rate, fit_loss, fit_seconds, diverged, time)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, {})
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)
          RETURNING time",
-        super::NOW
-    ))
+    )
     .bind(run_id)
     .bind(m.iteration as i64)
     .bind(m.policy_version.map(|v| v as i64))
@@ -27,22 +26,23 @@ pub async fn insert(
     .bind(m.success_rate)
     .bind(m.fit_loss)
     .bind(m.fit_seconds)
-    .bind(m.diverged)
+    .bind(i64::from(m.diverged))
+    .bind(super::sql::now())
     .fetch_one(e)
     .await?;
     Ok(time)
 }
 
 /// The number of iterations recorded for the run.
-pub async fn count(e: impl SqliteExecutor<'_>, run_id: &str) -> anyhow::Result<u64> {
-    let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM metrics WHERE run_id = ?")
+pub async fn count(e: impl AnyExecutor<'_>, run_id: &str) -> anyhow::Result<u64> {
+    let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM metrics WHERE run_id = $1")
         .bind(run_id)
         .fetch_one(e)
         .await?;
     Ok(n as u64)
 }
 
-fn entry(r: &SqliteRow) -> anyhow::Result<MetricEntry> {
+fn entry(r: &AnyRow) -> anyhow::Result<MetricEntry> {
     Ok(MetricEntry {
         iteration: r.try_get::<i64, _>("iteration")? as u64,
         policy_version: r
@@ -54,17 +54,17 @@ fn entry(r: &SqliteRow) -> anyhow::Result<MetricEntry> {
         success_rate: r.try_get("success_rate")?,
         fit_loss: r.try_get("fit_loss")?,
         fit_seconds: r.try_get("fit_seconds")?,
-        diverged: r.try_get("diverged")?,
+        diverged: super::sql::flag(r, "diverged")?,
         time: r.try_get("time")?,
     })
 }
 
 /// The run's learning curve, in iteration order.
-pub async fn list(e: impl SqliteExecutor<'_>, run_id: &str) -> anyhow::Result<Vec<MetricEntry>> {
+pub async fn list(e: impl AnyExecutor<'_>, run_id: &str) -> anyhow::Result<Vec<MetricEntry>> {
     let rows = sqlx::query(
         "SELECT iteration, policy_version, episodes, transitions, mean_cost_per_cycle,
                 success_rate, fit_loss, fit_seconds, diverged, time
-         FROM metrics WHERE run_id = ? ORDER BY iteration",
+         FROM metrics WHERE run_id = $1 ORDER BY iteration",
     )
     .bind(run_id)
     .fetch_all(e)

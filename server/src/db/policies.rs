@@ -1,8 +1,8 @@
 //! The `policies` table: immutable, numbered policy versions (a trigger refuses UPDATE and DELETE).
 
-use sqlx::{Row, SqliteExecutor};
+use sqlx::{AnyExecutor, Row};
 
-use super::NOW;
+use super::sql::now;
 use qbatch_core::wire::PolicySummary;
 
 /// A stored policy document.
@@ -18,33 +18,31 @@ pub struct StoredPolicy {
 
 /// Inserts a new version.
 pub async fn insert(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     run_id: &str,
     version: u64,
     content_hash: &str,
     document: &str,
     iteration: u64,
 ) -> anyhow::Result<()> {
-    sqlx::query(&format!(
+    sqlx::query(
         "INSERT INTO policies (run_id, version, content_hash, document, iteration, created_at)
-         VALUES (?, ?, ?, ?, ?, {NOW})"
-    ))
+         VALUES ($1, $2, $3, $4, $5, $6)",
+    )
     .bind(run_id)
     .bind(version as i64)
     .bind(content_hash)
     .bind(document)
     .bind(iteration as i64)
+    .bind(now())
     .execute(e)
     .await?;
     Ok(())
 }
 
 /// The newest version of the run.
-pub async fn latest_version(
-    e: impl SqliteExecutor<'_>,
-    run_id: &str,
-) -> anyhow::Result<Option<u64>> {
-    let v: Option<i64> = sqlx::query_scalar("SELECT MAX(version) FROM policies WHERE run_id = ?")
+pub async fn latest_version(e: impl AnyExecutor<'_>, run_id: &str) -> anyhow::Result<Option<u64>> {
+    let v: Option<i64> = sqlx::query_scalar("SELECT MAX(version) FROM policies WHERE run_id = $1")
         .bind(run_id)
         .fetch_one(e)
         .await?;
@@ -52,13 +50,13 @@ pub async fn latest_version(
 }
 
 /// The version whose collected episodes have the lowest mean cost per cycle (ties: the newest).
-pub async fn best_version(e: impl SqliteExecutor<'_>, run_id: &str) -> anyhow::Result<Option<u64>> {
+pub async fn best_version(e: impl AnyExecutor<'_>, run_id: &str) -> anyhow::Result<Option<u64>> {
     let v: Option<i64> = sqlx::query_scalar(
         "SELECT e.policy_version FROM episodes e
          JOIN policies p ON p.run_id = e.run_id AND p.version = e.policy_version
-         WHERE e.run_id = ?
+         WHERE e.run_id = $1
          GROUP BY e.policy_version
-         ORDER BY SUM(e.cost_sum) / SUM(e.steps) ASC, e.policy_version DESC
+         ORDER BY SUM(e.cost_sum) / CAST(SUM(e.steps) AS DOUBLE PRECISION) ASC, e.policy_version DESC
          LIMIT 1",
     )
     .bind(run_id)
@@ -69,18 +67,18 @@ pub async fn best_version(e: impl SqliteExecutor<'_>, run_id: &str) -> anyhow::R
 
 /// The document of a version, or of the newest when `version` is `None`.
 pub async fn get(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     run_id: &str,
     version: Option<u64>,
 ) -> anyhow::Result<Option<StoredPolicy>> {
     let row = match version {
         Some(v) => sqlx::query(
-            "SELECT version, content_hash, document FROM policies WHERE run_id = ? AND version = ?",
+            "SELECT version, content_hash, document FROM policies WHERE run_id = $1 AND version = $2",
         )
         .bind(run_id)
         .bind(v as i64),
         None => sqlx::query(
-            "SELECT version, content_hash, document FROM policies WHERE run_id = ?
+            "SELECT version, content_hash, document FROM policies WHERE run_id = $1
              ORDER BY version DESC LIMIT 1",
         )
         .bind(run_id),
@@ -98,14 +96,14 @@ pub async fn get(
 }
 
 /// Every version of the run, oldest first, with the cost measured from its episodes.
-pub async fn list(e: impl SqliteExecutor<'_>, run_id: &str) -> anyhow::Result<Vec<PolicySummary>> {
+pub async fn list(e: impl AnyExecutor<'_>, run_id: &str) -> anyhow::Result<Vec<PolicySummary>> {
     let rows = sqlx::query(
         "SELECT p.version, p.content_hash, p.created_at, p.iteration,
-                SUM(e.cost_sum) / SUM(e.steps) AS mean_cost, COUNT(e.id) AS episodes
+                SUM(e.cost_sum) / CAST(SUM(e.steps) AS DOUBLE PRECISION) AS mean_cost, COUNT(e.id) AS episodes
          FROM policies p
          LEFT JOIN episodes e ON e.run_id = p.run_id AND e.policy_version = p.version
-         WHERE p.run_id = ?
-         GROUP BY p.version
+         WHERE p.run_id = $1
+         GROUP BY p.run_id, p.version
          ORDER BY p.version",
     )
     .bind(run_id)

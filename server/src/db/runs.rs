@@ -4,10 +4,11 @@ use std::collections::HashMap;
 
 use anyhow::Context;
 use qbatch_core::TaskSpec;
-use sqlx::sqlite::SqliteRow;
-use sqlx::{Row, SqliteConnection, SqliteExecutor};
+use sqlx::any::AnyRow;
+use sqlx::{AnyConnection, AnyExecutor, Row};
 
-use super::{NOW, fetch_in};
+use super::fetch_in;
+use super::sql::now;
 use crate::deployment::rule::versus_baseline;
 use qbatch_core::wire::{DeploymentConfig, DeploymentStatus, Purpose, RunSummary, TrainerStatus};
 
@@ -54,12 +55,12 @@ pub struct RunRecord {
 }
 
 /// Inserts a run.
-pub async fn insert(e: impl SqliteExecutor<'_>, run: &NewRun) -> anyhow::Result<()> {
+pub async fn insert(e: impl AnyExecutor<'_>, run: &NewRun) -> anyhow::Result<()> {
     let spec = serde_json::to_string(&run.spec)?;
-    sqlx::query(&format!(
+    sqlx::query(
         "INSERT INTO runs (id, name, task, rule, spec, seed, agent_token_sha256, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, {NOW})"
-    ))
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8)",
+    )
     .bind(&run.id)
     .bind(&run.name)
     .bind(&run.spec.name)
@@ -67,6 +68,7 @@ pub async fn insert(e: impl SqliteExecutor<'_>, run: &NewRun) -> anyhow::Result<
     .bind(spec)
     .bind(run.seed as i64)
     .bind(&run.token_digest[..])
+    .bind(now())
     .execute(e)
     .await?;
     Ok(())
@@ -75,7 +77,7 @@ pub async fn insert(e: impl SqliteExecutor<'_>, run: &NewRun) -> anyhow::Result<
 const COLUMNS: &str = "id, name, spec, seed, created_at, episode_count, transition_count,
     trained_episodes, trainer_state, trainer_detail";
 
-fn record(row: &SqliteRow) -> anyhow::Result<RunRecord> {
+fn record(row: &AnyRow) -> anyhow::Result<RunRecord> {
     let spec: String = row.try_get("spec")?;
     let id: String = row.try_get("id")?;
     Ok(RunRecord {
@@ -93,8 +95,8 @@ fn record(row: &SqliteRow) -> anyhow::Result<RunRecord> {
 }
 
 /// The run with this id.
-pub async fn get(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option<RunRecord>> {
-    let row = sqlx::query(&format!("SELECT {COLUMNS} FROM runs WHERE id = ?"))
+pub async fn get(e: impl AnyExecutor<'_>, id: &str) -> anyhow::Result<Option<RunRecord>> {
+    let row = sqlx::query(&format!("SELECT {COLUMNS} FROM runs WHERE id = $1"))
         .bind(id)
         .fetch_optional(e)
         .await?;
@@ -102,18 +104,18 @@ pub async fn get(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option<
 }
 
 /// Every run's id, oldest first.
-pub async fn ids(e: impl SqliteExecutor<'_>) -> anyhow::Result<Vec<String>> {
+pub async fn ids(e: impl AnyExecutor<'_>) -> anyhow::Result<Vec<String>> {
     Ok(
-        sqlx::query_scalar("SELECT id FROM runs ORDER BY created_at, rowid")
+        sqlx::query_scalar("SELECT id FROM runs ORDER BY created_at, id")
             .fetch_all(e)
             .await?,
     )
 }
 
 /// The run's agent-token digest.
-pub async fn token_digest(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option<Vec<u8>>> {
+pub async fn token_digest(e: impl AnyExecutor<'_>, id: &str) -> anyhow::Result<Option<Vec<u8>>> {
     Ok(
-        sqlx::query_scalar("SELECT agent_token_sha256 FROM runs WHERE id = ?")
+        sqlx::query_scalar("SELECT agent_token_sha256 FROM runs WHERE id = $1")
             .bind(id)
             .fetch_optional(e)
             .await?,
@@ -121,8 +123,8 @@ pub async fn token_digest(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Resul
 }
 
 /// Whether some run has this agent-token digest.
-pub async fn token_known(e: impl SqliteExecutor<'_>, digest: &[u8]) -> anyhow::Result<bool> {
-    let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE agent_token_sha256 = ?")
+pub async fn token_known(e: impl AnyExecutor<'_>, digest: &[u8]) -> anyhow::Result<bool> {
+    let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE agent_token_sha256 = $1")
         .bind(digest)
         .fetch_one(e)
         .await?;
@@ -131,11 +133,11 @@ pub async fn token_known(e: impl SqliteExecutor<'_>, digest: &[u8]) -> anyhow::R
 
 /// Replaces the run's agent token (the old one stops working at once).
 pub async fn set_token_digest(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     id: &str,
     digest: &[u8; 32],
 ) -> anyhow::Result<bool> {
-    let done = sqlx::query("UPDATE runs SET agent_token_sha256 = ? WHERE id = ?")
+    let done = sqlx::query("UPDATE runs SET agent_token_sha256 = $1 WHERE id = $2")
         .bind(&digest[..])
         .bind(id)
         .execute(e)
@@ -167,12 +169,12 @@ impl TrainerState {
 
 /// Sets the trainer's state and detail.
 pub async fn set_trainer_state(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     id: &str,
     state: TrainerState,
     detail: Option<&str>,
 ) -> anyhow::Result<()> {
-    sqlx::query("UPDATE runs SET trainer_state = ?, trainer_detail = ? WHERE id = ?")
+    sqlx::query("UPDATE runs SET trainer_state = $1, trainer_detail = $2 WHERE id = $3")
         .bind(state.as_str())
         .bind(detail)
         .bind(id)
@@ -182,8 +184,8 @@ pub async fn set_trainer_state(
 }
 
 /// The run's stored episode count; `None` if there is no such run.
-pub async fn episode_count(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Result<Option<u64>> {
-    let n: Option<i64> = sqlx::query_scalar("SELECT episode_count FROM runs WHERE id = ?")
+pub async fn episode_count(e: impl AnyExecutor<'_>, id: &str) -> anyhow::Result<Option<u64>> {
+    let n: Option<i64> = sqlx::query_scalar("SELECT episode_count FROM runs WHERE id = $1")
         .bind(id)
         .fetch_optional(e)
         .await?;
@@ -192,7 +194,7 @@ pub async fn episode_count(e: impl SqliteExecutor<'_>, id: &str) -> anyhow::Resu
 
 /// The stored episode count of each of `ids` that is a run, by id: one query for a batch.
 pub async fn episode_counts(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     ids: &[&str],
 ) -> anyhow::Result<HashMap<String, u64>> {
     let rows = fetch_in(e, "SELECT id, episode_count FROM runs WHERE id", ids).await?;
@@ -208,14 +210,14 @@ pub async fn episode_counts(
 
 /// Adds stored episodes and transitions to the run's counts.
 pub async fn add_counts(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     id: &str,
     episodes: u64,
     transitions: u64,
 ) -> anyhow::Result<()> {
     sqlx::query(
-        "UPDATE runs SET episode_count = episode_count + ?, transition_count = transition_count + ?
-         WHERE id = ?",
+        "UPDATE runs SET episode_count = episode_count + $1, transition_count = transition_count + $2
+         WHERE id = $3",
     )
     .bind(episodes as i64)
     .bind(transitions as i64)
@@ -227,11 +229,11 @@ pub async fn add_counts(
 
 /// Records that a phase used the first `episodes` stored episodes.
 pub async fn set_trained_episodes(
-    e: impl SqliteExecutor<'_>,
+    e: impl AnyExecutor<'_>,
     id: &str,
     episodes: u64,
 ) -> anyhow::Result<()> {
-    sqlx::query("UPDATE runs SET trained_episodes = ? WHERE id = ?")
+    sqlx::query("UPDATE runs SET trained_episodes = $1 WHERE id = $2")
         .bind(episodes as i64)
         .bind(id)
         .execute(e)
@@ -240,11 +242,11 @@ pub async fn set_trained_episodes(
 }
 
 /// The run as the API shows it, with its iteration count and policy versions.
-pub async fn summary(conn: &mut SqliteConnection, id: &str) -> anyhow::Result<Option<RunSummary>> {
+pub async fn summary(conn: &mut AnyConnection, id: &str) -> anyhow::Result<Option<RunSummary>> {
     let Some(run) = get(&mut *conn, id).await? else {
         return Ok(None);
     };
-    let iterations: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM metrics WHERE run_id = ?")
+    let iterations: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM metrics WHERE run_id = $1")
         .bind(id)
         .fetch_one(&mut *conn)
         .await?;

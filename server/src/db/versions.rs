@@ -1,8 +1,8 @@
 //! Per-version measurements over every stored episode of a version, wherever it arrived.
 
 use qbatch_core::wire::{Purpose, VersionPurposeStats, VersionStats};
-use sqlx::sqlite::SqliteRow;
-use sqlx::{Row, SqliteExecutor};
+use sqlx::any::AnyRow;
+use sqlx::{AnyExecutor, Row};
 
 use crate::deployment::rule::Measured;
 
@@ -10,10 +10,10 @@ use crate::deployment::rule::Measured;
 pub(super) const MEASURED_COLUMNS: &str = "COUNT(e.id) AS n,
     COALESCE(SUM(e.cost_sum / e.steps), 0.0) AS cost,
     COALESCE(SUM((e.cost_sum / e.steps) * (e.cost_sum / e.steps)), 0.0) AS cost2,
-    COUNT(e.success) AS reported, COALESCE(SUM(e.success), 0) AS succeeded";
+    COUNT(e.success) AS reported, CAST(COALESCE(SUM(e.success), 0) AS BIGINT) AS succeeded";
 
 /// The measurement of a row with [`MEASURED_COLUMNS`].
-pub(super) fn measured(r: &SqliteRow) -> anyhow::Result<Measured> {
+pub(super) fn measured(r: &AnyRow) -> anyhow::Result<Measured> {
     Ok(Measured::from_sums(
         r.try_get::<i64, _>("n")? as u64,
         r.try_get("cost")?,
@@ -36,14 +36,14 @@ fn stats(m: &Measured) -> VersionPurposeStats {
 
 /// Every version of the run with episodes or a published policy, oldest first (episodes run
 /// without a version first), each measured per purpose over all its episodes.
-pub async fn list(e: impl SqliteExecutor<'_>, run_id: &str) -> anyhow::Result<Vec<VersionStats>> {
+pub async fn list(e: impl AnyExecutor<'_>, run_id: &str) -> anyhow::Result<Vec<VersionStats>> {
     let rows = sqlx::query(&format!(
         "SELECT v.version, p.iteration, e.purpose, {MEASURED_COLUMNS}
-         FROM (SELECT DISTINCT policy_version AS version FROM episodes WHERE run_id = ?1
-               UNION SELECT version FROM policies WHERE run_id = ?1) v
-         LEFT JOIN policies p ON p.run_id = ?1 AND p.version = v.version
-         LEFT JOIN episodes e ON e.run_id = ?1 AND e.policy_version IS v.version
-         GROUP BY v.version, e.purpose
+         FROM (SELECT DISTINCT policy_version AS version FROM episodes WHERE run_id = $1
+               UNION SELECT version FROM policies WHERE run_id = $1) v
+         LEFT JOIN policies p ON p.run_id = $1 AND p.version = v.version
+         LEFT JOIN episodes e ON e.run_id = $1 AND e.policy_version IS NOT DISTINCT FROM v.version
+         GROUP BY v.version, p.iteration, e.purpose
          ORDER BY v.version NULLS FIRST"
     ))
     .bind(run_id)

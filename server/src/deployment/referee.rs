@@ -8,7 +8,7 @@
 
 use std::time::Duration;
 
-use sqlx::SqlitePool;
+use sqlx::AnyPool;
 use tokio_util::sync::CancellationToken;
 
 use super::rule::{Measured, Verdict, judge, judge_alone};
@@ -65,7 +65,7 @@ pub fn review(stored: &Stored, m: &Measurements) -> Option<Action> {
 
 /// Reads what [`review`] needs for the run.
 pub async fn measure(
-    readers: &SqlitePool,
+    readers: &AnyPool,
     run_id: &str,
     stored: &Stored,
 ) -> anyhow::Result<Measurements> {
@@ -85,7 +85,7 @@ pub async fn measure(
 }
 
 /// Reviews one run until it needs nothing more (a verdict may open the next trial at once).
-async fn review_run(readers: &SqlitePool, writer: &Writer, run_id: &str) -> anyhow::Result<()> {
+async fn review_run(readers: &AnyPool, writer: &Writer, run_id: &str) -> anyhow::Result<()> {
     for _ in 0..4 {
         let mut conn = readers.acquire().await?;
         let Some(stored) = db::deployments::get(&mut conn, run_id).await? else {
@@ -108,7 +108,7 @@ async fn review_run(readers: &SqlitePool, writer: &Writer, run_id: &str) -> anyh
 }
 
 /// Reviews the runs the hub marks, every [`REVIEW_PERIOD`], until cancelled.
-pub async fn run(readers: SqlitePool, writer: Writer, hub: Hub, cancel: CancellationToken) {
+pub async fn run(readers: AnyPool, writer: Writer, hub: Hub, cancel: CancellationToken) {
     let mut tick = tokio::time::interval(REVIEW_PERIOD);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {

@@ -3,7 +3,7 @@
 use anyhow::{Context, anyhow};
 use qbatch_core::decisions::fold_cycles;
 use qbatch_core::{Episode, PolicyDocument, TaskSpec};
-use sqlx::SqlitePool;
+use sqlx::AnyPool;
 
 use crate::db::episodes::{self, Collected, Recorded};
 use crate::db::{metrics, policies, runs};
@@ -56,8 +56,9 @@ pub fn iteration_seed(run_seed: u64, iteration: u64) -> u64 {
 impl Batch {
     /// Reads the run's batch from one snapshot of the store, so the episodes, the start policy
     /// and the iteration count agree with each other.
-    pub async fn load(readers: &SqlitePool, run_id: &str) -> anyhow::Result<Self> {
+    pub async fn load(readers: &AnyPool, run_id: &str) -> anyhow::Result<Self> {
         let mut tx = readers.begin().await?;
+        crate::db::tx::snapshot(&mut tx).await?;
         let run = runs::get(&mut *tx, run_id)
             .await?
             .ok_or_else(|| anyhow!("no run {run_id}"))?;

@@ -1,7 +1,7 @@
 //! What each command does inside its own savepoint, and what it leaves to do once the
 //! transaction is committed.
 
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::WriteError;
 use super::command::Command;
@@ -54,7 +54,7 @@ pub(super) fn upload_effects(
 /// Runs one command in a savepoint, rolled back if it fails; its answer waits in `answers`.
 /// The outcome's effects are the command's if it succeeded.
 pub(super) async fn in_savepoint(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     open: &mut OpenEpisodes,
     command: Command,
     answers: &mut Answers,
@@ -102,7 +102,7 @@ fn answer<T: Send + 'static>(
 
 /// Runs one command; its error, if it failed, and its effects.
 async fn run(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     open: &mut OpenEpisodes,
     command: Command,
     answers: &mut Answers,

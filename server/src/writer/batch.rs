@@ -1,7 +1,7 @@
 //! A batch of a group: consecutive streamed steps and uploads, each kind stored with shared
 //! lookups and multi-row inserts instead of statements per command.
 
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::WriteError;
 use super::apply::{self, upload_effects};
@@ -25,7 +25,7 @@ pub(super) fn refuse_uploads(uploads: Vec<PendingUpload>, e: &WriteError) {
 
 /// Applies the steps, then the uploads.
 pub(super) async fn apply(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     open: &mut OpenEpisodes,
     steps: Vec<StepRequest>,
     uploads: Vec<PendingUpload>,
@@ -51,7 +51,7 @@ pub(super) async fn apply(
 /// ([`store_uploads`]). When the batch fails in the database it is rolled back and each
 /// upload is applied on its own, so one upload's failure is never another's.
 async fn apply_uploads(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     open: &mut OpenEpisodes,
     uploads: Vec<PendingUpload>,
     answers: &mut Answers,

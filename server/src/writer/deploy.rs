@@ -1,7 +1,7 @@
 //! Deployment writes: a referee's or an admin's action applied to the stored state, with its
 //! event, in the writer's transaction.
 
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::WriteError;
 use super::error::db_err;
@@ -12,7 +12,7 @@ use qbatch_core::wire::DeploymentEvent;
 /// Applies `action` to the run's deployment and stores its event. With `expected`, nothing is
 /// done (`Ok(None)`) unless the stored state is still that one.
 pub(super) async fn deploy(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     run_id: &str,
     expected: Option<&Stored>,
     action: &Action,

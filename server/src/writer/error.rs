@@ -2,6 +2,7 @@
 
 use std::time::Duration;
 
+use crate::db::postgres;
 use crate::error::ApiError;
 
 /// Why a write was not done. Cheap to clone: one commit failure answers many requests.
@@ -37,6 +38,14 @@ pub enum WriteError {
     /// The writer has stopped (`503`).
     #[error("the server is shutting down")]
     Closed,
+    /// The database cannot be reached; nothing was written and the writer connects again
+    /// (`503`).
+    #[error("the database is unreachable: {0}")]
+    Unreachable(String),
+    /// Another instance's write won a race (a deadlock, a key taken at the same moment);
+    /// nothing was written and a retry can succeed (`503`).
+    #[error("a concurrent write by another server instance; retry ({0})")]
+    Raced(String),
     /// The database failed (`500`).
     #[error("database failure: {0}")]
     Failed(String),
@@ -62,17 +71,28 @@ impl WriteError {
         }
     }
 
-    /// Maps a database failure: a full disk or page limit is [`WriteError::StorageFull`].
+    /// Maps a database failure: a full disk or page limit is [`WriteError::StorageFull`]; a
+    /// lost connection is [`WriteError::Unreachable`], a race lost to another instance
+    /// [`WriteError::Raced`].
     pub(super) fn from_db(e: &anyhow::Error) -> Self {
         for cause in e.chain() {
-            if let Some(sqlx::Error::Database(d)) = cause.downcast_ref::<sqlx::Error>() {
-                // SQLITE_FULL is 13 (extended codes keep it in the low byte).
-                if d.code()
-                    .and_then(|c| c.parse::<i64>().ok())
-                    .is_some_and(|c| c & 0xff == 13)
-                {
-                    return Self::StorageFull;
-                }
+            let Some(error) = cause.downcast_ref::<sqlx::Error>() else {
+                continue;
+            };
+            if postgres::connection_lost(error) {
+                return Self::Unreachable(error.to_string());
+            }
+            let sqlx::Error::Database(d) = error else {
+                continue;
+            };
+            let code = d.code().unwrap_or_default();
+            // SQLITE_FULL is 13 (extended codes keep it in the low byte).
+            let sqlite_full = code.parse::<i64>().is_ok_and(|c| c & 0xff == 13);
+            if sqlite_full || code == postgres::DISK_FULL {
+                return Self::StorageFull;
+            }
+            if postgres::RACES.contains(&code.as_ref()) {
+                return Self::Raced(d.to_string());
             }
         }
         Self::Failed(format!("{e:#}"))
@@ -105,6 +125,9 @@ impl WriteError {
             Self::Busy => ApiError::Overloaded("the write queue is full".into(), retry_after),
             Self::Closed => ApiError::Overloaded("the server is shutting down".into(), retry_after),
             Self::StorageFull => ApiError::StorageFull(retry_after),
+            e @ (Self::Unreachable(_) | Self::Raced(_)) => {
+                ApiError::Overloaded(e.to_string(), retry_after)
+            }
             Self::Failed(m) => ApiError::Internal(anyhow::anyhow!(m)),
         }
     }

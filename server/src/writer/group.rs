@@ -7,7 +7,7 @@
 //! `SQLITE_FULL`: after that every later part is refused the same way, and the failed commit
 //! is reported as a full store.
 
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::apply::{self, Effect};
 use super::batch::{self, PendingUpload};
@@ -84,7 +84,7 @@ pub(super) fn parts(commands: Vec<Command>) -> Vec<Part> {
 
 /// An open transaction of the write connection and what it will answer.
 pub(super) struct Group<'a> {
-    conn: &'a mut SqliteConnection,
+    conn: &'a mut AnyConnection,
     open: &'a mut OpenEpisodes,
     answers: Answers,
     effects: Vec<Effect>,
@@ -96,11 +96,11 @@ pub(super) struct Group<'a> {
 impl<'a> Group<'a> {
     /// Opens the transaction for the commands counted in `carried`.
     pub(super) async fn begin(
-        conn: &'a mut SqliteConnection,
+        conn: &'a mut AnyConnection,
         open: &'a mut OpenEpisodes,
         carried: GroupStats,
     ) -> Result<Self, WriteError> {
-        if let Err(e) = tx::begin_immediate(conn).await {
+        if let Err(e) = tx::begin(conn).await {
             tracing::error!(error = %e, "cannot begin a write transaction");
             open.forget_all();
             return Err(WriteError::from_db(&e));
@@ -130,8 +130,13 @@ impl<'a> Group<'a> {
     }
 
     /// Commits: on success every answer and then every effect goes out; on failure the
-    /// transaction is rolled back and everyone is answered with the failure.
-    pub(super) async fn commit(mut self, faults: &WriterFaults, hub: &Hub, counters: &Counters) {
+    /// transaction is rolled back, everyone is answered with the failure, and it is returned.
+    pub(super) async fn commit(
+        mut self,
+        faults: &WriterFaults,
+        hub: &Hub,
+        counters: &Counters,
+    ) -> Result<(), WriteError> {
         faults.before_commit(&mut self.answers).await;
         match tx::commit(self.conn).await {
             Ok(()) => {
@@ -140,6 +145,7 @@ impl<'a> Group<'a> {
                 for effect in self.effects {
                     effect.publish(hub);
                 }
+                Ok(())
             }
             Err(e) => {
                 let err = if self.full {
@@ -150,7 +156,8 @@ impl<'a> Group<'a> {
                 tracing::error!(error = %e, "commit failed; nothing in this group is acknowledged");
                 let _ = tx::rollback(self.conn).await;
                 self.open.forget_all();
-                self.answers.send(Some(err));
+                self.answers.send(Some(err.clone()));
+                Err(err)
             }
         }
     }
@@ -252,7 +259,7 @@ mod tests {
         ];
         let counters = Counters::default();
         let carried = GroupStats::of(&commands);
-        let mut group = Group::begin(&mut store.writer, &mut open, carried)
+        let mut group = Group::begin(&mut store.writer.conn, &mut open, carried)
             .await
             .unwrap();
         for part in parts(commands) {
@@ -265,7 +272,8 @@ mod tests {
         );
         group
             .commit(&WriterFaults::default(), &Hub::new(), &counters)
-            .await;
+            .await
+            .expect("the group commits");
 
         assert!(created.await.unwrap().is_ok());
         assert!(matches!(

@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use sqlx::SqliteConnection;
+use crate::db::WriteConnection;
 use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
@@ -33,7 +33,7 @@ impl Writer {
     /// is dropped), after committing and answering what was already queued; later commands
     /// are refused with [`WriteError::Closed`].
     pub fn start(
-        conn: SqliteConnection,
+        conn: WriteConnection,
         queue: usize,
         hub: Hub,
         stop: CancellationToken,
@@ -48,7 +48,7 @@ impl Writer {
 
     /// [`Writer::start`] with injected faults (test builds with the `failpoints` feature).
     pub fn start_with_faults(
-        conn: SqliteConnection,
+        conn: WriteConnection,
         queue: usize,
         hub: Hub,
         stop: CancellationToken,

@@ -3,17 +3,17 @@
 
 use std::collections::{HashMap, HashSet};
 
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::error::db_err;
 use super::{Publication, WriteError};
-use crate::db::{deployments, episodes, metrics, policies, runs};
+use crate::db::{deployments, episodes, metrics, policies, runs, tx};
 use crate::ingest::NewEpisode;
 use qbatch_core::wire::{EpisodeStatus, MetricEntry, StoredAs};
 
 /// Inserts a run with its deployment row.
 pub(super) async fn create_run(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     run: &runs::NewRun,
 ) -> Result<(), WriteError> {
     runs::insert(&mut *conn, run).await.map_err(db_err)?;
@@ -22,11 +22,13 @@ pub(super) async fn create_run(
         .map_err(db_err)
 }
 
-/// The run's stored episode count; [`WriteError::UnknownRun`] if there is no such run.
+/// The run's stored episode count, its row locked until the transaction ends;
+/// [`WriteError::UnknownRun`] if there is no such run.
 pub(super) async fn episode_count(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     run_id: &str,
 ) -> Result<u64, WriteError> {
+    tx::lock_runs(&mut *conn, &[run_id]).await.map_err(db_err)?;
     runs::episode_count(conn, run_id)
         .await
         .map_err(db_err)?
@@ -35,7 +37,7 @@ pub(super) async fn episode_count(
 
 /// Refuses a policy version the run has not published.
 pub(super) async fn check_version(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     run_id: &str,
     version: Option<u64>,
     field: &str,
@@ -67,7 +69,7 @@ pub(super) type Upload<'a> = (&'a str, &'a [NewEpisode]);
 
 /// Stores uploaded episodes in order; answers each one's status (stored or duplicate).
 pub(super) async fn store_episodes(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     run_id: &str,
     eps: &[NewEpisode],
 ) -> Result<Vec<EpisodeStatus>, WriteError> {
@@ -87,7 +89,7 @@ pub(super) async fn store_episodes(
 /// after it). A statement costs about as much as an episode's row, so lookups per episode, or
 /// per upload when uploads are small, would cost more than the inserts.
 pub(super) async fn store_uploads(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     uploads: &[Upload<'_>],
 ) -> Result<Vec<Result<Vec<EpisodeStatus>, WriteError>>, WriteError> {
     let mut seen = look_up(conn, uploads).await?;
@@ -136,7 +138,7 @@ struct Seen {
     latest: HashMap<String, Option<u64>>,
 }
 
-async fn look_up(conn: &mut SqliteConnection, uploads: &[Upload<'_>]) -> Result<Seen, WriteError> {
+async fn look_up(conn: &mut AnyConnection, uploads: &[Upload<'_>]) -> Result<Seen, WriteError> {
     let mut run_ids: Vec<&str> = uploads.iter().map(|&(r, _)| r).collect();
     run_ids.sort_unstable();
     run_ids.dedup();
@@ -144,6 +146,7 @@ async fn look_up(conn: &mut SqliteConnection, uploads: &[Upload<'_>]) -> Result<
         .iter()
         .flat_map(|(_, eps)| eps.iter().map(|e| e.id.as_str()))
         .collect();
+    tx::lock_runs(&mut *conn, &run_ids).await.map_err(db_err)?;
     let next = runs::episode_counts(&mut *conn, &run_ids)
         .await
         .map_err(db_err)?;
@@ -252,7 +255,7 @@ impl Seen {
 
 /// Records an iteration and, if it has one, inserts its policy version.
 pub(super) async fn publish(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     p: &Publication,
 ) -> Result<MetricEntry, WriteError> {
     let done = metrics::count(&mut *conn, &p.run_id)

@@ -9,7 +9,7 @@
 
 use std::collections::HashMap;
 
-use sqlx::SqliteConnection;
+use sqlx::AnyConnection;
 
 use super::WriteError;
 use super::command::{EndWrite, Reply, StepOutcome, StepWrite};
@@ -149,7 +149,7 @@ fn not_open() -> WriteError {
 }
 
 async fn committed_steps(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     episode_id: &str,
     found: episodes::OpenRow,
 ) -> Result<Kept, WriteError> {
@@ -161,7 +161,7 @@ async fn committed_steps(
 
 /// Opens a streamed episode, or finds it open or stored; answers its committed step count.
 pub(super) async fn begin(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     open: &mut OpenEpisodes,
     run_id: &str,
     agent: &str,
@@ -219,7 +219,7 @@ enum Found {
 }
 
 async fn look_up(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     episode_id: &str,
     run_id: &str,
 ) -> Result<Found, WriteError> {
@@ -262,7 +262,7 @@ enum Verdict {
 /// savepoint: a failed INSERT changes nothing. Answers each step (to send after the commit)
 /// and whether the store is full.
 pub(super) async fn append_steps(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     open: &mut OpenEpisodes,
     steps: Vec<StepRequest>,
 ) -> (
@@ -330,7 +330,7 @@ pub(super) async fn append_steps(
 /// Checks one step of a batch against what is committed and the batch's earlier new rows
 /// (`new_rows`, indices into `batch`); keeps it in `open` if it is to be inserted.
 async fn check_step(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     open: &mut OpenEpisodes,
     s: &StepWrite,
     batch: &[StepRequest],
@@ -385,7 +385,7 @@ async fn check_step(
 /// Drops a streamed episode of `run_id` that will never end, with its steps; nothing to do
 /// when it is not open (stored, dropped before, or never begun).
 pub(super) async fn abandon(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     open: &mut OpenEpisodes,
     run_id: &str,
     episode_id: &str,
@@ -408,7 +408,7 @@ pub(super) async fn abandon(
 
 /// Closes a streamed episode into a stored one (or answers the stored one for a resend).
 pub(super) async fn end_episode(
-    conn: &mut SqliteConnection,
+    conn: &mut AnyConnection,
     open: &mut OpenEpisodes,
     e: &EndWrite,
 ) -> Result<EpisodeStatus, WriteError> {

@@ -2,22 +2,30 @@
 //! transaction, commits once, then answers.
 
 use std::sync::Arc;
+use std::time::Duration;
 
-use sqlx::SqliteConnection;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
+use super::WriteError;
 use super::command::Command;
 use super::faults::WriterFaults;
 use super::group::{Group, MAX_GROUP, parts};
 use super::stats::{Counters, GroupStats};
 use super::stream::OpenEpisodes;
-use crate::db;
+use crate::db::WriteConnection;
 use crate::hub::Hub;
 
+/// How long the writer waits before trying a lost database connection again.
+const RECONNECT_PAUSE: Duration = Duration::from_millis(250);
+
 /// The task's body: runs until `stop` is cancelled or every handle is dropped.
+///
+/// When the database connection is lost (a PostgreSQL restart), the group's commands are
+/// refused with [`WriteError::Unreachable`] (`503`: nothing of them was written) and the
+/// next group first connects again.
 pub(super) async fn run(
-    mut conn: SqliteConnection,
+    mut link: WriteConnection,
     mut rx: mpsc::Receiver<Command>,
     hub: Hub,
     stop: CancellationToken,
@@ -27,6 +35,7 @@ pub(super) async fn run(
     faults.announce();
     let mut open = OpenEpisodes::default();
     let mut closing = false;
+    let mut lost = false;
     loop {
         let next = tokio::select! {
             c = rx.recv() => c,
@@ -45,18 +54,33 @@ pub(super) async fn run(
         {
             commands.push(c);
         }
+        if lost {
+            if let Err(e) = link.reconnect().await {
+                tracing::warn!(error = %e, "the database is still unreachable");
+                let refusal = WriteError::Unreachable(format!("{e:#}"));
+                commands.into_iter().for_each(|c| c.refuse(refusal.clone()));
+                tokio::time::sleep(RECONNECT_PAUSE).await;
+                continue;
+            }
+            tracing::info!("the write connection is open again");
+            open.forget_all();
+        }
         let carried = GroupStats::of(&commands);
-        match Group::begin(&mut conn, &mut open, carried).await {
+        let failure = match Group::begin(&mut link.conn, &mut open, carried).await {
             Ok(mut group) => {
                 for part in parts(commands) {
                     group.apply(part).await;
                 }
-                group.commit(&faults, &hub, &counters).await;
+                group.commit(&faults, &hub, &counters).await.err()
             }
-            Err(e) => commands.into_iter().for_each(|c| c.refuse(e.clone())),
-        }
+            Err(e) => {
+                commands.into_iter().for_each(|c| c.refuse(e.clone()));
+                Some(e)
+            }
+        };
+        lost = matches!(failure, Some(WriteError::Unreachable(_)));
         open.trim();
     }
-    db::close(conn).await;
+    link.close().await;
     tracing::debug!("writer stopped");
 }

@@ -14,7 +14,7 @@ use futures::future::BoxFuture;
 use futures::stream::FuturesOrdered;
 use futures::{FutureExt, Sink, SinkExt, Stream, StreamExt};
 use qbatch_core::TaskSpec;
-use sqlx::SqlitePool;
+use sqlx::AnyPool;
 use tokio::sync::broadcast;
 use tokio_util::sync::CancellationToken;
 use uuid::Uuid;
@@ -38,7 +38,7 @@ pub struct Session {
     /// The writer.
     pub writer: Writer,
     /// Readers, for the resume point.
-    pub readers: SqlitePool,
+    pub readers: AnyPool,
     /// Subscribed before `welcome`, so no policy push is missed.
     pub events: broadcast::Receiver<ServerEvent>,
     /// The run.
@@ -525,7 +525,7 @@ mod tests {
             token_digest: [1; 32],
             deployment: Default::default(),
         };
-        insert(&mut store.writer, &run).await.unwrap();
+        insert(&mut store.writer.conn, &run).await.unwrap();
         let hub = Hub::new();
         let stop = CancellationToken::new();
         let (writer, task) = Writer::start(store.writer, 16, hub.clone(), stop.clone(), false);

@@ -1,0 +1,88 @@
+//! The `trainer_leases` table: which server instance trains a run.
+//!
+//! A lease is claimed with one upsert that succeeds only when the run has no lease, the lease
+//! is the claimant's own (a renewal), or it has expired; both engines apply it atomically (on
+//! PostgreSQL the row lock makes a competing claim wait for the first to commit). Times come
+//! from the database's clock, the one clock every instance shares.
+
+use std::time::Duration;
+
+use sqlx::{AnyConnection, AnyExecutor, Row};
+
+use super::{Engine, postgres, sqlite};
+
+/// The SQL for "now, in milliseconds since the epoch" on `engine`.
+pub fn now_ms(engine: Engine) -> &'static str {
+    match engine {
+        Engine::Sqlite => sqlite::NOW_MS,
+        Engine::Postgres => postgres::NOW_MS,
+    }
+}
+
+/// Claims or renews the run's lease for `holder` until `ttl` from now; `false` when another
+/// holder's lease has not expired.
+pub async fn claim(
+    conn: &mut AnyConnection,
+    run_id: &str,
+    holder: &str,
+    ttl: Duration,
+) -> anyhow::Result<bool> {
+    let now = now_ms(Engine::of(conn));
+    let done = sqlx::query(&format!(
+        "INSERT INTO trainer_leases (run_id, holder, claimed_at, expires_at)
+         VALUES ($1, $2, {now}, {now} + $3)
+         ON CONFLICT (run_id) DO UPDATE SET
+             holder = excluded.holder,
+             expires_at = excluded.expires_at,
+             claimed_at = CASE WHEN trainer_leases.holder = excluded.holder
+                               THEN trainer_leases.claimed_at ELSE excluded.claimed_at END
+         WHERE trainer_leases.holder = excluded.holder OR trainer_leases.expires_at <= {now}"
+    ))
+    .bind(run_id)
+    .bind(holder)
+    .bind(ttl.as_millis().min(i64::MAX as u128) as i64)
+    .execute(conn)
+    .await?;
+    Ok(done.rows_affected() == 1)
+}
+
+/// Gives the run's lease up, if `holder` has it.
+pub async fn release(e: impl AnyExecutor<'_>, run_id: &str, holder: &str) -> anyhow::Result<()> {
+    sqlx::query("DELETE FROM trainer_leases WHERE run_id = $1 AND holder = $2")
+        .bind(run_id)
+        .bind(holder)
+        .execute(e)
+        .await?;
+    Ok(())
+}
+
+/// A lease as stored.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Lease {
+    /// The run.
+    pub run_id: String,
+    /// The instance holding it.
+    pub holder: String,
+    /// Whether it has not expired.
+    pub live: bool,
+}
+
+/// Every run's lease.
+pub async fn all(e: impl AnyExecutor<'_>, engine: Engine) -> anyhow::Result<Vec<Lease>> {
+    let rows = sqlx::query(&format!(
+        "SELECT run_id, holder, CASE WHEN expires_at > {} THEN 1 ELSE 0 END AS live
+         FROM trainer_leases ORDER BY run_id",
+        now_ms(engine)
+    ))
+    .fetch_all(e)
+    .await?;
+    rows.iter()
+        .map(|r| {
+            Ok(Lease {
+                run_id: r.try_get("run_id")?,
+                holder: r.try_get("holder")?,
+                live: r.try_get::<i64, _>("live")? != 0,
+            })
+        })
+        .collect()
+}
