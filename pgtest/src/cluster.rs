@@ -23,9 +23,10 @@ const DEFAULT_PORT: u16 = 5432;
 
 /// Settings appended to the cluster's `postgresql.conf`. `fsync = off` is the one durability
 /// shortcut: it only matters when the machine itself crashes, which no test does, while a
-/// killed or restarted PostgreSQL still keeps every committed transaction. `synchronous_commit`
-/// stays at its default (`on`), so an acknowledgement that waits for a commit still waits for
-/// the WAL write, and a server that sets it per connection still changes something real.
+/// killed or restarted PostgreSQL still keeps every committed transaction (its WAL is in the
+/// operating system's cache). `synchronous_commit` stays at its default (`on`), so a commit
+/// still returns only once its WAL is written, and a server that sets it still sets something
+/// that matters. `max_connections` leaves room for several server instances' pools.
 const SETTINGS: &str = "\
 max_connections = 200
 fsync = off
@@ -49,8 +50,9 @@ pub struct PgCluster {
 
 impl PgCluster {
     /// Creates a cluster in a fresh temporary directory (a copy of the process's one `initdb`)
-    /// and starts it with `pg_ctl` at a free loopback port. Run as root, the server binaries run as the
-    /// `postgres` system user, which then owns the directory.
+    /// and starts it with `pg_ctl` at a free loopback port, trying another port when a process
+    /// takes the chosen one first. Run as root, the server binaries run as the `postgres`
+    /// system user, which then owns the directory.
     pub fn start() -> anyhow::Result<PgCluster> {
         let bindir = bindir::find()?;
         let owner = Owner::detect()?;
@@ -58,6 +60,11 @@ impl PgCluster {
             .prefix("qbatch-pg-")
             .tempdir()
             .context("could not create the cluster's temporary directory")?;
+        anyhow::ensure!(
+            temp.path().to_str().is_some(),
+            "the temporary directory {} is not a UTF-8 path (set TMPDIR to one that is)",
+            temp.path().display()
+        );
         let watchdog = Watchdog::spawn(temp.path())?;
         let dir = temp.keep();
         owner.give(&dir)?;
@@ -76,7 +83,11 @@ impl PgCluster {
             let log_before = cluster.log().len();
             match cluster.start_again() {
                 Ok(()) => return Ok(cluster),
-                Err(_) if cluster.log()[log_before..].contains("Address already in use") => {
+                Err(_)
+                    if cluster
+                        .log_since(log_before)
+                        .contains("Address already in use") =>
+                {
                     continue;
                 }
                 Err(e) => return Err(e),
@@ -205,11 +216,16 @@ impl PgCluster {
     fn socket_dir(&self) -> &str {
         self.dir
             .to_str()
-            .expect("temporary directories have UTF-8 paths")
+            .expect("a UTF-8 path, checked by PgCluster::start")
     }
 
     fn log(&self) -> String {
         std::fs::read_to_string(self.dir.join("log")).unwrap_or_default()
+    }
+
+    /// What the server logged after the log's first `len` bytes.
+    fn log_since(&self, len: usize) -> String {
+        self.log().get(len..).unwrap_or_default().to_owned()
     }
 }
 

@@ -188,3 +188,22 @@ fn the_shared_cluster_is_one_cluster_for_the_whole_process() {
         second.fresh_database().unwrap()
     );
 }
+
+#[tokio::test]
+async fn start_again_fails_clearly_while_another_process_holds_the_port() {
+    let cluster = PgCluster::start().unwrap();
+    cluster.stop_fast().unwrap();
+    let squatter = std::net::TcpListener::bind(("127.0.0.1", cluster.port())).unwrap();
+
+    let error = format!("{:#}", cluster.start_again().unwrap_err());
+
+    assert!(
+        error.contains(&format!("did not start on 127.0.0.1:{}", cluster.port())),
+        "{error}"
+    );
+    // The text `PgCluster::start` looks for to pick another port.
+    assert!(error.contains("Address already in use"), "{error}");
+    drop(squatter);
+    cluster.start_again().unwrap();
+    connect(&cluster.url("postgres")).await;
+}
