@@ -41,6 +41,24 @@ impl ServerEvent {
         }
     }
 
+    /// The event of an SSE name and JSON data (as another instance sent it); `None` for an
+    /// unknown name or data that does not fit it.
+    pub fn from_parts(name: &str, data: serde_json::Value) -> Option<Self> {
+        let event = match name {
+            "run" => Self::Run(Box::new(serde_json::from_value(data).ok()?)),
+            "metric" => Self::Metric(Box::new(serde_json::from_value(data).ok()?)),
+            "policy" => Self::Policy(serde_json::from_value(data).ok()?),
+            "deployment" => Self::Deployment(Box::new(serde_json::from_value(data).ok()?)),
+            _ => return None,
+        };
+        Some(event)
+    }
+
+    /// The SSE data as a JSON value.
+    pub fn value(&self) -> serde_json::Value {
+        serde_json::from_str(&self.data()).unwrap_or_default()
+    }
+
     /// The SSE data, JSON.
     pub fn data(&self) -> String {
         let json = match self {
@@ -60,6 +78,7 @@ pub struct Hub {
 }
 
 struct Inner {
+    instance: String,
     events: broadcast::Sender<ServerEvent>,
     // std Mutex: held only to insert or drain, never across an await.
     dirty: Mutex<HashSet<String>>,
@@ -74,16 +93,28 @@ impl Default for Hub {
 }
 
 impl Hub {
-    /// A hub with room for 1024 undelivered events per subscriber.
+    /// A hub with room for 1024 undelivered events per subscriber, for an instance with a
+    /// new id.
     pub fn new() -> Self {
+        Self::for_instance(uuid::Uuid::new_v4().to_string())
+    }
+
+    /// A hub of the instance `instance` (the id its notifications carry).
+    pub fn for_instance(instance: String) -> Self {
         Self {
             inner: Arc::new(Inner {
+                instance,
                 events: broadcast::channel(1024).0,
                 dirty: Mutex::new(HashSet::new()),
                 reviews: Mutex::new(HashSet::new()),
                 wakes: Mutex::new(HashMap::new()),
             }),
         }
+    }
+
+    /// The instance's id.
+    pub fn instance(&self) -> &str {
+        &self.inner.instance
     }
 
     /// Every event from now on.

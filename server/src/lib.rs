@@ -12,12 +12,13 @@
 //!   (the robot agent uses the same ones; the `openapi` feature derives their schemas).
 //! - [`auth`]: bearer tokens (SHA-256 digests, constant-time) and per-token rate limits.
 //! - [`state`]: the handlers' shared state and access checks.
-//! - [`db`]: the SQLite store (WAL, `synchronous=FULL`), one module per table group.
+//! - [`db`]: the store on SQLite (WAL, `synchronous=FULL`) or PostgreSQL, one module per table group.
 //! - [`writer`]: the single writer task with group commit.
 //! - [`ingest`]: validation and content digests of incoming episodes.
 //! - [`trainer`]: one background training job per run.
 //! - [`deployment`]: champion and challenger versions, the promotion rule, assignments.
 //! - [`hub`]: events for the dashboard (SSE) and policy pushes for agents.
+//! - [`relay`]: the same events between the instances of one PostgreSQL database.
 
 pub mod api;
 pub mod auth;
@@ -27,6 +28,7 @@ pub mod deployment;
 pub mod error;
 pub mod hub;
 pub mod ingest;
+pub mod relay;
 pub mod settings;
 pub mod state;
 pub mod trainer;
@@ -73,7 +75,7 @@ impl Application {
             ),
             Err(e) => return Err(e).with_context(|| format!("binding {}", settings.bind)),
         };
-        let hub = hub::Hub::new();
+        let hub = hub::Hub::for_instance(settings.instance.clone());
         let writer_stop = CancellationToken::new();
         let (writer, writer_task) = writer::Writer::start_with_faults(
             store.writer,
@@ -95,6 +97,14 @@ impl Application {
         for id in db::runs::ids(&state.readers).await? {
             state.trainer.start_job(&id);
             state.hub.review(&id);
+        }
+        if let db::Target::Postgres(url) = &state.settings.database {
+            tokio::spawn(relay::listen(
+                url.clone(),
+                state.hub.clone(),
+                state.trainer.clone(),
+                state.cancel.clone(),
+            ));
         }
         tokio::spawn(deployment::referee::run(
             state.readers.clone(),

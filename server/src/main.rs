@@ -46,6 +46,13 @@ struct Args {
     /// Write requests that may wait for the writer before new ones get `503`.
     #[arg(long, env = "QBATCH_WRITE_QUEUE", default_value_t = server::Limits::default().write_queue as u32, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
     write_queue: u32,
+    /// This instance's id among the servers of one PostgreSQL database (default: a new UUID).
+    #[arg(long, env = "QBATCH_INSTANCE")]
+    instance: Option<String>,
+    /// Seconds a trainer lease holds unless renewed: how soon another instance takes over the
+    /// runs of one that died.
+    #[arg(long, env = "QBATCH_LEASE_SECONDS", default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=3600))]
+    lease_seconds: u64,
     /// Cap the database at this many pages (SQLite max_page_count), e.g. to test a full disk.
     #[arg(long, env = "QBATCH_MAX_DB_PAGES")]
     max_db_pages: Option<u64>,
@@ -98,6 +105,10 @@ async fn serve() -> anyhow::Result<()> {
     settings.limits.request_burst = args.rate_burst;
     settings.limits.write_queue = args.write_queue as usize;
     settings.max_db_pages = args.max_db_pages;
+    if let Some(instance) = args.instance {
+        settings.instance = instance;
+    }
+    settings.lease_ttl = std::time::Duration::from_secs(args.lease_seconds);
     if cfg!(feature = "failpoints") {
         let list = std::env::var("QBATCH_FAILPOINT").unwrap_or_default();
         settings.failpoints =

@@ -23,6 +23,11 @@ pub struct Settings {
     pub max_concurrent_fits: usize,
     /// Whether the trainer runs. Off only in tests that drive [`crate::trainer::Trainer::run_once`].
     pub trainer_enabled: bool,
+    /// This instance's id, as it holds trainer leases and signs its notifications (unique per
+    /// process by default).
+    pub instance: String,
+    /// How long a trainer lease holds unless renewed (renewed every third of it during a phase).
+    pub lease_ttl: std::time::Duration,
     /// Whether reads (runs, metrics, policies, episodes, events) are open without a token.
     pub open_reads: bool,
     /// Limits on what clients may send.
@@ -205,6 +210,8 @@ impl Settings {
             fit_threads: 1,
             max_concurrent_fits: 1,
             trainer_enabled: true,
+            instance: uuid::Uuid::new_v4().to_string(),
+            lease_ttl: std::time::Duration::from_secs(10),
             open_reads: true,
             limits: Limits::default(),
             max_db_pages: None,

@@ -27,10 +27,12 @@ use std::time::Duration;
 
 use anyhow::{Context, anyhow};
 use tokio::sync::Semaphore;
+use tokio_util::sync::{CancellationToken, DropGuard};
 
 use crate::db::runs::{self, TrainerState};
 use crate::settings::{Failpoints, Settings};
 use crate::state::Handles;
+use crate::writer::{Lease, WriteError};
 pub use batch::{Batch, fold};
 use faults::TrainerFaults;
 
@@ -58,10 +60,13 @@ pub enum Step {
     },
     /// The server is shutting down; the phase was abandoned and will run again after a restart.
     Cancelled,
+    /// Another instance holds the run's trainer lease (it trains the run), or took it over
+    /// while this phase ran; nothing was published here.
+    HeldElsewhere,
 }
 
 /// How the trainer runs.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct TrainerConfig {
     /// Kernel threads per fit.
     pub fit_threads: usize,
@@ -71,6 +76,10 @@ pub struct TrainerConfig {
     pub enabled: bool,
     /// Injected faults (test builds only; [`Failpoints::active`]).
     pub failpoints: Failpoints,
+    /// This instance, as it holds trainer leases.
+    pub instance: String,
+    /// How long a lease holds unless renewed; a dead holder's runs move after this long.
+    pub lease_ttl: Duration,
 }
 
 impl From<&Settings> for TrainerConfig {
@@ -80,6 +89,8 @@ impl From<&Settings> for TrainerConfig {
             max_concurrent_fits: s.max_concurrent_fits,
             enabled: s.trainer_enabled,
             failpoints: s.failpoints.active(),
+            instance: s.instance.clone(),
+            lease_ttl: s.lease_ttl,
         }
     }
 }
@@ -96,6 +107,7 @@ struct Inner {
     fits: Semaphore,
     enabled: bool,
     faults: TrainerFaults,
+    lease: Lease,
     // std Mutex: only inserted into, never held across an await.
     jobs: Mutex<HashSet<String>>,
 }
@@ -110,6 +122,10 @@ impl Trainer {
                 fits: Semaphore::new(config.max_concurrent_fits.max(1)),
                 enabled: config.enabled,
                 faults: TrainerFaults::new(config.failpoints),
+                lease: Lease {
+                    holder: config.instance,
+                    ttl: config.lease_ttl,
+                },
                 jobs: Mutex::new(HashSet::new()),
             }),
         }
@@ -135,11 +151,20 @@ impl Trainer {
     async fn job(self, run_id: String) {
         let h = &self.inner.handles;
         let signal = h.hub.trainer_signal(&run_id);
+        // Also looked at every lease period without a signal: episodes stored by another
+        // instance whose notification was missed, and runs whose holder died.
+        let poll = self.inner.lease.ttl;
         loop {
             let wait = match self.run_once(&run_id).await {
-                Ok(Step::Waiting { .. }) => None,
+                Ok(Step::Waiting { .. } | Step::HeldElsewhere) => Some(poll),
                 Ok(Step::Published { .. } | Step::Diverged { .. }) => continue,
-                Ok(Step::Cancelled) => return,
+                Ok(Step::Cancelled) => {
+                    let _ = h
+                        .writer
+                        .release_lease(&run_id, &self.inner.lease.holder)
+                        .await;
+                    return;
+                }
                 Err(e) => {
                     tracing::error!(run = %run_id, error = ?e, "training step failed");
                     let detail = Some(format!("training failed: {e}"));
@@ -180,6 +205,17 @@ impl Trainer {
             p = inner.fits.acquire() => p.context("fit permits closed")?,
             _ = h.cancel.cancelled() => return Ok(Step::Cancelled),
         };
+        if !h
+            .writer
+            .claim_lease(run_id, inner.lease.clone())
+            .await
+            .map_err(|e| anyhow!("claiming the trainer lease: {e}"))?
+        {
+            return Ok(Step::HeldElsewhere);
+        }
+        // Renewed while the phase runs; a renewal that fails stops the fit.
+        let lost = h.cancel.child_token();
+        let _renewal = self.renew_while_fitting(run_id, lost.clone());
         h.writer
             .trainer_state(run_id, TrainerState::Training, None)
             .await
@@ -190,7 +226,11 @@ impl Trainer {
             .with_context(|| format!("loading the batch of run {run_id}"))?;
         tracing::debug!(run = %run_id, episodes = input.recorded.len(), "batch loaded");
         let fault = inner.faults.next_fit(run_id);
-        let fitted = fit::fit(input, fault, inner.fit_threads, h.cancel.clone()).await?;
+        let fitted = fit::fit(input, fault, inner.fit_threads, lost.clone()).await?;
+        if lost.is_cancelled() && !h.cancel.is_cancelled() {
+            tracing::warn!(run = %run_id, "trainer lease lost mid-phase; nothing published");
+            return Ok(Step::HeldElsewhere);
+        }
         if fitted.outcome.cancelled
             || !inner
                 .faults
@@ -204,16 +244,21 @@ impl Trainer {
             return Ok(Step::Cancelled);
         }
 
-        let publication = publish::publication(&iteration, &fitted)?;
+        let mut publication = publish::publication(&iteration, &fitted)?;
+        publication.lease = Some(inner.lease.clone());
         // The version, when the publication holds a policy (a diverged one keeps the last).
         let published = publication
             .policy
             .as_ref()
             .and(publication.metric.policy_version);
-        h.writer
-            .publish(publication)
-            .await
-            .map_err(|e| anyhow!("recording iteration {}: {e}", iteration.number))?;
+        match h.writer.publish(publication).await {
+            Ok(_) => {}
+            Err(WriteError::Conflict { field: Some(f), .. }) if f == "lease" => {
+                tracing::warn!(run = %run_id, "trainer lease taken over before publishing");
+                return Ok(Step::HeldElsewhere);
+            }
+            Err(e) => return Err(anyhow!("recording iteration {}: {e}", iteration.number)),
+        }
         let iteration = iteration.number;
         match published {
             Some(version) => {
@@ -225,5 +270,34 @@ impl Trainer {
                 Ok(Step::Diverged { iteration })
             }
         }
+    }
+
+    /// Renews the run's lease every third of its period until dropped; cancels `lost` when a
+    /// renewal is refused (another instance took the run) or fails.
+    fn renew_while_fitting(&self, run_id: &str, lost: CancellationToken) -> DropGuard {
+        let stop = CancellationToken::new();
+        let (this, run_id, guard) = (self.clone(), run_id.to_string(), stop.clone());
+        tokio::spawn(async move {
+            let lease = this.inner.lease.clone();
+            let mut tick = tokio::time::interval(lease.ttl / 3);
+            tick.tick().await;
+            loop {
+                tokio::select! {
+                    _ = stop.cancelled() => return,
+                    _ = tick.tick() => {}
+                }
+                let renewed = this
+                    .inner
+                    .handles
+                    .writer
+                    .claim_lease(&run_id, lease.clone())
+                    .await;
+                if !matches!(renewed, Ok(true)) {
+                    lost.cancel();
+                    return;
+                }
+            }
+        });
+        guard.drop_guard()
     }
 }

@@ -61,6 +61,7 @@ pub fn publication(it: &Iteration, fitted: &Fitted) -> anyhow::Result<Publicatio
                     .map_or("no policy".into(), |v| format!("version {v}"))
             )
         }),
+        lease: None,
     })
 }
 

@@ -11,8 +11,9 @@ use super::group::{Answers, Outcome};
 use super::store::{create_run, publish, store_episodes};
 use super::stream::{OpenEpisodes, abandon, append_steps, begin, end_episode};
 use crate::db::tx::Savepoint;
-use crate::db::{deployments, runs};
+use crate::db::{deployments, leases, runs};
 use crate::hub::{Hub, ServerEvent};
+use crate::relay::Note;
 use qbatch_core::wire::{EpisodeStatus, MetricEvent, PolicyEvent, StoredAs};
 
 /// Something to do once the transaction is committed.
@@ -34,6 +35,22 @@ impl Effect {
             Self::Event(ev) => hub.send(ev),
         }
     }
+}
+
+/// What other instances must hear of `effects` (from the instance `from`).
+pub(super) fn note(effects: &[Effect], from: &str) -> Note {
+    let mut note = Note {
+        from: from.to_string(),
+        ..Note::default()
+    };
+    for effect in effects {
+        match effect {
+            Effect::RunChanged(id) => note.changed.push(id.clone()),
+            Effect::WakeTrainer(id) => note.wake.push(id.clone()),
+            Effect::Event(ev) => note.events.push((ev.name().to_string(), ev.value())),
+        }
+    }
+    note
 }
 
 /// After an upload that stored something: the run changed and its trainer has new episodes.
@@ -200,6 +217,18 @@ async fn run(
         }
         Command::AgentSlot(run_id, agent, r) => {
             let res = deployments::slot(conn, &run_id, &agent)
+                .await
+                .map_err(db_err);
+            answer(answers, r, res)
+        }
+        Command::ClaimLease(run_id, lease, r) => {
+            let res = leases::claim(conn, &run_id, &lease.holder, lease.ttl)
+                .await
+                .map_err(db_err);
+            answer(answers, r, res)
+        }
+        Command::ReleaseLease(run_id, holder, r) => {
+            let res = leases::release(&mut *conn, &run_id, &holder)
                 .await
                 .map_err(db_err);
             answer(answers, r, res)

@@ -47,6 +47,19 @@ pub struct Publication {
     pub trainer_state: TrainerState,
     /// Why, for `error`.
     pub trainer_detail: Option<String>,
+    /// The trainer lease the phase ran under: the publication is refused unless it still
+    /// holds (it is renewed in the same transaction), so an instance that lost its lease mid-phase
+    /// never publishes after the one that took over.
+    pub lease: Option<Lease>,
+}
+
+/// A run's trainer lease as one instance holds it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Lease {
+    /// The instance.
+    pub holder: String,
+    /// How long a claim or renewal holds.
+    pub ttl: std::time::Duration,
 }
 
 /// A streamed step to append, its state, action and cost already checked against the spec.
@@ -137,6 +150,10 @@ pub(super) enum Command {
     },
     /// Give an agent name its slot in the run (once; later calls answer the same slot).
     AgentSlot(String, String, Reply<u32>),
+    /// Claim or renew a run's trainer lease; answers whether it is held.
+    ClaimLease(String, Lease, Reply<bool>),
+    /// Give a run's trainer lease up (run id, holder).
+    ReleaseLease(String, String, Reply<()>),
 }
 
 impl Command {
@@ -154,6 +171,8 @@ impl Command {
             Self::SetToken(_, _, r) => refuse(r, e),
             Self::Deploy { reply, .. } => refuse(reply, e),
             Self::AgentSlot(_, _, r) => refuse(r, e),
+            Self::ClaimLease(_, _, r) => refuse(r, e),
+            Self::ReleaseLease(_, _, r) => refuse(r, e),
         }
     }
 }

@@ -5,7 +5,7 @@ use sqlx::AnyConnection;
 
 use super::WriteError;
 use super::error::db_err;
-use crate::db::deployments;
+use crate::db::{deployments, tx};
 use crate::deployment::transition::{self, Action, Refusal, Stored};
 use qbatch_core::wire::DeploymentEvent;
 
@@ -17,6 +17,8 @@ pub(super) async fn deploy(
     expected: Option<&Stored>,
     action: &Action,
 ) -> Result<Option<DeploymentEvent>, WriteError> {
+    // Two instances' referees may act on one state at once: the run's row lock orders them.
+    tx::lock_runs(&mut *conn, &[run_id]).await.map_err(db_err)?;
     let before = deployments::get(&mut *conn, run_id)
         .await
         .map_err(db_err)?

@@ -9,15 +9,16 @@
 
 use sqlx::AnyConnection;
 
-use super::apply::{self, Effect};
+use super::apply::{self, Effect, note};
 use super::batch::{self, PendingUpload};
 use super::command::{Command, Reply};
 use super::faults::WriterFaults;
 use super::stats::{Counters, GroupStats};
 use super::stream::{OpenEpisodes, StepRequest};
 use super::{WriteError, command};
-use crate::db::tx;
+use crate::db::{self, tx};
 use crate::hub::Hub;
+use crate::relay;
 
 /// Most commands committed in one transaction.
 pub(super) const MAX_GROUP: usize = 512;
@@ -138,7 +139,11 @@ impl<'a> Group<'a> {
         counters: &Counters,
     ) -> Result<(), WriteError> {
         faults.before_commit(&mut self.answers).await;
-        match tx::commit(self.conn).await {
+        let committed = match self.announce(hub).await {
+            Ok(()) => tx::commit(self.conn).await,
+            Err(e) => Err(e),
+        };
+        match committed {
             Ok(()) => {
                 counters.add(&self.carried);
                 self.answers.send(None);
@@ -160,6 +165,16 @@ impl<'a> Group<'a> {
                 Err(err)
             }
         }
+    }
+}
+
+impl Group<'_> {
+    /// On PostgreSQL, queues the group's news for the other instances in its transaction.
+    async fn announce(&mut self, hub: &Hub) -> anyhow::Result<()> {
+        if db::Engine::of(self.conn) != db::Engine::Postgres || self.full {
+            return Ok(());
+        }
+        relay::announce(self.conn, note(&self.effects, hub.instance())).await
     }
 }
 

@@ -6,7 +6,9 @@ use crate::db::WriteConnection;
 use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
-use super::command::{Command, EndWrite, Pending, Publication, Reply, StepOutcome, StepWrite};
+use super::command::{
+    Command, EndWrite, Lease, Pending, Publication, Reply, StepOutcome, StepWrite,
+};
 use super::stats::{Counters, GroupStats};
 use super::{WriteError, WriterFaults, task};
 use crate::db::episodes::Begun;
@@ -166,6 +168,20 @@ impl Writer {
     /// Records an iteration and publishes its policy.
     pub async fn publish(&self, p: Publication) -> Result<MetricEntry, WriteError> {
         self.request(|r| Command::Publish(Box::new(p), r)).await
+    }
+
+    /// Claims or renews a run's trainer lease; answers whether it is held.
+    pub async fn claim_lease(&self, run_id: &str, lease: Lease) -> Result<bool, WriteError> {
+        let run_id = run_id.to_string();
+        self.request(|r| Command::ClaimLease(run_id, lease, r))
+            .await
+    }
+
+    /// Gives a run's trainer lease up, if `holder` has it.
+    pub async fn release_lease(&self, run_id: &str, holder: &str) -> Result<(), WriteError> {
+        let (run_id, holder) = (run_id.to_string(), holder.to_string());
+        self.request(|r| Command::ReleaseLease(run_id, holder, r))
+            .await
     }
 
     /// Sets a run's trainer state.

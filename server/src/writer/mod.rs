@@ -28,7 +28,7 @@ mod task;
 #[cfg(test)]
 mod test_support;
 
-pub use command::{EndWrite, Pending, Publication, StepOutcome, StepWrite};
+pub use command::{EndWrite, Lease, Pending, Publication, StepOutcome, StepWrite};
 pub use error::WriteError;
 pub use faults::WriterFaults;
 pub use handle::Writer;

@@ -7,7 +7,7 @@ use sqlx::AnyConnection;
 
 use super::error::db_err;
 use super::{Publication, WriteError};
-use crate::db::{deployments, episodes, metrics, policies, runs, tx};
+use crate::db::{deployments, episodes, leases, metrics, policies, runs, tx};
 use crate::ingest::NewEpisode;
 use qbatch_core::wire::{EpisodeStatus, MetricEntry, StoredAs};
 
@@ -258,6 +258,17 @@ pub(super) async fn publish(
     conn: &mut AnyConnection,
     p: &Publication,
 ) -> Result<MetricEntry, WriteError> {
+    if let Some(lease) = &p.lease {
+        let held = leases::claim(&mut *conn, &p.run_id, &lease.holder, lease.ttl)
+            .await
+            .map_err(db_err)?;
+        if !held {
+            return Err(WriteError::conflict(
+                "lease",
+                "the run's trainer lease is held by another instance",
+            ));
+        }
+    }
     let done = metrics::count(&mut *conn, &p.run_id)
         .await
         .map_err(db_err)?;

@@ -1,14 +1,22 @@
 use crate::helpers::{TestApp, json_of};
 
 #[tokio::test]
-async fn healthz_reports_the_bundled_sqlite_version() {
+async fn healthz_reports_the_database_engine_and_its_version() {
     let app = TestApp::spawn().await;
     let v = json_of(app.health().await, 200).await;
     assert_eq!(v["status"], "ok");
-    assert!(
-        v["sqlite_version"].as_str().unwrap().starts_with("3."),
-        "{v}"
-    );
+    assert_eq!(v["database"], crate::ENGINE.name(), "{v}");
+    let version = v["database_version"].as_str().unwrap();
+    match crate::ENGINE {
+        server::db::Engine::Sqlite => {
+            assert!(version.starts_with("3."), "{v}");
+            assert_eq!(v["sqlite_version"], version, "{v}");
+        }
+        server::db::Engine::Postgres => {
+            assert!(version.starts_with("15") || version.starts_with("1"), "{v}");
+            assert!(v.get("sqlite_version").is_none(), "{v}");
+        }
+    }
 }
 
 #[tokio::test]

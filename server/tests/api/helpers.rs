@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 
 use reqwest::{Client, Method, Response, StatusCode};
 use serde_json::{Value, json};
+use server::db::{Engine, Target};
 use server::{Application, Settings};
 use tempfile::TempDir;
 use tokio::sync::oneshot;
@@ -26,11 +27,14 @@ fn init_log() {
     });
 }
 
-/// A running server over a temporary database.
+/// A running server over a temporary database: an SQLite file in `dir`, or a fresh database
+/// of the test process's PostgreSQL cluster, as the test binary's [`crate::ENGINE`] says.
 pub struct TestApp {
     pub base: String,
     pub client: Client,
     pub dir: TempDir,
+    /// The database, kept across restarts.
+    pub target: Target,
     /// The trainer, to drive step by step when the settings disable its jobs.
     pub trainer: server::trainer::Trainer,
     stop: Option<oneshot::Sender<()>>,
@@ -82,15 +86,30 @@ impl TestApp {
     pub async fn spawn_with(configure: fn(&mut Settings)) -> Self {
         init_log();
         let dir = tempfile::tempdir().expect("a temporary directory");
-        Self::start(dir, configure).await
+        let target = match crate::ENGINE {
+            Engine::Sqlite => Target::Sqlite(Self::database(&dir)),
+            Engine::Postgres => Target::Postgres(
+                qbatch_pgtest::shared()
+                    .and_then(|cluster| cluster.fresh_database())
+                    .expect("a PostgreSQL database"),
+            ),
+        };
+        Self::start(dir, target, configure).await
+    }
+
+    /// A second server instance over the same database as `other` (on PostgreSQL).
+    #[allow(dead_code)] // used by the PostgreSQL binary only
+    pub async fn spawn_beside(other: &TestApp, configure: fn(&mut Settings)) -> Self {
+        let dir = tempfile::tempdir().expect("a temporary directory");
+        Self::start(dir, other.target.clone(), configure).await
     }
 
     pub fn database(dir: &TempDir) -> PathBuf {
         dir.path().join("qbatch.sqlite")
     }
 
-    async fn start(dir: TempDir, configure: fn(&mut Settings)) -> Self {
-        let mut settings = Settings::for_database(Self::database(&dir));
+    async fn start(dir: TempDir, target: Target, configure: fn(&mut Settings)) -> Self {
+        let mut settings = Settings::for_database(&target);
         settings.admin_token = ADMIN.into();
         settings.web_dir = Some(dir.path().join("web"));
         configure(&mut settings);
@@ -110,6 +129,7 @@ impl TestApp {
                 .build()
                 .expect("an HTTP client"),
             dir,
+            target,
             trainer,
             stop: Some(stop),
             task: Some(task),
@@ -135,7 +155,7 @@ impl TestApp {
     pub async fn restart(mut self) -> Self {
         self.stop().await;
         let dir = std::mem::replace(&mut self.dir, tempfile::tempdir().unwrap());
-        Self::start(dir, self.configure).await
+        Self::start(dir, self.target.clone(), self.configure).await
     }
 
     pub fn ws_url(&self, run: &str) -> String {

@@ -1,0 +1,111 @@
+//! Two server instances on one PostgreSQL database: either takes episodes and agents for any
+//! run, one holds the run's trainer lease, and a policy published by one reaches the agents of
+//! the other; when the holder stops, the other instance takes the run over, versions gapless.
+
+use std::time::Duration;
+
+use serde_json::Value;
+
+use crate::helpers::{TestApp, episode, json_of, tiny_run};
+use crate::ws::{connect, hello, recv_any};
+
+fn short_lease(s: &mut server::Settings) {
+    s.lease_ttl = Duration::from_secs(1);
+}
+
+async fn lease_holders(app: &TestApp, run: &str) -> Vec<String> {
+    let server::db::Target::Postgres(url) = &app.target else {
+        panic!("a PostgreSQL test");
+    };
+    let pool = sqlx::PgPool::connect(url).await.unwrap();
+    let holders = sqlx::query_scalar("SELECT holder FROM trainer_leases WHERE run_id = $1")
+        .bind(run)
+        .fetch_all(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    holders
+}
+
+fn versions(policies: &Value) -> Vec<u64> {
+    policies["policies"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["version"].as_u64().unwrap())
+        .collect()
+}
+
+#[tokio::test]
+async fn a_policy_trained_on_either_instance_reaches_the_agents_of_both() {
+    let a = TestApp::spawn().await;
+    let b = TestApp::spawn_beside(&a, |_| {}).await;
+    let run = a.new_run(&tiny_run()).await;
+    let mut on_b = connect(&b, &run.id, Some(&run.token), None).await.unwrap();
+    hello(&mut on_b, "robot-b").await;
+
+    json_of(a.upload(&run.id, &run.token, &[episode(6, 1)]).await, 200).await;
+    json_of(b.upload(&run.id, &run.token, &[episode(6, 2)]).await, 200).await;
+
+    let pushed = loop {
+        let m = recv_any(&mut on_b).await;
+        if m["type"] == "policy" {
+            break m;
+        }
+    };
+    assert_eq!(pushed["version"], 1, "{pushed}");
+    b.wait_for_version(&run.id, 1, Duration::from_secs(10))
+        .await;
+    let from_a: Value = a.policy(&run.id, "", None).await.json().await.unwrap();
+    let from_b: Value = b.policy(&run.id, "", None).await.json().await.unwrap();
+    assert_eq!(from_a["content_hash"], from_b["content_hash"]);
+    assert_eq!(pushed["content_hash"], from_a["content_hash"]);
+    assert_eq!(a.run(&run.id).await["episodes"], 2);
+    assert_eq!(b.run(&run.id).await["episodes"], 2);
+    let holders = lease_holders(&a, &run.id).await;
+    assert_eq!(holders.len(), 1, "one instance trains the run: {holders:?}");
+}
+
+#[tokio::test]
+async fn another_instance_takes_a_run_over_when_its_trainer_stops() {
+    let a = TestApp::spawn_with(|s| {
+        short_lease(s);
+        s.instance = "a".into();
+    })
+    .await;
+    let b = TestApp::spawn_beside(&a, |s| {
+        short_lease(s);
+        s.instance = "b".into();
+    })
+    .await;
+    let run = a.new_run(&tiny_run()).await;
+    json_of(
+        a.upload(&run.id, &run.token, &[episode(6, 1), episode(6, 2)])
+            .await,
+        200,
+    )
+    .await;
+    a.wait_for_version(&run.id, 1, Duration::from_secs(20))
+        .await;
+    let first = lease_holders(&a, &run.id).await;
+    assert_eq!(first.len(), 1, "{first:?}");
+
+    // Stop the instance that trained; the other gets the next phase's episodes.
+    let (mut holder, survivor) = if first[0] == "a" { (a, b) } else { (b, a) };
+    holder.stop().await;
+    json_of(
+        survivor
+            .upload(&run.id, &run.token, &[episode(6, 3), episode(6, 4)])
+            .await,
+        200,
+    )
+    .await;
+    survivor
+        .wait_for_version(&run.id, 2, Duration::from_secs(30))
+        .await;
+    let policies = survivor.policies(&run.id).await;
+    assert_eq!(versions(&policies), [1, 2], "gapless: {policies}");
+    let now = lease_holders(&survivor, &run.id).await;
+    assert_eq!(now.len(), 1);
+    assert_ne!(now[0], first[0], "the survivor holds the run now");
+}
