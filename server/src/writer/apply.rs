@@ -227,6 +227,10 @@ async fn run(
                 .map_err(db_err);
             answer(answers, r, res)
         }
+        Command::Forget(ids, r) => {
+            open.forget(&ids);
+            answer(answers, r, Ok(()))
+        }
         Command::ReleaseLease(run_id, holder, r) => {
             let res = leases::release(&mut *conn, &run_id, &holder)
                 .await

@@ -154,6 +154,8 @@ pub(super) enum Command {
     ClaimLease(String, Lease, Reply<bool>),
     /// Give a run's trainer lease up (run id, holder).
     ReleaseLease(String, String, Reply<()>),
+    /// Forget what is kept of these open episodes (another instance may have changed them).
+    Forget(Vec<String>, Reply<()>),
 }
 
 impl Command {
@@ -173,6 +175,7 @@ impl Command {
             Self::AgentSlot(_, _, r) => refuse(r, e),
             Self::ClaimLease(_, _, r) => refuse(r, e),
             Self::ReleaseLease(_, _, r) => refuse(r, e),
+            Self::Forget(_, r) => refuse(r, e),
         }
     }
 }

@@ -184,6 +184,11 @@ impl Writer {
             .await
     }
 
+    /// Forgets what the writer keeps of these open episodes, so that it reads them again.
+    pub async fn forget(&self, episode_ids: Vec<String>) -> Result<(), WriteError> {
+        self.request(|r| Command::Forget(episode_ids, r)).await
+    }
+
     /// Sets a run's trainer state.
     pub async fn trainer_state(
         &self,

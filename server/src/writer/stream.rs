@@ -5,7 +5,10 @@
 //! ([`OpenEpisodes`]): a streamed step is then checked without a query and stored with a share
 //! of one multi-row INSERT, and `end` assembles the episode without reading its steps back.
 //! What is kept describes the current transaction; when a transaction is not committed, the
-//! writer forgets everything and reads again.
+//! writer forgets everything and reads again. With several instances on one PostgreSQL
+//! database another instance's writer may have added steps since (the agent streamed there in
+//! between), so a session's `hello` makes the writer forget that agent's open episodes
+//! ([`OpenEpisodes::forget`]) before they are read for its resume point.
 
 use std::collections::HashMap;
 
@@ -122,6 +125,13 @@ impl OpenEpisodes {
         if let Some(kept) = self.by_id.get_mut(id) {
             kept.push(&s.state, s.action, s.cost);
             self.values += s.state.len() + 2;
+        }
+    }
+
+    /// Forgets these episodes (each is read again on its next message).
+    pub(super) fn forget(&mut self, ids: &[String]) {
+        for id in ids {
+            self.take(id);
         }
     }
 

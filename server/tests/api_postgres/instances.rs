@@ -7,7 +7,7 @@ use std::time::Duration;
 use serde_json::Value;
 
 use crate::helpers::{TestApp, episode, json_of, tiny_run};
-use crate::ws::{connect, hello, recv_any};
+use crate::ws::{connect, hello, recv_any, send, step, wait_ack};
 
 fn short_lease(s: &mut server::Settings) {
     s.lease_ttl = Duration::from_secs(1);
@@ -108,4 +108,46 @@ async fn another_instance_takes_a_run_over_when_its_trainer_stops() {
     let now = lease_holders(&survivor, &run.id).await;
     assert_eq!(now.len(), 1);
     assert_ne!(now[0], first[0], "the survivor holds the run now");
+}
+
+#[tokio::test]
+async fn a_stream_moved_between_instances_and_back_loses_and_repeats_nothing() {
+    let a = TestApp::spawn().await;
+    let b = TestApp::spawn_beside(&a, |_| {}).await;
+    let run = a
+        .new_run(&serde_json::json!({"task": "rotate", "episodes_per_phase": 100}))
+        .await;
+    let e = episode(9, 4);
+    let id = e["id"].as_str().unwrap().to_string();
+    // Steps 0..3 on A, 3..6 on B, the rest and the end on A again: A must not go on from
+    // what it kept of the episode before B added to it.
+    let mut seq = 0;
+    for (app, steps) in [(&a, 0..3), (&b, 3..6), (&a, 6..9)] {
+        let mut s = connect(app, &run.id, Some(&run.token), None).await.unwrap();
+        let w = hello(&mut s, "robot-m").await;
+        if steps.start == 0 {
+            seq += 1;
+            send(
+                &mut s,
+                serde_json::json!({"type": "begin", "seq": seq, "episode": id}),
+            )
+            .await;
+        } else {
+            assert_eq!(w["open_episodes"][0]["committed_steps"], steps.start, "{w}");
+        }
+        for j in steps.clone() {
+            seq += 1;
+            send(&mut s, step(seq, &id, j, &e)).await;
+        }
+        if steps.end == 9 {
+            seq += 1;
+            let end = serde_json::json!({"type": "end", "seq": seq, "episode": id,
+                "final_state": e["states"][9], "terminal": false, "success": e["success"]});
+            send(&mut s, end).await;
+        }
+        wait_ack(&mut s, seq).await;
+    }
+    let stored = json_of(b.episode(&run.id, &id).await, 200).await;
+    assert_eq!(stored["actions"], e["actions"]);
+    assert_eq!(b.run(&run.id).await["episodes"], 1);
 }

@@ -409,7 +409,20 @@ impl Session {
                 Some("agent".into()),
             );
         }
-        let open = db::episodes::open_for_agent(&self.readers, &self.run_id, &name).await;
+        let open = match db::episodes::open_for_agent(&self.readers, &self.run_id, &name).await {
+            // Another instance may have added steps while the agent streamed there: read them
+            // again, and the resume point after that.
+            Ok(open) if !open.is_empty() => {
+                let ids = open.iter().map(|o| o.episode.clone()).collect();
+                match self.writer.forget(ids).await {
+                    Ok(()) => {
+                        db::episodes::open_for_agent(&self.readers, &self.run_id, &name).await
+                    }
+                    Err(e) => Err(anyhow::anyhow!("{e}")),
+                }
+            }
+            other => other,
+        };
         let policy = db::policies::get(&self.readers, &self.run_id, None).await;
         match (open, policy) {
             (Ok(open_episodes), Ok(policy)) => {
