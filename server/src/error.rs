@@ -143,15 +143,39 @@ impl ApiError {
     }
 }
 
+impl ApiError {
+    /// An unexpected failure that is the database being unreachable (a PostgreSQL restart)
+    /// becomes a `503` the client can retry.
+    fn unreachable_as_unavailable(self) -> Self {
+        let Self::Internal(e) = &self else {
+            return self;
+        };
+        let lost = e
+            .chain()
+            .filter_map(|c| c.downcast_ref::<sqlx::Error>())
+            .any(crate::db::postgres::connection_lost);
+        if lost {
+            tracing::warn!(error = %e, "the database is unreachable");
+            Self::Overloaded(
+                "the database is unreachable; retry".into(),
+                Duration::from_secs(1),
+            )
+        } else {
+            self
+        }
+    }
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        if let Self::Internal(e) = &self {
+        let this = self.unreachable_as_unavailable();
+        if let Self::Internal(e) = &this {
             tracing::error!(error = ?e, "request failed");
         } else {
-            tracing::debug!(status = %self.status(), error = %self, "request refused");
+            tracing::debug!(status = %this.status(), error = %this, "request refused");
         }
-        let mut response = (self.status(), axum::Json(self.body())).into_response();
-        if let Some(d) = self.retry_after() {
+        let mut response = (this.status(), axum::Json(this.body())).into_response();
+        if let Some(d) = this.retry_after() {
             let secs = d.as_secs().max(1).to_string();
             if let Ok(v) = HeaderValue::from_str(&secs) {
                 response.headers_mut().insert(header::RETRY_AFTER, v);

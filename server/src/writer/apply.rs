@@ -78,10 +78,10 @@ pub(super) async fn in_savepoint(
 ) -> Outcome {
     if let Err(e) = Savepoint::Command.open(conn).await {
         let err = WriteError::from_db(&e);
-        let full = matches!(err, WriteError::StorageFull);
+        let gone = err.ends_transaction().then(|| err.clone());
         command.refuse(err);
         return Outcome {
-            full,
+            gone,
             effects: Vec::new(),
         };
     }
@@ -96,11 +96,11 @@ pub(super) async fn in_savepoint(
     }
     match err {
         None => Outcome {
-            full: false,
+            gone: None,
             effects,
         },
         Some(e) => Outcome {
-            full: matches!(e, WriteError::StorageFull),
+            gone: e.ends_transaction().then_some(e),
             effects: Vec::new(),
         },
     }

@@ -39,7 +39,7 @@ pub(super) async fn apply(
         if full {
             refuse_uploads(uploads, &WriteError::StorageFull);
             return Outcome {
-                full,
+                gone: Some(WriteError::StorageFull),
                 effects: Vec::new(),
             };
         }
@@ -72,7 +72,7 @@ async fn apply_uploads(
         // changes, and the commit would then acknowledge them.
         if let Err(WriteError::StorageFull) = stored {
             refuse_uploads(uploads, &WriteError::StorageFull);
-            outcome.full = true;
+            outcome.gone = Some(WriteError::StorageFull);
             return outcome;
         }
         if let (Ok(stored), true) = (stored, released) {
@@ -82,12 +82,16 @@ async fn apply_uploads(
             }
             return outcome;
         }
-        if Savepoint::Uploads.undo(conn).await.is_err() {
-            // The transaction is gone: refuse the uploads and the rest of the group, as for a
-            // full store (the commit then fails and answers everyone with an error).
-            tracing::error!("the upload batch could not be rolled back; refusing the group");
-            refuse_uploads(uploads, &WriteError::StorageFull);
-            outcome.full = true;
+        if let Err(e) = Savepoint::Uploads.undo(conn).await {
+            // The transaction is gone: refuse the uploads and the rest of the group, for a lost
+            // connection or as for a full store (the commit then fails and answers everyone).
+            tracing::error!(error = %e, "the upload batch could not be rolled back; refusing the group");
+            let reason = match WriteError::from_db(&e) {
+                lost @ WriteError::Unreachable(_) => lost,
+                _ => WriteError::StorageFull,
+            };
+            refuse_uploads(uploads, &reason);
+            outcome.gone = Some(reason);
             return outcome;
         }
     }
@@ -96,11 +100,12 @@ async fn apply_uploads(
         let one = Command::StoreEpisodes(run_id, eps, reply);
         let applied = apply::in_savepoint(conn, open, one, answers).await;
         outcome.effects.extend(applied.effects);
-        if applied.full {
-            outcome.full = true;
+        if applied.gone.is_some() {
+            outcome.gone = applied.gone;
             break;
         }
     }
-    refuse_uploads(uploads.collect(), &WriteError::StorageFull);
+    let reason = outcome.gone.clone().unwrap_or(WriteError::StorageFull);
+    refuse_uploads(uploads.collect(), &reason);
     outcome
 }

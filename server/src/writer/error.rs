@@ -86,16 +86,24 @@ impl WriteError {
                 continue;
             };
             let code = d.code().unwrap_or_default();
-            // SQLITE_FULL is 13 (extended codes keep it in the low byte).
-            let sqlite_full = code.parse::<i64>().is_ok_and(|c| c & 0xff == 13);
-            if sqlite_full || code == postgres::DISK_FULL {
+            if d.try_downcast_ref::<sqlx::sqlite::SqliteError>().is_some() {
+                // SQLITE_FULL is 13 (extended codes keep it in the low byte).
+                if code.parse::<i64>().is_ok_and(|c| c & 0xff == 13) {
+                    return Self::StorageFull;
+                }
+            } else if code == postgres::DISK_FULL {
                 return Self::StorageFull;
-            }
-            if postgres::RACES.contains(&code.as_ref()) {
+            } else if postgres::RACES.contains(&code.as_ref()) {
                 return Self::Raced(d.to_string());
             }
         }
         Self::Failed(format!("{e:#}"))
+    }
+
+    /// Whether the failure took the whole transaction with it (a full SQLite store rolls it
+    /// back; a lost connection ends it): nothing more may run in the group.
+    pub(super) fn ends_transaction(&self) -> bool {
+        matches!(self, Self::StorageFull | Self::Unreachable(_))
     }
 
     /// A refused episode, from the validation's API error (its code, field and detail).

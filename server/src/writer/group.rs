@@ -1,11 +1,12 @@
-//! One group: the commands taken from the queue together, applied in one `BEGIN IMMEDIATE`
-//! transaction and committed once; only then is each sender answered.
+//! One group: the commands taken from the queue together, applied in one write transaction
+//! and committed once; only then is each sender answered.
 //!
 //! Consecutive streamed steps and uploads form a [`Part::Batch`], stored with shared
 //! multi-row statements; every other command is a part of its own, run in its own savepoint
 //! so a refused command does not undo the others. SQLite rolls the whole transaction back on
-//! `SQLITE_FULL`: after that every later part is refused the same way, and the failed commit
-//! is reported as a full store.
+//! `SQLITE_FULL`, and a lost PostgreSQL connection ends it: after that every later part is
+//! refused the same way, and the failed commit is reported as a full store or an unreachable
+//! database.
 
 use sqlx::AnyConnection;
 
@@ -89,8 +90,8 @@ pub(super) struct Group<'a> {
     open: &'a mut OpenEpisodes,
     answers: Answers,
     effects: Vec<Effect>,
-    /// The store was found full: the transaction is gone.
-    full: bool,
+    /// Why the transaction is gone (a full store, a lost connection), if it is.
+    gone: Option<WriteError>,
     carried: GroupStats,
 }
 
@@ -111,22 +112,22 @@ impl<'a> Group<'a> {
             open,
             answers: Answers::default(),
             effects: Vec::new(),
-            full: false,
+            gone: None,
             carried,
         })
     }
 
     /// Applies one part inside the transaction; its answers wait for the commit.
     pub(super) async fn apply(&mut self, part: Part) {
-        if self.full {
-            return refuse(part, WriteError::StorageFull);
+        if let Some(reason) = &self.gone {
+            return refuse(part, reason.clone());
         }
         let (conn, open, answers) = (&mut *self.conn, &mut *self.open, &mut self.answers);
         let outcome = match part {
             Part::Batch(steps, uploads) => batch::apply(conn, open, steps, uploads, answers).await,
             Part::One(command) => apply::in_savepoint(conn, open, command, answers).await,
         };
-        self.full = outcome.full;
+        self.gone = outcome.gone;
         self.effects.extend(outcome.effects);
     }
 
@@ -153,10 +154,10 @@ impl<'a> Group<'a> {
                 Ok(())
             }
             Err(e) => {
-                let err = if self.full {
-                    WriteError::StorageFull
-                } else {
-                    WriteError::from_db(&e)
+                let err = match (WriteError::from_db(&e), self.gone.take()) {
+                    (lost @ WriteError::Unreachable(_), _) => lost,
+                    (_, Some(reason)) => reason,
+                    (err, None) => err,
                 };
                 tracing::error!(error = %e, "commit failed; nothing in this group is acknowledged");
                 let _ = tx::rollback(self.conn).await;
@@ -171,7 +172,7 @@ impl<'a> Group<'a> {
 impl Group<'_> {
     /// On PostgreSQL, queues the group's news for the other instances in its transaction.
     async fn announce(&mut self, hub: &Hub) -> anyhow::Result<()> {
-        if db::Engine::of(self.conn) != db::Engine::Postgres || self.full {
+        if db::Engine::of(self.conn) != db::Engine::Postgres || self.gone.is_some() {
             return Ok(());
         }
         relay::announce(self.conn, note(&self.effects, hub.instance())).await
@@ -191,11 +192,11 @@ pub(super) fn refuse(part: Part, e: WriteError) {
     }
 }
 
-/// What applying a part left: whether the store is full, and what to do after the commit.
+/// What applying a part left: whether the transaction is gone, and what to do after the commit.
 #[derive(Default)]
 pub(super) struct Outcome {
-    /// The store was found full (the transaction is gone).
-    pub full: bool,
+    /// Why the transaction is gone (a full store, a lost connection), if it is.
+    pub gone: Option<WriteError>,
     /// To do once committed.
     pub effects: Vec<Effect>,
 }

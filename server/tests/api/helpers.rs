@@ -100,8 +100,15 @@ impl TestApp {
     /// A second server instance over the same database as `other` (on PostgreSQL).
     #[allow(dead_code)] // used by the PostgreSQL binary only
     pub async fn spawn_beside(other: &TestApp, configure: fn(&mut Settings)) -> Self {
+        Self::spawn_on(other.target.clone(), configure).await
+    }
+
+    /// A server over the database `target`.
+    #[allow(dead_code)] // used by the PostgreSQL binary only
+    pub async fn spawn_on(target: Target, configure: fn(&mut Settings)) -> Self {
+        init_log();
         let dir = tempfile::tempdir().expect("a temporary directory");
-        Self::start(dir, other.target.clone(), configure).await
+        Self::start(dir, target, configure).await
     }
 
     pub fn database(dir: &TempDir) -> PathBuf {

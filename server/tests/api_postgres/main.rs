@@ -5,6 +5,7 @@
 /// The engine of this binary's databases.
 pub const ENGINE: server::db::Engine = server::db::Engine::Postgres;
 
+mod database_restart;
 #[path = "../api/deployment.rs"]
 mod deployment;
 #[path = "../api/episodes.rs"]
