@@ -1,9 +1,10 @@
 //! The qbatch training server: durable episode ingestion, the background fitted-Q trainer,
 //! versioned policies and the dashboard's API.
 //!
-//! [`Application::build`] opens the store, binds the listener (port 0 picks a free port) and
-//! starts the writer and the trainer; [`Application::run_until`] serves until a shutdown
-//! future completes, then finishes in-flight commits. `main.rs` is a thin command line over it,
+//! [`Application::build`] binds the listener (port 0 picks a free port), opens the store
+//! (answering `/healthz` and `/readyz` meanwhile) and starts the writer and the trainer;
+//! [`Application::run_until`] serves until a shutdown future completes, then finishes
+//! in-flight commits. `main.rs` is a thin command line over it,
 //! and the tests start the same application in-process.
 //!
 //! Layout:
@@ -18,6 +19,8 @@
 //! - [`trainer`]: one background training job per run.
 //! - [`deployment`]: champion and challenger versions, the promotion rule, assignments.
 //! - [`hub`]: events for the dashboard (SSE) and policy pushes for agents.
+//! - [`telemetry`]: the Prometheus metrics; [`readiness`]: whether this instance can commit;
+//!   [`startup`]: what the server answers while its store opens.
 
 pub mod api;
 pub mod auth;
@@ -27,13 +30,17 @@ pub mod deployment;
 pub mod error;
 pub mod hub;
 pub mod ingest;
+pub mod readiness;
 pub mod settings;
+pub mod startup;
 pub mod state;
+pub mod telemetry;
 pub mod trainer;
 pub mod writer;
 
 use std::future::Future;
 use std::net::SocketAddr;
+use std::sync::Arc;
 
 use anyhow::Context;
 use axum::serve::ListenerExt;
@@ -43,6 +50,7 @@ use tokio_util::task::TaskTracker;
 
 pub use settings::{Limits, Settings};
 use state::AppState;
+use telemetry::Telemetry;
 
 /// A built server, listening but not yet serving.
 pub struct Application {
@@ -52,18 +60,28 @@ pub struct Application {
     writer_stop: CancellationToken,
 }
 
+/// A server whose listener is bound but whose store is not open yet ([`Application::bind`]).
+pub struct Starting {
+    listener: TcpListener,
+    settings: Settings,
+    telemetry: Telemetry,
+    sqlite_version: Arc<str>,
+}
+
 impl Application {
-    /// Opens and migrates the database, binds the listener, starts the writer and the trainer.
+    /// Binds the listener, opens and migrates the database (answering `/healthz` and
+    /// `/readyz` meanwhile), starts the writer and the trainer: [`Application::bind`], then
+    /// [`Starting::open`].
     pub async fn build(settings: Settings) -> anyhow::Result<Self> {
+        Self::bind(settings).await?.open().await
+    }
+
+    /// Binds the listener (port 0 picks a free port); nothing is served until
+    /// [`Starting::open`].
+    pub async fn bind(settings: Settings) -> anyhow::Result<Starting> {
         if settings.admin_token.trim().is_empty() {
             anyhow::bail!("an admin token is required");
         }
-        let store = db::open(&settings.database, settings.max_db_pages).await?;
-        tracing::info!(
-            sqlite = %store.sqlite_version,
-            database = %settings.database.display(),
-            "store open (WAL, synchronous=FULL)"
-        );
         let listener = match TcpListener::bind(settings.bind).await {
             Ok(listener) => listener,
             Err(e) if e.kind() == std::io::ErrorKind::AddrInUse => anyhow::bail!(
@@ -72,6 +90,50 @@ impl Application {
             ),
             Err(e) => return Err(e).with_context(|| format!("binding {}", settings.bind)),
         };
+        // This process's instance id, for `qbatch_instance_info`.
+        let instance_id = uuid::Uuid::new_v4().to_string();
+        Ok(Starting {
+            listener,
+            settings,
+            telemetry: Telemetry::new(&instance_id),
+            sqlite_version: db::sqlite_version().await?.into(),
+        })
+    }
+}
+
+impl Starting {
+    /// The address the server listens on.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.listener
+            .local_addr()
+            .expect("a bound listener has an address")
+    }
+
+    /// Opens and migrates the database while answering `/healthz`, `/readyz` (not ready:
+    /// migrating) and `503` to anything else ([`startup`]); then starts the writer and the
+    /// trainer.
+    pub async fn open(self) -> anyhow::Result<Application> {
+        let Self {
+            listener,
+            settings,
+            telemetry,
+            sqlite_version,
+        } = self;
+        let opening = db::open(&settings.database, settings.max_db_pages);
+        let (listener, store) = startup::serve_while(
+            listener,
+            sqlite_version,
+            telemetry.readiness().clone(),
+            opening,
+        )
+        .await;
+        let store = store?;
+        telemetry.readiness().opened();
+        tracing::info!(
+            sqlite = %store.sqlite_version,
+            database = %settings.database.display(),
+            "store open (WAL, synchronous=FULL)"
+        );
         let hub = hub::Hub::new();
         let writer_stop = CancellationToken::new();
         let (writer, writer_task) = writer::Writer::start_with_faults(
@@ -80,6 +142,7 @@ impl Application {
             hub.clone(),
             writer_stop.clone(),
             writer::WriterFaults::from(settings.failpoints.active()),
+            telemetry.clone(),
         );
         let handles = state::Handles {
             readers: store.readers,
@@ -87,6 +150,7 @@ impl Application {
             hub,
             cancel: CancellationToken::new(),
             tracker: TaskTracker::new(),
+            telemetry,
         };
         let trainer = trainer::Trainer::new(handles.clone(), (&settings).into());
         let state = AppState::new(handles, settings, trainer, store.sqlite_version.into());
@@ -106,14 +170,27 @@ impl Application {
                 .clone()
                 .send_run_summaries(state.readers.clone(), state.cancel.clone()),
         );
-        Ok(Self {
+        let readers = state.readers.clone();
+        tokio::spawn(readiness::watch(
+            state.telemetry.readiness().clone(),
+            move || {
+                let readers = readers.clone();
+                async move { db::ping(&readers).await }
+            },
+            readiness::PING_PERIOD,
+            state.cancel.clone(),
+        ));
+        tokio::spawn(state.telemetry.clone().upkeep(state.cancel.clone()));
+        Ok(Application {
             listener,
             state,
             writer_task,
             writer_stop,
         })
     }
+}
 
+impl Application {
     /// The address the server listens on.
     pub fn local_addr(&self) -> SocketAddr {
         self.listener

@@ -14,6 +14,7 @@ use crate::db;
 use crate::error::ApiError;
 use crate::hub::Hub;
 use crate::settings::Settings;
+use crate::telemetry::Telemetry;
 use crate::trainer::Trainer;
 use crate::writer::Writer;
 
@@ -38,6 +39,8 @@ pub struct AppState {
     pub cancel: CancellationToken,
     /// Long-lived tasks (WebSocket sessions, trainer jobs) to wait for at shutdown.
     pub tracker: TaskTracker,
+    /// This instance's metrics and readiness.
+    pub telemetry: Telemetry,
     /// The bundled SQLite version.
     pub sqlite_version: Arc<str>,
     /// Run specs by id (specs never change, so this cache never goes stale).
@@ -67,6 +70,8 @@ pub struct Handles {
     pub cancel: CancellationToken,
     /// Long-lived tasks to wait for at shutdown.
     pub tracker: TaskTracker,
+    /// This instance's metrics and readiness.
+    pub telemetry: Telemetry,
 }
 
 impl AppState {
@@ -86,6 +91,7 @@ impl AppState {
             hub,
             cancel,
             tracker,
+            telemetry,
         } = handles;
         Self {
             readers,
@@ -100,9 +106,19 @@ impl AppState {
             trainer,
             cancel,
             tracker,
+            telemetry,
             sqlite_version,
             specs: Arc::default(),
         }
+    }
+
+    /// `Ok` when this instance can commit, else why not ([`crate::readiness`]; also not
+    /// while it shuts down).
+    pub fn ready(&self) -> Result<(), String> {
+        if self.cancel.is_cancelled() {
+            return Err("shutting down".into());
+        }
+        self.telemetry.readiness().check()
     }
 
     /// Requires the admin token: `401` without a token, with a malformed or an unknown one;

@@ -1,4 +1,4 @@
-//! `GET /healthz`.
+//! `GET /healthz` (liveness) and `GET /readyz` (readiness).
 
 use serde::{Deserialize, Serialize};
 
@@ -12,4 +12,17 @@ pub struct Health {
     pub version: String,
     /// The bundled SQLite library's version.
     pub sqlite_version: String,
+}
+
+/// The answer of `GET /readyz`: `200` with `{"ready": true}` when the instance can commit,
+/// `503` with `ready: false` and the reason otherwise.
+#[derive(Debug, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Ready {
+    /// Whether the instance can commit.
+    pub ready: bool,
+    /// Why not (`migrating: ...`, `database unreachable: ...`, `commit failed: ...`,
+    /// `shutting down`); absent when ready.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
 }

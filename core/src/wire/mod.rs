@@ -6,7 +6,7 @@
 //! server's `/api/openapi.json`.
 //!
 //! Layout:
-//! - [`health`]: `GET /healthz`.
+//! - [`health`]: `GET /healthz` and `GET /readyz`.
 //! - [`runs`]: creating, listing and showing runs.
 //! - [`episodes`]: whole-episode uploads and their answers, episode listings and details.
 //! - [`policies`]: the listing of a run's policy versions.
@@ -38,7 +38,7 @@ pub use episodes::{
 };
 pub use errors::{ErrorBody, is_transient};
 pub use events::{MetricEvent, PolicyEvent};
-pub use health::Health;
+pub use health::{Health, Ready};
 pub use metrics::{MetricEntry, MetricList};
 pub use policies::{PolicyList, PolicySummary};
 pub use runs::{CreateRun, RunCreated, RunList, RunSummary, TrainerStatus};

@@ -11,6 +11,7 @@ use crate::db;
 use crate::error::{ApiError, ApiJson, ApiPath, ApiQuery, ErrorBody};
 use crate::ingest;
 use crate::state::AppState;
+use crate::telemetry::Route;
 use qbatch_core::wire::{EpisodeDetail, EpisodeList, StoredAs, UploadRequest, UploadResult};
 
 /// Most episodes in one listing page.
@@ -58,15 +59,19 @@ pub async fn upload(
         .enumerate()
         .map(|(i, e)| ingest::validate_upload(&access.spec, e, &format!("episodes[{i}]")))
         .collect::<Result<Vec<_>, _>>()?;
+    let lengths: Vec<u64> = valid.iter().map(|e| e.episode.len() as u64).collect();
     let statuses = state
         .writer
         .store_episodes(id, valid)
         .await
         .map_err(|e| e.into_api(state.settings.limits.retry_after))?;
-    let stored = statuses
+    // One status per episode, in the upload's order.
+    let (stored, transitions) = statuses
         .iter()
-        .filter(|s| s.status == StoredAs::Stored)
-        .count() as u64;
+        .zip(&lengths)
+        .filter(|(s, _)| s.status == StoredAs::Stored)
+        .fold((0, 0), |(n, t), (_, len)| (n + 1, t + len));
+    state.telemetry.stored(Route::Http, stored, transitions);
     Ok(Json(UploadResult {
         stored,
         duplicates: statuses.len() as u64 - stored,

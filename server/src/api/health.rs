@@ -1,25 +1,63 @@
-//! `/healthz`: liveness, with the bundled SQLite version.
+//! `/healthz`: liveness (the process serves), with the bundled SQLite version; `/readyz`:
+//! readiness (this instance can commit, [`crate::readiness`]), for load balancers.
+//!
+//! Both answer from the moment the listener is bound, while the store still opens
+//! ([`crate::startup`]), and never need a token.
 
 use axum::extract::State;
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
 
-use crate::error::ApiError;
 use crate::state::AppState;
-use qbatch_core::wire::Health;
+use qbatch_core::wire::{Health, Ready};
 
 /// The routes of this module.
 pub fn router() -> Router<AppState> {
-    Router::new().route("/healthz", get(health))
+    Router::new()
+        .route("/healthz", get(health))
+        .route("/readyz", get(ready))
 }
 
-/// `ok` when the server answers and the database reads.
-#[utoipa::path(get, path = "/healthz", tag = "health", responses((status = 200, body = Health)))]
-pub async fn health(State(state): State<AppState>) -> Result<Json<Health>, ApiError> {
-    crate::db::ping(&state.readers).await?;
-    Ok(Json(Health {
+/// The liveness answer.
+pub fn alive(sqlite_version: &str) -> Json<Health> {
+    Json(Health {
         status: "ok".into(),
         version: env!("CARGO_PKG_VERSION").into(),
-        sqlite_version: state.sqlite_version.to_string(),
-    }))
+        sqlite_version: sqlite_version.into(),
+    })
+}
+
+/// The readiness answer: `200 {"ready": true}`, or `503` with the reason.
+pub fn readiness(check: Result<(), String>) -> Response {
+    match check {
+        Ok(()) => Json(Ready {
+            ready: true,
+            reason: None,
+        })
+        .into_response(),
+        Err(reason) => (
+            StatusCode::SERVICE_UNAVAILABLE,
+            Json(Ready {
+                ready: false,
+                reason: Some(reason),
+            }),
+        )
+            .into_response(),
+    }
+}
+
+/// `ok` while the process serves, whatever the database's state (`/readyz` says that).
+#[utoipa::path(get, path = "/healthz", tag = "health", responses((status = 200, body = Health)))]
+pub async fn health(State(state): State<AppState>) -> Json<Health> {
+    alive(&state.sqlite_version)
+}
+
+/// Whether this instance can commit: not while the store opens, the database does not answer,
+/// a commit has just failed, or the server shuts down.
+#[utoipa::path(get, path = "/readyz", tag = "health",
+    responses((status = 200, body = Ready), (status = 503, body = Ready)))]
+pub async fn ready(State(state): State<AppState>) -> Response {
+    readiness(state.ready())
 }

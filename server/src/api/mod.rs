@@ -2,7 +2,8 @@
 //!
 //! | route | module | access |
 //! |---|---|---|
-//! | `GET /healthz` | [`health`] | open |
+//! | `GET /healthz`, `GET /readyz` | [`health`] | open |
+//! | `GET /metrics` | [`prometheus`] | open reads |
 //! | `POST /api/runs`, `GET /api/runs`, `GET /api/runs/{id}`, `POST /api/runs/{id}/token` | [`runs`] | admin to write, open reads |
 //! | `POST /api/runs/{id}/episodes`, `GET .../episodes`, `GET .../episodes/{episode_id}` | [`episodes`] | run's agent to write |
 //! | `GET /api/runs/{id}/ws` | [`ws`] | run's agent |
@@ -23,6 +24,7 @@ pub mod health;
 pub mod metrics;
 pub mod openapi;
 pub mod policies;
+pub mod prometheus;
 pub mod runs;
 pub mod versions;
 pub mod web;
@@ -49,11 +51,17 @@ pub fn router(state: AppState) -> Router {
         .merge(openapi::router())
         .fallback(api_not_found);
     let body_limit = state.settings.limits.max_body_bytes;
+    let telemetry = state.telemetry.clone();
     Router::new()
         .merge(health::router())
+        .merge(prometheus::router())
         .nest("/api", api)
         .fallback(web::serve)
         .layer(DefaultBodyLimit::max(body_limit))
+        .layer(axum::middleware::from_fn_with_state(
+            telemetry,
+            prometheus::time_request,
+        ))
         .layer(TraceLayer::new_for_http())
         .with_state(state)
 }

@@ -12,7 +12,7 @@ use crate::state::AppState;
 #[openapi(
     info(title = "qbatch training server", description = "Runs, episode ingestion, policies and learning curves. See docs/protocol.md."),
     paths(
-        super::health::health,
+        super::health::health, super::health::ready, super::prometheus::scrape,
         super::runs::create, super::runs::list, super::runs::show, super::runs::rotate_token,
         super::episodes::upload, super::episodes::list, super::episodes::show,
         super::policies::newest, super::policies::list, super::policies::version,
@@ -25,7 +25,7 @@ use crate::state::AppState;
         openapi_json,
     ),
     components(schemas(
-        crate::error::ErrorBody, qbatch_core::wire::Health, qbatch_core::wire::CreateRun, qbatch_core::wire::RunCreated,
+        crate::error::ErrorBody, qbatch_core::wire::Health, qbatch_core::wire::Ready, qbatch_core::wire::CreateRun, qbatch_core::wire::RunCreated,
         qbatch_core::wire::RunSummary, qbatch_core::wire::RunList, qbatch_core::wire::TrainerStatus,
         qbatch_core::wire::EpisodeUpload, qbatch_core::wire::UploadRequest, qbatch_core::wire::UploadResult,
         qbatch_core::wire::EpisodeStatus, qbatch_core::wire::EpisodeSummary, qbatch_core::wire::EpisodeList,

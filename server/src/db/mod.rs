@@ -177,6 +177,16 @@ pub async fn check_is_ours(path: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The bundled SQLite library's version, from an in-memory database (no store needed).
+pub async fn sqlite_version() -> anyhow::Result<String> {
+    let mut conn = SqliteConnectOptions::from_str("sqlite::memory:")?
+        .connect()
+        .await?;
+    Ok(sqlx::query_scalar("SELECT sqlite_version()")
+        .fetch_one(&mut conn)
+        .await?)
+}
+
 /// Whether the database answers a trivial query.
 pub async fn ping(e: impl sqlx::SqliteExecutor<'_>) -> anyhow::Result<()> {
     let _: i64 = sqlx::query_scalar("SELECT 1").fetch_one(e).await?;

@@ -23,7 +23,7 @@ pub mod publish;
 
 use std::collections::HashSet;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow};
 use tokio::sync::Semaphore;
@@ -31,6 +31,7 @@ use tokio::sync::Semaphore;
 use crate::db::runs::{self, TrainerState};
 use crate::settings::{Failpoints, Settings};
 use crate::state::Handles;
+use crate::telemetry::PhaseOutcome;
 pub use batch::{Batch, fold};
 use faults::TrainerFaults;
 
@@ -132,20 +133,29 @@ impl Trainer {
             .spawn(async move { this.job(run_id).await });
     }
 
+    /// The run's job on this instance, which holds the run while it runs.
     async fn job(self, run_id: String) {
+        let telemetry = self.inner.handles.telemetry.clone();
+        telemetry.run_held(&run_id, true);
+        self.train(&run_id).await;
+        telemetry.run_held(&run_id, false);
+    }
+
+    async fn train(&self, run_id: &str) {
         let h = &self.inner.handles;
-        let signal = h.hub.trainer_signal(&run_id);
+        let signal = h.hub.trainer_signal(run_id);
         loop {
-            let wait = match self.run_once(&run_id).await {
+            let wait = match self.run_once(run_id).await {
                 Ok(Step::Waiting { .. }) => None,
                 Ok(Step::Published { .. } | Step::Diverged { .. }) => continue,
                 Ok(Step::Cancelled) => return,
                 Err(e) => {
                     tracing::error!(run = %run_id, error = ?e, "training step failed");
+                    h.telemetry.trainer_error();
                     let detail = Some(format!("training failed: {e}"));
                     let _ = h
                         .writer
-                        .trainer_state(&run_id, TrainerState::Error, detail)
+                        .trainer_state(run_id, TrainerState::Error, detail)
                         .await;
                     Some(Duration::from_secs(5))
                 }
@@ -180,6 +190,7 @@ impl Trainer {
             p = inner.fits.acquire() => p.context("fit permits closed")?,
             _ = h.cancel.cancelled() => return Ok(Step::Cancelled),
         };
+        let started = Instant::now();
         h.writer
             .trainer_state(run_id, TrainerState::Training, None)
             .await
@@ -215,6 +226,11 @@ impl Trainer {
             .await
             .map_err(|e| anyhow!("recording iteration {}: {e}", iteration.number))?;
         let iteration = iteration.number;
+        let outcome = match published {
+            Some(_) => PhaseOutcome::Published,
+            None => PhaseOutcome::Diverged,
+        };
+        h.telemetry.phase(started.elapsed(), outcome);
         match published {
             Some(version) => {
                 tracing::info!(run = %run_id, iteration, version, fit_seconds = fitted.seconds, "policy published");

@@ -7,6 +7,8 @@
 //! `SQLITE_FULL`: after that every later part is refused the same way, and the failed commit
 //! is reported as a full store.
 
+use std::time::Instant;
+
 use sqlx::SqliteConnection;
 
 use super::apply::{self, Effect};
@@ -18,6 +20,7 @@ use super::stream::{OpenEpisodes, StepRequest};
 use super::{WriteError, command};
 use crate::db::tx;
 use crate::hub::Hub;
+use crate::telemetry::Telemetry;
 
 /// Most commands committed in one transaction.
 pub(super) const MAX_GROUP: usize = 512;
@@ -91,6 +94,8 @@ pub(super) struct Group<'a> {
     /// The store was found full: the transaction is gone.
     full: bool,
     carried: GroupStats,
+    /// When the transaction began, just after the commands were taken off the queue.
+    began: Instant,
 }
 
 impl<'a> Group<'a> {
@@ -112,6 +117,7 @@ impl<'a> Group<'a> {
             effects: Vec::new(),
             full: false,
             carried,
+            began: Instant::now(),
         })
     }
 
@@ -130,12 +136,25 @@ impl<'a> Group<'a> {
     }
 
     /// Commits: on success every answer and then every effect goes out; on failure the
-    /// transaction is rolled back and everyone is answered with the failure.
-    pub(super) async fn commit(mut self, faults: &WriterFaults, hub: &Hub, counters: &Counters) {
+    /// transaction is rolled back and everyone is answered with the failure. `telemetry`
+    /// learns the outcome (a full store counts as a failure) before anyone is answered.
+    pub(super) async fn commit(
+        mut self,
+        faults: &WriterFaults,
+        hub: &Hub,
+        counters: &Counters,
+        telemetry: &Telemetry,
+    ) {
         faults.before_commit(&mut self.answers).await;
+        let commands = self.carried.commands as usize;
         match tx::commit(self.conn).await {
             Ok(()) => {
                 counters.add(&self.carried);
+                let outcome = match self.full {
+                    true => Err(WriteError::StorageFull.to_string()),
+                    false => Ok(()),
+                };
+                telemetry.write_group(commands, self.began.elapsed(), outcome);
                 self.answers.send(None);
                 for effect in self.effects {
                     effect.publish(hub);
@@ -150,6 +169,7 @@ impl<'a> Group<'a> {
                 tracing::error!(error = %e, "commit failed; nothing in this group is acknowledged");
                 let _ = tx::rollback(self.conn).await;
                 self.open.forget_all();
+                telemetry.write_group(commands, self.began.elapsed(), Err(err.to_string()));
                 self.answers.send(Some(err));
             }
         }
@@ -264,7 +284,12 @@ mod tests {
             "nothing is answered before the commit"
         );
         group
-            .commit(&WriterFaults::default(), &Hub::new(), &counters)
+            .commit(
+                &WriterFaults::default(),
+                &Hub::new(),
+                &counters,
+                &Telemetry::new("test"),
+            )
             .await;
 
         assert!(created.await.unwrap().is_ok());

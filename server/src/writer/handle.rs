@@ -14,6 +14,7 @@ use crate::db::runs::{NewRun, TrainerState};
 use crate::deployment::transition::{Action, Stored};
 use crate::hub::Hub;
 use crate::ingest::NewEpisode;
+use crate::telemetry::Telemetry;
 use qbatch_core::wire::{DeploymentEvent, EpisodeStatus, MetricEntry};
 
 /// The handlers' side of the writer.
@@ -43,23 +44,25 @@ impl Writer {
             ack_before_commit,
             stall: None,
         };
-        Self::start_with_faults(conn, queue, hub, stop, faults)
+        Self::start_with_faults(conn, queue, hub, stop, faults, Telemetry::new("writer"))
     }
 
-    /// [`Writer::start`] with injected faults (test builds with the `failpoints` feature).
+    /// [`Writer::start`] with injected faults (test builds with the `failpoints` feature),
+    /// reporting each group's acknowledgement latency and outcome to `telemetry`.
     pub fn start_with_faults(
         conn: SqliteConnection,
         queue: usize,
         hub: Hub,
         stop: CancellationToken,
         faults: WriterFaults,
+        telemetry: Telemetry,
     ) -> (Self, tokio::task::JoinHandle<()>) {
         let (tx, rx) = mpsc::channel(queue.max(1));
         let counters = Arc::new(Counters::default());
         // Its own thread and runtime: every statement is an await on SQLite's worker thread,
         // and on the shared runtime each wake-up queued behind hundreds of socket tasks (a
         // group of 60 streamed steps took 57 ms to apply under 200 streaming agents).
-        let run = task::run(conn, rx, hub, stop, faults, counters.clone());
+        let run = task::run(conn, rx, hub, stop, faults, counters.clone(), telemetry);
         let task =
             tokio::task::spawn_blocking(
                 move || match tokio::runtime::Builder::new_current_thread()
@@ -76,6 +79,12 @@ impl Writer {
     /// Totals of the groups committed so far.
     pub fn stats(&self) -> GroupStats {
         self.counters.read()
+    }
+
+    /// Commands waiting in the queue, and the queue's capacity.
+    pub fn queued(&self) -> (usize, usize) {
+        let capacity = self.tx.max_capacity();
+        (capacity - self.tx.capacity(), capacity)
     }
 
     /// Sends a command, refusing at once when the queue is full.

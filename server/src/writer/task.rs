@@ -2,6 +2,7 @@
 //! transaction, commits once, then answers.
 
 use std::sync::Arc;
+use std::time::Duration;
 
 use sqlx::SqliteConnection;
 use tokio::sync::mpsc;
@@ -14,6 +15,7 @@ use super::stats::{Counters, GroupStats};
 use super::stream::OpenEpisodes;
 use crate::db;
 use crate::hub::Hub;
+use crate::telemetry::Telemetry;
 
 /// The task's body: runs until `stop` is cancelled or every handle is dropped.
 pub(super) async fn run(
@@ -23,6 +25,7 @@ pub(super) async fn run(
     stop: CancellationToken,
     faults: WriterFaults,
     counters: Arc<Counters>,
+    telemetry: Telemetry,
 ) {
     faults.announce();
     let mut open = OpenEpisodes::default();
@@ -51,9 +54,12 @@ pub(super) async fn run(
                 for part in parts(commands) {
                     group.apply(part).await;
                 }
-                group.commit(&faults, &hub, &counters).await;
+                group.commit(&faults, &hub, &counters, &telemetry).await;
             }
-            Err(e) => commands.into_iter().for_each(|c| c.refuse(e.clone())),
+            Err(e) => {
+                telemetry.write_group(commands.len(), Duration::ZERO, Err(e.to_string()));
+                commands.into_iter().for_each(|c| c.refuse(e.clone()));
+            }
         }
         open.trim();
     }

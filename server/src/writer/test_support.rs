@@ -20,7 +20,14 @@ pub async fn stalled_writer_with_run(
         stall: Some(std::time::Duration::from_millis(300)),
         ..WriterFaults::default()
     };
-    let (w, task) = Writer::start_with_faults(store.writer, 64, Hub::new(), stop.clone(), faults);
+    let (w, task) = Writer::start_with_faults(
+        store.writer,
+        64,
+        Hub::new(),
+        stop.clone(),
+        faults,
+        crate::telemetry::Telemetry::new("test"),
+    );
     w.create_run(run("run")).await.unwrap();
     (w, stop, task)
 }

@@ -183,6 +183,19 @@ impl TestApp {
         self.request(Method::GET, "/healthz", None, None).await
     }
 
+    pub async fn ready(&self) -> Response {
+        self.request(Method::GET, "/readyz", None, None).await
+    }
+
+    /// `GET /metrics`, expecting 200 with the Prometheus text format.
+    pub async fn scrape(&self) -> Scrape {
+        let r = self.request(Method::GET, "/metrics", None, None).await;
+        assert_eq!(r.status(), 200, "GET /metrics");
+        let content_type = r.headers()["content-type"].to_str().unwrap().to_string();
+        assert!(content_type.starts_with("text/plain"), "{content_type}");
+        Scrape::parse(&r.text().await.unwrap())
+    }
+
     pub async fn create_run(&self, body: &Value) -> Response {
         self.request(Method::POST, "/api/runs", Some(ADMIN), Some(body))
             .await
@@ -328,6 +341,42 @@ impl Drop for TestApp {
         if let Some(stop) = self.stop.take() {
             let _ = stop.send(());
         }
+    }
+}
+
+/// The samples of a Prometheus text exposition, by series (`name{labels}` as printed).
+pub struct Scrape(std::collections::HashMap<String, f64>);
+
+impl Scrape {
+    pub fn parse(text: &str) -> Self {
+        let samples = text
+            .lines()
+            .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+            .map(|l| {
+                let (series, value) = l
+                    .rsplit_once(' ')
+                    .unwrap_or_else(|| panic!("a sample: {l}"));
+                let value = value
+                    .parse()
+                    .unwrap_or_else(|e| panic!("a number ({e}): {l}"));
+                (series.to_string(), value)
+            })
+            .collect();
+        Self(samples)
+    }
+
+    /// The sample of `series`, 0 when absent (a series not yet registered).
+    pub fn value(&self, series: &str) -> f64 {
+        self.0.get(series).copied().unwrap_or(0.0)
+    }
+
+    /// The series whose name is `name`, with their samples.
+    pub fn named(&self, name: &str) -> Vec<(&str, f64)> {
+        self.0
+            .iter()
+            .filter(|(k, _)| k.split('{').next() == Some(name))
+            .map(|(k, v)| (k.as_str(), *v))
+            .collect()
     }
 }
 

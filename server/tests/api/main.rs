@@ -10,6 +10,7 @@ mod health;
 mod helpers;
 mod latency;
 mod malformed;
+mod operations;
 mod policies;
 mod restart;
 mod runs;

@@ -63,7 +63,7 @@ pub async fn recv_any(s: &mut Socket) -> Value {
 }
 
 /// Reads until an ack of at least `seq`, failing on an error message.
-async fn wait_ack(s: &mut Socket, seq: u64) {
+pub async fn wait_ack(s: &mut Socket, seq: u64) {
     loop {
         let m = recv(s).await;
         match m["type"].as_str() {
@@ -81,7 +81,7 @@ pub async fn hello(s: &mut Socket, agent: &str) -> Value {
     w
 }
 
-fn step(seq: u64, episode: &str, index: usize, e: &Value) -> Value {
+pub fn step(seq: u64, episode: &str, index: usize, e: &Value) -> Value {
     json!({"type": "step", "seq": seq, "episode": episode, "index": index,
            "state": e["states"][index], "action": e["actions"][index], "cost": e["costs"][index]})
 }

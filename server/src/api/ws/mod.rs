@@ -72,15 +72,18 @@ pub async fn upgrade(
         run_id: access.run_id,
         spec: access.spec,
         cancel: state.cancel.clone(),
+        telemetry: state.telemetry.clone(),
     };
     let limit = state.settings.limits.max_ws_message_bytes;
     let tracker = state.tracker.clone();
+    let telemetry = state.telemetry.clone();
     Ok(ws
         .read_buffer_size(qbatch_core::wire::WS_READ_BUFFER_BYTES)
         .max_message_size(limit)
         .max_frame_size(limit)
         .on_upgrade(move |socket| {
             tracker.track_future(async move {
+                let _open = telemetry.ws_session();
                 let (sink, stream) = socket.split();
                 session.run(sink, stream).await;
             })

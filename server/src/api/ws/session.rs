@@ -25,8 +25,11 @@ use crate::db;
 use crate::db::episodes::Begun;
 use crate::hub::ServerEvent;
 use crate::ingest::{check_state, check_step, valid_agent_name};
-use crate::writer::{EndWrite, StepWrite, WriteError, Writer};
-use qbatch_core::wire::{AgentMessage, PolicyRef, ServerMessage, WS_PROTOCOL};
+use crate::telemetry::{Route, Telemetry};
+use crate::writer::{EndWrite, StepOutcome, StepWrite, WriteError, Writer};
+use qbatch_core::wire::{
+    AgentMessage, EpisodeStatus, PolicyRef, ServerMessage, StoredAs, WS_PROTOCOL,
+};
 
 /// Commands a connection may have waiting for their commit before it stops reading.
 const MAX_IN_FLIGHT: usize = 1024;
@@ -47,6 +50,8 @@ pub struct Session {
     pub spec: Arc<TaskSpec>,
     /// Ends the session at shutdown.
     pub cancel: CancellationToken,
+    /// Counts what the stream stores.
+    pub telemetry: Telemetry,
 }
 
 /// A queued command's acknowledgement to come: its `seq` and its commit's outcome.
@@ -85,6 +90,18 @@ fn write_error(seq: u64, e: WriteError) -> ServerMessage {
     let api = e.into_api(Duration::from_secs(1));
     let body = api.body();
     error_message(Some(seq), &body.error, body.detail, body.field)
+}
+
+/// `answer`, counting the episode when it is newly stored.
+async fn counted(
+    telemetry: Telemetry,
+    answer: impl Future<Output = Result<EpisodeStatus, WriteError>>,
+) -> Result<EpisodeStatus, WriteError> {
+    let status = answer.await;
+    if status.as_ref().is_ok_and(|s| s.status == StoredAs::Stored) {
+        telemetry.stored(Route::WebSocket, 1, 0);
+    }
+    status
 }
 
 /// The answer to a committed (or refused) command.
@@ -270,9 +287,13 @@ impl Session {
         match self.writer.step(step).await {
             Ok(answer) => {
                 ledger.submitted();
+                let telemetry = self.telemetry.clone();
                 Ok(acked(
                     seq,
                     answer.map(move |r| {
+                        if matches!(r, Ok(StepOutcome::Stored)) {
+                            telemetry.step_stored();
+                        }
                         let result = r.map(drop);
                         ledger.answered(index, &result);
                         result
@@ -309,14 +330,15 @@ impl Session {
                 .end(end)
                 .await
                 .map_err(|e| Box::new(write_error(seq, e)))?;
-            return Ok(acked(seq, answer));
+            return Ok(acked(seq, counted(self.telemetry.clone(), answer)));
         };
         let writer = self.writer.clone();
+        let telemetry = self.telemetry.clone();
         Ok(acked(seq, async move {
             if let Some(reason) = ledger.settle().await {
                 return Err(incomplete(episode, &reason));
             }
-            writer.end(end).await?.await
+            counted(telemetry, writer.end(end).await?).await
         }))
     }
 
@@ -536,6 +558,7 @@ mod tests {
             run_id: "r1".into(),
             spec: Arc::new(spec),
             cancel: CancellationToken::new(),
+            telemetry: Telemetry::new("test"),
         };
         let (to_agent, mut from_server) = mpsc::unbounded::<Message>();
         let (to_server, incoming) = mpsc::unbounded();
