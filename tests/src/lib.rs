@@ -1,6 +1,6 @@
 //! Helpers for the end-to-end tests in `tests/`: locating and building the real binaries,
 //! child processes that are killed when dropped, free loopback ports, and waiting for a
-//! server to answer `/healthz`; the one restartable harness every test starts from
+//! server to answer `/readyz`; the one restartable harness every test starts from
 //! ([`server::Server`], [`api::Api`], [`agent::AgentProcess`]); [`fault_proxy`], a TCP proxy
 //! that injects network faults.
 
@@ -85,13 +85,14 @@ pub fn http_status(addr: SocketAddr, path: &str) -> Option<u16> {
     line.split_whitespace().nth(1)?.parse().ok()
 }
 
-/// Waits until something accepts connections and answers `GET /healthz` with 200.
-pub fn wait_healthy(addr: SocketAddr, limit: Duration) {
+/// Waits until something accepts connections and answers `GET /readyz` with 200 (a server
+/// answers `/healthz` already while its store opens, `/readyz` only once it can commit).
+pub fn wait_ready(addr: SocketAddr, limit: Duration) {
     let deadline = Instant::now() + limit;
-    while http_status(addr, "/healthz") != Some(200) {
+    while http_status(addr, "/readyz") != Some(200) {
         assert!(
             Instant::now() < deadline,
-            "the server at {addr} did not answer /healthz with 200 within {limit:?}"
+            "the server at {addr} did not answer /readyz with 200 within {limit:?}"
         );
         sleep(Duration::from_millis(100));
     }

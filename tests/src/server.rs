@@ -8,7 +8,7 @@ use std::sync::OnceLock;
 use std::time::Duration;
 
 use crate::api::Api;
-use crate::{ChildGuard, build_binaries, free_port, repo_root, wait_healthy};
+use crate::{ChildGuard, build_binaries, free_port, repo_root, wait_ready};
 
 /// The admin token every test server runs with.
 pub const ADMIN: &str = "qbatch_admin_e2e_0f3c9a7d";
@@ -114,7 +114,7 @@ impl Server {
             None => cmd.env_remove("QBATCH_FAILPOINT"),
         };
         self.child = Some(ChildGuard::spawn("qbatch-server", &mut cmd, Some(&log)));
-        wait_healthy(self.addr, Duration::from_secs(60));
+        wait_ready(self.addr, Duration::from_secs(60));
     }
 
     /// SIGKILL, and reap.

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, ExitStatus};
 use std::time::{Duration, Instant};
 
-use qbatch_e2e::{ChildGuard, build_binaries, wait_healthy};
+use qbatch_e2e::{ChildGuard, build_binaries, wait_ready};
 
 const ADMIN: &str = "qbatch_admin_newcomer_errors";
 
@@ -187,7 +187,7 @@ fn a_database_from_a_newer_qbatch_is_refused() {
     let port = qbatch_e2e::free_port();
     let addr = format!("127.0.0.1:{port}");
     let mut first = ChildGuard::spawn("qbatch-server", &mut server(&profile, &db, &addr), None);
-    wait_healthy(addr.parse().unwrap(), Duration::from_secs(60));
+    wait_ready(addr.parse().unwrap(), Duration::from_secs(60));
     first.terminate();
     assert!(
         first.wait_timeout(Duration::from_secs(30)).is_some(),

@@ -94,7 +94,7 @@ pub(super) struct Group<'a> {
     /// The store was found full: the transaction is gone.
     full: bool,
     carried: GroupStats,
-    /// When the transaction began, just after the commands were taken off the queue.
+    /// When the transaction was begun, just after the commands were taken off the queue.
     began: Instant,
 }
 
@@ -105,6 +105,7 @@ impl<'a> Group<'a> {
         open: &'a mut OpenEpisodes,
         carried: GroupStats,
     ) -> Result<Self, WriteError> {
+        let began = Instant::now();
         if let Err(e) = tx::begin_immediate(conn).await {
             tracing::error!(error = %e, "cannot begin a write transaction");
             open.forget_all();
@@ -117,7 +118,7 @@ impl<'a> Group<'a> {
             effects: Vec::new(),
             full: false,
             carried,
-            began: Instant::now(),
+            began,
         })
     }
 

@@ -26,6 +26,8 @@ async fn the_openapi_document_lists_every_route() {
     let paths = doc["paths"].as_object().expect("paths");
     for p in [
         "/healthz",
+        "/readyz",
+        "/metrics",
         "/api/runs",
         "/api/runs/{id}",
         "/api/runs/{id}/token",

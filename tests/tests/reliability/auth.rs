@@ -28,7 +28,9 @@ fn expected(method: &str, path: &str) -> Option<[u16; 6]> {
     const AGENT_ONLY: [u16; 6] = [401, 401, 401, 403, 200, 403];
     const AGENT_WS: [u16; 6] = [401, 401, 401, 403, 101, 403];
     Some(match (method, path) {
-        ("get", "/healthz" | "/api/openapi.json" | "/api/events") => OPEN,
+        ("get", "/healthz" | "/readyz" | "/api/openapi.json" | "/api/events") => OPEN,
+        // Open like every read; under --private-reads it needs the admin token.
+        ("get", "/metrics") => OPEN,
         ("get", "/api/runs" | "/api/runs/{id}") => OPEN,
         ("get", "/api/runs/{id}/episodes" | "/api/runs/{id}/episodes/{episode_id}") => OPEN,
         (
