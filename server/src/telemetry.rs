@@ -100,7 +100,6 @@ struct Inner {
     recorder: PrometheusRecorder,
     handle: PrometheusHandle,
     readiness: Readiness,
-    instance_id: String,
     series: Series,
 }
 
@@ -204,15 +203,9 @@ impl Telemetry {
                 recorder,
                 handle,
                 readiness: Readiness::new(),
-                instance_id: instance_id.to_string(),
                 series,
             }),
         }
-    }
-
-    /// This instance's id.
-    pub fn instance_id(&self) -> &str {
-        &self.inner.instance_id
     }
 
     /// Whether this instance can commit, and what feeds that answer.
