@@ -15,6 +15,7 @@ use crate::db::Engine;
 use crate::error::ApiError;
 use crate::hub::Hub;
 use crate::settings::Settings;
+use crate::telemetry::Telemetry;
 use crate::trainer::Trainer;
 use crate::writer::Writer;
 
@@ -43,6 +44,8 @@ pub struct AppState {
     pub engine: Engine,
     /// Its version (the bundled SQLite library's, or the PostgreSQL server's).
     pub database_version: Arc<str>,
+    /// This instance's metrics and readiness.
+    pub telemetry: Telemetry,
     /// Run specs by id (specs never change, so this cache never goes stale).
     specs: Arc<RwLock<HashMap<String, Arc<TaskSpec>>>>,
 }
@@ -72,6 +75,8 @@ pub struct Handles {
     pub cancel: CancellationToken,
     /// Long-lived tasks to wait for at shutdown.
     pub tracker: TaskTracker,
+    /// This instance's metrics and readiness.
+    pub telemetry: Telemetry,
 }
 
 impl AppState {
@@ -92,6 +97,7 @@ impl AppState {
             hub,
             cancel,
             tracker,
+            telemetry,
         } = handles;
         Self {
             readers,
@@ -108,8 +114,18 @@ impl AppState {
             tracker,
             engine,
             database_version,
+            telemetry,
             specs: Arc::default(),
         }
+    }
+
+    /// `Ok` when this instance can commit, else why not ([`crate::readiness`]; also not
+    /// while it shuts down).
+    pub fn ready(&self) -> Result<(), String> {
+        if self.cancel.is_cancelled() {
+            return Err("shutting down".into());
+        }
+        self.telemetry.readiness().check()
     }
 
     /// Requires the admin token: `401` without a token, with a malformed or an unknown one;

@@ -129,6 +129,16 @@ pub async fn check_is_ours(path: &Path) -> anyhow::Result<()> {
     super::check_schema(&shown, fix, &MIGRATOR, &tables, &applied)
 }
 
+/// The bundled SQLite library's version, from an in-memory database (no store needed).
+pub async fn bundled_version() -> anyhow::Result<String> {
+    let mut conn = SqliteConnectOptions::from_str("sqlite::memory:")?
+        .connect()
+        .await?;
+    Ok(sqlx::query_scalar("SELECT sqlite_version()")
+        .fetch_one(&mut conn)
+        .await?)
+}
+
 /// The pragmas that matter for durability, as the connection reports them.
 pub async fn durability(conn: &mut AnyConnection) -> anyhow::Result<(String, i64)> {
     let mode: String = sqlx::query_scalar("PRAGMA journal_mode")

@@ -23,7 +23,7 @@ pub mod publish;
 
 use std::collections::HashSet;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, anyhow};
 use tokio::sync::Semaphore;
@@ -32,6 +32,7 @@ use tokio_util::sync::{CancellationToken, DropGuard};
 use crate::db::runs::{self, TrainerState};
 use crate::settings::{Failpoints, Settings};
 use crate::state::Handles;
+use crate::telemetry::PhaseOutcome;
 use crate::writer::{Lease, WriteError};
 pub use batch::{Batch, fold};
 use faults::TrainerFaults;
@@ -148,29 +149,36 @@ impl Trainer {
             .spawn(async move { this.job(run_id).await });
     }
 
+    /// The run's job on this instance: it trains the run whenever it holds the run's lease.
     async fn job(self, run_id: String) {
+        self.train(&run_id).await;
+        self.inner.handles.telemetry.run_held(&run_id, false);
+    }
+
+    async fn train(&self, run_id: &str) {
         let h = &self.inner.handles;
-        let signal = h.hub.trainer_signal(&run_id);
+        let signal = h.hub.trainer_signal(run_id);
         // Also looked at every lease period without a signal: episodes stored by another
         // instance whose notification was missed, and runs whose holder died.
         let poll = self.inner.lease.ttl;
         loop {
-            let wait = match self.run_once(&run_id).await {
+            let wait = match self.run_once(run_id).await {
                 Ok(Step::Waiting { .. } | Step::HeldElsewhere) => Some(poll),
                 Ok(Step::Published { .. } | Step::Diverged { .. }) => continue,
                 Ok(Step::Cancelled) => {
                     let _ = h
                         .writer
-                        .release_lease(&run_id, &self.inner.lease.holder)
+                        .release_lease(run_id, &self.inner.lease.holder)
                         .await;
                     return;
                 }
                 Err(e) => {
                     tracing::error!(run = %run_id, error = ?e, "training step failed");
+                    h.telemetry.trainer_error();
                     let detail = Some(format!("training failed: {e}"));
                     let _ = h
                         .writer
-                        .trainer_state(&run_id, TrainerState::Error, detail)
+                        .trainer_state(run_id, TrainerState::Error, detail)
                         .await;
                     Some(Duration::from_secs(5))
                 }
@@ -205,14 +213,16 @@ impl Trainer {
             p = inner.fits.acquire() => p.context("fit permits closed")?,
             _ = h.cancel.cancelled() => return Ok(Step::Cancelled),
         };
-        if !h
+        let held = h
             .writer
             .claim_lease(run_id, inner.lease.clone())
             .await
-            .map_err(|e| anyhow!("claiming the trainer lease: {e}"))?
-        {
+            .map_err(|e| anyhow!("claiming the trainer lease: {e}"))?;
+        h.telemetry.run_held(run_id, held);
+        if !held {
             return Ok(Step::HeldElsewhere);
         }
+        let started = Instant::now();
         // Renewed while the phase runs; a renewal that fails stops the fit.
         let lost = h.cancel.child_token();
         let _renewal = self.renew_while_fitting(run_id, lost.clone());
@@ -229,6 +239,7 @@ impl Trainer {
         let fitted = fit::fit(input, fault, inner.fit_threads, lost.clone()).await?;
         if lost.is_cancelled() && !h.cancel.is_cancelled() {
             tracing::warn!(run = %run_id, "trainer lease lost mid-phase; nothing published");
+            h.telemetry.run_held(run_id, false);
             return Ok(Step::HeldElsewhere);
         }
         if fitted.outcome.cancelled
@@ -255,11 +266,17 @@ impl Trainer {
             Ok(_) => {}
             Err(WriteError::Conflict { field: Some(f), .. }) if f == "lease" => {
                 tracing::warn!(run = %run_id, "trainer lease taken over before publishing");
+                h.telemetry.run_held(run_id, false);
                 return Ok(Step::HeldElsewhere);
             }
             Err(e) => return Err(anyhow!("recording iteration {}: {e}", iteration.number)),
         }
         let iteration = iteration.number;
+        let outcome = match published {
+            Some(_) => PhaseOutcome::Published,
+            None => PhaseOutcome::Diverged,
+        };
+        h.telemetry.phase(started.elapsed(), outcome);
         match published {
             Some(version) => {
                 tracing::info!(run = %run_id, iteration, version, fit_seconds = fitted.seconds, "policy published");

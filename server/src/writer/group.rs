@@ -8,6 +8,8 @@
 //! refused the same way, and the failed commit is reported as a full store or an unreachable
 //! database.
 
+use std::time::Instant;
+
 use sqlx::AnyConnection;
 
 use super::apply::{self, Effect, note};
@@ -20,6 +22,7 @@ use super::{WriteError, command};
 use crate::db::{self, tx};
 use crate::hub::Hub;
 use crate::relay;
+use crate::telemetry::Telemetry;
 
 /// Most commands committed in one transaction.
 pub(super) const MAX_GROUP: usize = 512;
@@ -93,6 +96,8 @@ pub(super) struct Group<'a> {
     /// Why the transaction is gone (a full store, a lost connection), if it is.
     gone: Option<WriteError>,
     carried: GroupStats,
+    /// When the transaction was begun, just after the commands were taken off the queue.
+    began: Instant,
 }
 
 impl<'a> Group<'a> {
@@ -102,6 +107,7 @@ impl<'a> Group<'a> {
         open: &'a mut OpenEpisodes,
         carried: GroupStats,
     ) -> Result<Self, WriteError> {
+        let began = Instant::now();
         if let Err(e) = tx::begin(conn).await {
             tracing::error!(error = %e, "cannot begin a write transaction");
             open.forget_all();
@@ -114,6 +120,7 @@ impl<'a> Group<'a> {
             effects: Vec::new(),
             gone: None,
             carried,
+            began,
         })
     }
 
@@ -133,13 +140,17 @@ impl<'a> Group<'a> {
 
     /// Commits: on success every answer and then every effect goes out; on failure the
     /// transaction is rolled back, everyone is answered with the failure, and it is returned.
+    /// `telemetry` learns the outcome (a full store counts as a failure) before anyone is
+    /// answered.
     pub(super) async fn commit(
         mut self,
         faults: &WriterFaults,
         hub: &Hub,
         counters: &Counters,
+        telemetry: &Telemetry,
     ) -> Result<(), WriteError> {
         faults.before_commit(&mut self.answers).await;
+        let commands = self.carried.commands as usize;
         let committed = match self.announce(hub).await {
             Ok(()) => tx::commit(self.conn).await,
             Err(e) => Err(e),
@@ -147,6 +158,11 @@ impl<'a> Group<'a> {
         match committed {
             Ok(()) => {
                 counters.add(&self.carried);
+                let outcome = match &self.gone {
+                    Some(reason) => Err(reason.to_string()),
+                    None => Ok(()),
+                };
+                telemetry.write_group(commands, self.began.elapsed(), outcome);
                 self.answers.send(None);
                 for effect in self.effects {
                     effect.publish(hub);
@@ -162,6 +178,7 @@ impl<'a> Group<'a> {
                 tracing::error!(error = %e, "commit failed; nothing in this group is acknowledged");
                 let _ = tx::rollback(self.conn).await;
                 self.open.forget_all();
+                telemetry.write_group(commands, self.began.elapsed(), Err(err.to_string()));
                 self.answers.send(Some(err.clone()));
                 Err(err)
             }
@@ -287,7 +304,12 @@ mod tests {
             "nothing is answered before the commit"
         );
         group
-            .commit(&WriterFaults::default(), &Hub::new(), &counters)
+            .commit(
+                &WriterFaults::default(),
+                &Hub::new(),
+                &counters,
+                &Telemetry::new("test"),
+            )
             .await
             .expect("the group commits");
 

@@ -15,6 +15,7 @@ use super::stats::{Counters, GroupStats};
 use super::stream::OpenEpisodes;
 use crate::db::WriteConnection;
 use crate::hub::Hub;
+use crate::telemetry::Telemetry;
 
 /// How long the writer waits before trying a lost database connection again.
 const RECONNECT_PAUSE: Duration = Duration::from_millis(250);
@@ -31,6 +32,7 @@ pub(super) async fn run(
     stop: CancellationToken,
     faults: WriterFaults,
     counters: Arc<Counters>,
+    telemetry: Telemetry,
 ) {
     faults.announce();
     let mut open = OpenEpisodes::default();
@@ -71,9 +73,13 @@ pub(super) async fn run(
                 for part in parts(commands) {
                     group.apply(part).await;
                 }
-                group.commit(&faults, &hub, &counters).await.err()
+                group
+                    .commit(&faults, &hub, &counters, &telemetry)
+                    .await
+                    .err()
             }
             Err(e) => {
+                telemetry.write_group(commands.len(), Duration::ZERO, Err(e.to_string()));
                 commands.into_iter().for_each(|c| c.refuse(e.clone()));
                 Some(e)
             }
