@@ -50,6 +50,8 @@ pub struct ServerOptions {
     pub failpoint: Option<String>,
     /// Extra command-line arguments.
     pub args: Vec<String>,
+    /// A database URL (`postgres://...`) instead of a fresh SQLite file.
+    pub database: Option<String>,
 }
 
 /// The real `qbatch-server` on a fixed loopback address and database, restartable.
@@ -101,9 +103,11 @@ impl Server {
         self.starts += 1;
         let log = self.dir.path().join(format!("server-{}.log", self.starts));
         let mut cmd = Command::new(&self.bin);
-        cmd.arg("--db")
-            .arg(&self.db)
-            .arg("--bind")
+        match &self.options.database {
+            Some(url) => cmd.arg("--db").arg(url),
+            None => cmd.arg("--db").arg(&self.db),
+        };
+        cmd.arg("--bind")
             .arg(self.addr.to_string())
             .arg("--admin-token")
             .arg(ADMIN)

@@ -16,6 +16,9 @@
 //! - [`policy_verifier`]: thousands of mutated policy documents are refused by the agent.
 //! - [`policy_cycle`]: a running agent fed a stream of bad policies keeps the old one and its
 //!   33 ms cycle.
+//! - [`instances`]: two instances on one PostgreSQL database: SIGKILL of either under 50
+//!   uploaders loses nothing acknowledged; SIGKILL of a run's lease holder mid-phase moves the
+//!   run to the other, versions gapless.
 //! - [`limits`]: the write queue bound (`503`) and the per-token burst (`429`) at and past
 //!   their limits.
 //!
@@ -29,6 +32,8 @@ mod auth;
 mod crash;
 #[path = "reliability/disk_full.rs"]
 mod disk_full;
+#[path = "reliability/instances.rs"]
+mod instances;
 #[path = "reliability/limits.rs"]
 mod limits;
 #[path = "reliability/malformed.rs"]

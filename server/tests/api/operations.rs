@@ -122,17 +122,25 @@ async fn a_training_phase_moves_the_phase_histogram_and_a_trained_run_is_held() 
         after.value("qbatch_trainer_phases_total{outcome=\"diverged\"}"),
         0.0
     );
-    // Its jobs are off here: this instance holds no run.
-    assert!(after.named("qbatch_trainer_run_held").is_empty());
+    // The phase ran under the run's trainer lease, which this instance now holds.
+    assert_eq!(
+        after.value(&format!("qbatch_trainer_run_held{{run=\"{}\"}}", run.id)),
+        1.0
+    );
 
+    // With its jobs on, an instance holds a run once it trains it.
     let trained = TestApp::spawn().await;
     let run = trained.new_run(&tiny_run()).await;
-    wait_gauge(
-        &trained,
-        &format!("qbatch_trainer_run_held{{run=\"{}\"}}", run.id),
-        1.0,
+    let held = format!("qbatch_trainer_run_held{{run=\"{}\"}}", run.id);
+    assert_eq!(trained.scrape().await.value(&held), 0.0, "no phase yet");
+    json_of(
+        trained
+            .upload(&run.id, &run.token, &[episode(20, 3), episode(20, 4)])
+            .await,
+        200,
     )
     .await;
+    wait_gauge(&trained, &held, 1.0).await;
 }
 
 #[tokio::test]

@@ -19,6 +19,7 @@ async fn a_full_write_queue_refuses_with_503_and_acknowledges_only_what_it_store
     let server = Server::start(ServerOptions {
         failpoint: Some("writer-stall-ms=1500".into()),
         args: vec!["--write-queue".into(), "1".into()],
+        ..ServerOptions::default()
     });
     let api = server.api();
     let (run, token) = api.quiet_run().await;
@@ -81,6 +82,7 @@ async fn a_burst_of_exactly_n_is_accepted_and_one_more_is_refused_with_429_per_t
             "--rate-burst".into(),
             burst.to_string(),
         ],
+        ..ServerOptions::default()
     });
     let api = server.api();
     let (run_a, token_a) = api.quiet_run().await;
