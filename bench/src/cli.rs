@@ -1,12 +1,12 @@
 //! The command line: one subcommand per workload, each printing one JSON object per figure.
 //!
 //! Each workload module owns its `clap::Args` struct and a `run` returning its figures;
-//! `ingest`, `stream` and `memory` measure the real server (see [`crate::harness`]).
+//! `ingest`, `stream`, `memory` and `scale-out` measure the real server (see [`crate::harness`]).
 
 use clap::{Parser, Subcommand};
 use serde_json::Value;
 
-use crate::{decision, fit, ingest, memory, phase, stream, targets};
+use crate::{decision, fit, ingest, memory, phase, scale_out, stream, targets};
 
 /// Benchmarks of the qbatch trainer and policy; every figure is one JSON line on stdout.
 #[derive(Debug, Parser)]
@@ -34,6 +34,9 @@ pub enum Command {
     Stream(stream::StreamArgs),
     /// Resident memory of the server (a million stored transitions, a phase running) and agent.
     Memory(memory::MemoryArgs),
+    /// Ingest, training and streaming on SQLite, PostgreSQL and two instances on one
+    /// PostgreSQL database, alternating in one sitting.
+    ScaleOut(scale_out::ScaleOutArgs),
 }
 
 /// Runs the chosen workload and prints its figures, one JSON object per line.
@@ -46,6 +49,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Ingest(args) => ingest::run(&args)?,
         Command::Stream(args) => stream::run(&args)?,
         Command::Memory(args) => memory::run(&args)?,
+        Command::ScaleOut(args) => scale_out::run(&args)?,
     };
     for figure in figures {
         println!("{figure}");

@@ -1,7 +1,8 @@
 //! Servers to measure: the real [`server::Application`] in this process on a temporary SQLite
-//! database (WAL, `synchronous=FULL`, exactly as the server opens it), on its own runtime so the
-//! load generator's threads and the server's are separate, or the `qbatch-server` binary as a
-//! child process (for memory figures, which need a process of its own).
+//! database (WAL, `synchronous=FULL`, exactly as the server opens it) or on a given PostgreSQL
+//! database (several of them may share one), on its own runtime so the load generator's threads
+//! and the server's are separate, or the `qbatch-server` binary as a child process (for memory
+//! figures, which need a process of its own).
 
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
@@ -10,6 +11,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use anyhow::{Context, bail};
+use server::db::Target as Database;
 use server::{Application, Settings};
 use tokio::sync::oneshot;
 
@@ -30,6 +32,9 @@ pub struct ServerOptions {
     /// Requests per second per token: many robots share a run's agent token, so the
     /// benchmarks raise the per-token limit (default 500/s) out of the way.
     pub requests_per_second: f64,
+    /// Fits that may run at the same time in this instance (the server's
+    /// `--max-concurrent-fits`).
+    pub max_concurrent_fits: usize,
 }
 
 impl Default for ServerOptions {
@@ -39,6 +44,7 @@ impl Default for ServerOptions {
             trainer_enabled: false,
             fit_threads: 1,
             requests_per_second: 1e9,
+            max_concurrent_fits: 1,
         }
     }
 }
@@ -51,15 +57,38 @@ pub struct LocalServer {
     trainer: server::trainer::Trainer,
     writer: server::writer::Writer,
     target: Target,
-    database: PathBuf,
-    _dir: tempfile::TempDir,
+    database: Database,
+    instance: String,
+    _dir: Option<tempfile::TempDir>,
 }
 
 impl LocalServer {
-    /// Starts a server on a fresh database in a temporary directory, on 127.0.0.1, port 0.
+    /// Starts a server on a fresh SQLite database in a temporary directory, on 127.0.0.1,
+    /// port 0.
     pub fn start(options: ServerOptions) -> anyhow::Result<Self> {
         let dir = tempfile::tempdir().context("a temporary directory for the database")?;
-        let database = dir.path().join("bench.sqlite");
+        let database = Database::Sqlite(dir.path().join("bench.sqlite"));
+        Self::start_on(database, Some(dir), "bench", options)
+    }
+
+    /// Starts a server on an existing database (migrated at start; created, for an SQLite
+    /// file), as instance `instance`, on 127.0.0.1, port 0. Several servers may share one
+    /// PostgreSQL database, each with its own instance name: they share its runs and hold
+    /// its trainer leases under their names.
+    pub fn start_shared(
+        database: Database,
+        instance: &str,
+        options: ServerOptions,
+    ) -> anyhow::Result<Self> {
+        Self::start_on(database, None, instance, options)
+    }
+
+    fn start_on(
+        database: Database,
+        dir: Option<tempfile::TempDir>,
+        instance: &str,
+        options: ServerOptions,
+    ) -> anyhow::Result<Self> {
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(options.worker_threads.max(1))
             .thread_name("server")
@@ -70,6 +99,8 @@ impl LocalServer {
         settings.admin_token = ADMIN_TOKEN.into();
         settings.trainer_enabled = options.trainer_enabled;
         settings.fit_threads = options.fit_threads.max(1);
+        settings.max_concurrent_fits = options.max_concurrent_fits.max(1);
+        settings.instance = instance.to_string();
         settings.limits.requests_per_second = options.requests_per_second;
         settings.limits.request_burst = options.requests_per_second.max(1000.0);
         let app = runtime
@@ -90,6 +121,7 @@ impl LocalServer {
             writer,
             target: Target::loopback(addr)?,
             database,
+            instance: instance.to_string(),
             _dir: dir,
         })
     }
@@ -99,9 +131,14 @@ impl LocalServer {
         &self.target
     }
 
-    /// The database file.
-    pub fn database(&self) -> &Path {
+    /// Its database.
+    pub fn database(&self) -> &Database {
         &self.database
+    }
+
+    /// Its instance name (the holder of its trainer leases).
+    pub fn instance(&self) -> &str {
+        &self.instance
     }
 
     /// The server's trainer, to run a phase as the background job would.

@@ -15,6 +15,8 @@
 //! - [`harness`]: the server under test, in this process or as a child process.
 //! - [`ingest`], [`stream`], [`memory`]: the server-side workloads; [`raw_sqlite`] the raw insert
 //!   that ingestion is compared with.
+//! - [`scale_out`]: ingest, training and streaming on SQLite, PostgreSQL and two instances on
+//!   one PostgreSQL database.
 
 pub mod alloc_count;
 pub mod cli;
@@ -28,6 +30,7 @@ pub mod load;
 pub mod memory;
 pub mod phase;
 pub mod raw_sqlite;
+pub mod scale_out;
 pub mod stats;
 pub mod stream;
 pub mod targets;

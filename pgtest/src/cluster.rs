@@ -21,16 +21,24 @@ const PORT_ATTEMPTS: usize = 8;
 /// The port a system cluster listens on; never chosen.
 const DEFAULT_PORT: u16 = 5432;
 
-/// Settings appended to the cluster's `postgresql.conf`. `fsync = off` is the one durability
-/// shortcut: it only matters when the machine itself crashes, which no test does, while a
-/// killed or restarted PostgreSQL still keeps every committed transaction (its WAL is in the
-/// operating system's cache). `synchronous_commit` stays at its default (`on`), so a commit
-/// still returns only once its WAL is written, and a server that sets it still sets something
-/// that matters. `max_connections` leaves room for several server instances' pools.
+/// Settings appended to the cluster's `postgresql.conf`, besides `fsync` ([`Options`]).
+/// `synchronous_commit` stays at its default (`on`), so a commit still returns only once its
+/// WAL is written, and a server that sets it still sets something that matters.
+/// `max_connections` leaves room for several server instances' pools.
 const SETTINGS: &str = "\
 max_connections = 200
-fsync = off
 ";
+
+/// How a cluster is started ([`PgCluster::start_with`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Options {
+    /// Whether commits wait for their WAL to reach the disk (`fsync = on`). Off by default
+    /// ([`PgCluster::start`]): the one durability shortcut, which only matters when the
+    /// machine itself crashes, which no test does, while a killed or restarted PostgreSQL still
+    /// keeps every committed transaction (its WAL is in the operating system's cache). On for
+    /// benchmarks whose figures must include the flush, as SQLite's `synchronous=FULL` does.
+    pub fsync: bool,
+}
 
 /// A PostgreSQL cluster in a temporary directory, listening only on 127.0.0.1 at a port of its
 /// own and on a Unix socket inside that directory, with the superuser [`SUPERUSER`].
@@ -44,6 +52,7 @@ pub struct PgCluster {
     owner: Owner,
     dir: PathBuf,
     port: u16,
+    options: Options,
     next_database: AtomicU64,
     _watchdog: Watchdog,
 }
@@ -52,8 +61,13 @@ impl PgCluster {
     /// Creates a cluster in a fresh temporary directory (a copy of the process's one `initdb`)
     /// and starts it with `pg_ctl` at a free loopback port, trying another port when a process
     /// takes the chosen one first. Run as root, the server binaries run as the `postgres`
-    /// system user, which then owns the directory.
+    /// system user, which then owns the directory. With `fsync = off` ([`Options`]).
     pub fn start() -> anyhow::Result<PgCluster> {
+        Self::start_with(Options::default())
+    }
+
+    /// [`PgCluster::start`] with the given [`Options`].
+    pub fn start_with(options: Options) -> anyhow::Result<PgCluster> {
         let bindir = bindir::find()?;
         let owner = Owner::detect()?;
         let temp = tempfile::Builder::new()
@@ -73,6 +87,7 @@ impl PgCluster {
             owner,
             dir,
             port: 0,
+            options,
             next_database: AtomicU64::new(1),
             _watchdog: watchdog,
         };
@@ -175,8 +190,10 @@ impl PgCluster {
              listen_addresses = '127.0.0.1'\n\
              port = {}\n\
              unix_socket_directories = '{quoted_dir}'\n\
+             fsync = {}\n\
              {SETTINGS}",
-            self.port
+            self.port,
+            if self.options.fsync { "on" } else { "off" }
         );
         std::fs::write(data.join("qbatch.conf"), settings)
             .context("could not write the cluster's settings")?;

@@ -34,7 +34,7 @@ mod watchdog;
 
 use std::sync::OnceLock;
 
-pub use cluster::PgCluster;
+pub use cluster::{Options, PgCluster};
 pub use template::SUPERUSER;
 
 /// The process-wide cluster, started on first use and stopped (by its watchdog) when the

@@ -3,7 +3,7 @@
 use std::net::TcpStream;
 use std::path::Path;
 
-use qbatch_pgtest::PgCluster;
+use qbatch_pgtest::{Options, PgCluster};
 use sqlx::{Connection, PgConnection, Row};
 
 async fn connect(url: &str) -> PgConnection {
@@ -45,6 +45,14 @@ async fn a_started_cluster_serves_sqlx_on_loopback_with_the_documented_settings(
     assert_eq!(show(&mut conn, "fsync").await, "off");
     assert_eq!(show(&mut conn, "max_connections").await, "200");
     assert_eq!(show(&mut conn, "server_encoding").await, "UTF8");
+}
+
+#[tokio::test]
+async fn a_cluster_started_with_fsync_on_flushes_its_commits() {
+    let cluster = PgCluster::start_with(Options { fsync: true }).unwrap();
+    let mut conn = connect(&cluster.url("postgres")).await;
+    assert_eq!(show(&mut conn, "fsync").await, "on");
+    assert_eq!(show(&mut conn, "synchronous_commit").await, "on");
 }
 
 #[tokio::test]

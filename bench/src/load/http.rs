@@ -42,12 +42,27 @@ pub async fn run(
     bank: Arc<EpisodeBank>,
     load: &UploadLoad,
 ) -> anyhow::Result<(Tally, f64)> {
+    run_spread(std::slice::from_ref(target), access, bank, load).await
+}
+
+/// [`run`] with the clients spread round-robin over `targets` (servers that share the run's
+/// database): client i sends to `targets[i % targets.len()]`.
+pub async fn run_spread(
+    targets: &[Target],
+    access: &RunAccess,
+    bank: Arc<EpisodeBank>,
+    load: &UploadLoad,
+) -> anyhow::Result<(Tally, f64)> {
+    anyhow::ensure!(!targets.is_empty(), "at least one server is needed");
     anyhow::ensure!(load.clients >= 1, "at least one client is needed");
     anyhow::ensure!(
         load.episodes_per_request >= 1,
         "at least one episode per request is needed"
     );
-    let url: Arc<str> = format!("{}/api/runs/{}/episodes", target.base_url(), access.run_id).into();
+    let urls: Vec<Arc<str>> = targets
+        .iter()
+        .map(|t| format!("{}/api/runs/{}/episodes", t.base_url(), access.run_id).into())
+        .collect();
     let auth: Arc<str> = format!("Bearer {}", access.agent_token).into();
     let per_client_max = load.max_requests.div_ceil(load.clients as u64);
     let start = Instant::now() + Duration::from_millis(20);
@@ -64,7 +79,8 @@ pub async fn run(
             .rate
             .map(|r| Duration::from_secs_f64(load.clients as f64 / r.max(1e-9)));
         let offset = period.map(|p| p.mul_f64(i as f64 / load.clients as f64));
-        let (url, auth, bank) = (url.clone(), auth.clone(), bank.clone());
+        let url = urls[i % urls.len()].clone();
+        let (auth, bank) = (auth.clone(), bank.clone());
         let n = load.episodes_per_request;
         tasks.push(tokio::spawn(async move {
             let mut tally = Tally::default();

@@ -114,16 +114,21 @@ impl Target {
 
     /// The run's stored episode and transition counts, from `GET /api/runs/{id}`.
     pub async fn run_counts(&self, run_id: &str) -> anyhow::Result<(u64, u64)> {
-        let v: Value = reqwest::Client::new()
+        let v = self.run_summary(run_id).await?;
+        let n = |k: &str| v[k].as_u64().with_context(|| format!("no {k} in {v}"));
+        Ok((n("episodes")?, n("transitions")?))
+    }
+
+    /// The run's summary, `GET /api/runs/{id}`.
+    pub async fn run_summary(&self, run_id: &str) -> anyhow::Result<Value> {
+        let answer = reqwest::Client::new()
             .get(format!("{}/api/runs/{run_id}", self.base_url()))
             .send()
             .await
-            .context("GET /api/runs/{id}")?
-            .json()
-            .await
-            .context("the run summary is not JSON")?;
-        let n = |k: &str| v[k].as_u64().with_context(|| format!("no {k} in {v}"));
-        Ok((n("episodes")?, n("transitions")?))
+            .context("GET /api/runs/{id}")?;
+        let status = answer.status();
+        ensure!(status.is_success(), "GET /api/runs/{run_id}: {status}");
+        answer.json().await.context("the run summary is not JSON")
     }
 }
 

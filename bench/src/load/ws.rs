@@ -55,6 +55,18 @@ pub async fn run(
     bank: Arc<EpisodeBank>,
     load: &StreamLoad,
 ) -> anyhow::Result<(Tally, f64)> {
+    run_spread(std::slice::from_ref(target), access, bank, load).await
+}
+
+/// [`run`] with the agents spread round-robin over `targets` (servers that share the run's
+/// database): agent i connects to `targets[i % targets.len()]`.
+pub async fn run_spread(
+    targets: &[Target],
+    access: &RunAccess,
+    bank: Arc<EpisodeBank>,
+    load: &StreamLoad,
+) -> anyhow::Result<(Tally, f64)> {
+    anyhow::ensure!(!targets.is_empty(), "at least one server is needed");
     anyhow::ensure!(load.agents >= 1, "at least one agent is needed");
     anyhow::ensure!(
         load.steps_per_second > 0.0 && load.steps_per_second.is_finite(),
@@ -64,7 +76,7 @@ pub async fn run(
     // Connect everyone first, so connection set-up is not part of the timed load.
     let mut sockets = Vec::with_capacity(load.agents);
     for i in 0..load.agents {
-        sockets.push(connect(target, access, i).await?);
+        sockets.push(connect(&targets[i % targets.len()], access, i).await?);
     }
     let start = Instant::now() + Duration::from_millis(50);
     let end = start + load.duration;
