@@ -139,8 +139,7 @@ impl WriteConnection {
             Target::Sqlite(path) => sqlite::connect(path, false).await?,
             Target::Postgres(url) => postgres::connect_writer(url).await?,
         };
-        let old = std::mem::replace(&mut self.conn, conn);
-        drop(old);
+        self.conn = conn;
         Ok(())
     }
 
@@ -195,9 +194,11 @@ fn first_migration(migrator: &sqlx::migrate::Migrator) -> i64 {
 
 /// Refuses, with a message that says what to do, a database of another program (tables but
 /// not qbatch's first migration) or a qbatch database with migrations newer than this build
-/// knows. `tables` are the database's table names, `applied` its applied migration versions.
+/// knows. `tables` are the database's table names, `applied` its applied migration versions;
+/// `kind` names the engine's databases in the message ("an SQLite database").
 fn check_schema(
     shown: &str,
+    kind: &str,
     fix: &str,
     migrator: &sqlx::migrate::Migrator,
     tables: &[String],
@@ -208,7 +209,7 @@ fn check_schema(
     }
     if !applied.contains(&first_migration(migrator)) {
         anyhow::bail!(
-            "{shown} is a database of another program, not a qbatch database (it has tables but not qbatch's schema); {fix}"
+            "{shown} is {kind} of another program, not a qbatch database (it has tables but not qbatch's schema); {fix}"
         );
     }
     let known = migrator.iter().map(|m| m.version).max().unwrap_or(0);

@@ -98,7 +98,14 @@ async fn check_is_ours(conn: &mut AnyConnection, url: &str) -> anyhow::Result<()
     } else {
         Vec::new()
     };
-    super::check_schema(&shown, fix, &MIGRATOR, &tables, &applied)
+    super::check_schema(
+        &shown,
+        "a PostgreSQL database",
+        fix,
+        &MIGRATOR,
+        &tables,
+        &applied,
+    )
 }
 
 /// Whether a PostgreSQL error means the connection is gone (the server restarted or is

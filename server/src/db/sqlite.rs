@@ -126,7 +126,14 @@ pub async fn check_is_ours(path: &Path) -> anyhow::Result<()> {
         Vec::new()
     };
     probe.close().await.ok();
-    super::check_schema(&shown, fix, &MIGRATOR, &tables, &applied)
+    super::check_schema(
+        &shown,
+        "an SQLite database",
+        fix,
+        &MIGRATOR,
+        &tables,
+        &applied,
+    )
 }
 
 /// The bundled SQLite library's version, from an in-memory database (no store needed).

@@ -37,9 +37,10 @@ fn versions(policies: &Value) -> Vec<u64> {
 }
 
 #[tokio::test]
-async fn a_policy_trained_on_either_instance_reaches_the_agents_of_both() {
+async fn a_policy_trained_on_one_instance_reaches_the_agents_of_the_other() {
     let a = TestApp::spawn().await;
-    let b = TestApp::spawn_beside(&a, |_| {}).await;
+    // B trains nothing: the policy its agent is pushed comes from A, over NOTIFY.
+    let b = TestApp::spawn_beside(&a, |s| s.trainer_enabled = false).await;
     let run = a.new_run(&tiny_run()).await;
     let mut on_b = connect(&b, &run.id, Some(&run.token), None).await.unwrap();
     hello(&mut on_b, "robot-b").await;
