@@ -150,9 +150,16 @@ impl Trainer {
     }
 
     /// The run's job on this instance: it trains the run whenever it holds the run's lease.
+    /// When the server stops, the lease is given up, so another instance takes the run at once
+    /// rather than after the lease period (the writer still commits while jobs end).
     async fn job(self, run_id: String) {
         self.train(&run_id).await;
-        self.inner.handles.telemetry.run_held(&run_id, false);
+        let h = &self.inner.handles;
+        let _ = h
+            .writer
+            .release_lease(&run_id, &self.inner.lease.holder)
+            .await;
+        h.telemetry.run_held(&run_id, false);
     }
 
     async fn train(&self, run_id: &str) {
@@ -165,13 +172,7 @@ impl Trainer {
             let wait = match self.run_once(run_id).await {
                 Ok(Step::Waiting { .. } | Step::HeldElsewhere) => Some(poll),
                 Ok(Step::Published { .. } | Step::Diverged { .. }) => continue,
-                Ok(Step::Cancelled) => {
-                    let _ = h
-                        .writer
-                        .release_lease(run_id, &self.inner.lease.holder)
-                        .await;
-                    return;
-                }
+                Ok(Step::Cancelled) => return,
                 Err(e) => {
                     tracing::error!(run = %run_id, error = ?e, "training step failed");
                     h.telemetry.trainer_error();

@@ -68,7 +68,7 @@ async fn a_policy_trained_on_one_instance_reaches_the_agents_of_the_other() {
 }
 
 #[tokio::test]
-async fn another_instance_takes_a_run_over_when_its_trainer_stops() {
+async fn a_stopping_instance_hands_its_run_to_the_other_with_gapless_versions() {
     let a = TestApp::spawn_with(|s| {
         short_lease(s);
         s.instance = "a".into();
@@ -94,6 +94,10 @@ async fn another_instance_takes_a_run_over_when_its_trainer_stops() {
     // Stop the instance that trained; the other gets the next phase's episodes.
     let (mut holder, survivor) = if first[0] == "a" { (a, b) } else { (b, a) };
     holder.stop().await;
+    assert!(
+        lease_holders(&survivor, &run.id).await.is_empty(),
+        "a stopping instance gives its leases up"
+    );
     json_of(
         survivor
             .upload(&run.id, &run.token, &[episode(6, 3), episode(6, 4)])
