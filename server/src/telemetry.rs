@@ -161,7 +161,10 @@ fn describe() {
         "Training phases run, by outcome (published, diverged)."
     );
     describe_counter!(TRAINER_ERRORS, "Training steps that failed with an error.");
-    describe_gauge!(RUN_HELD, "1 while this instance trains the run, else 0.");
+    describe_gauge!(
+        RUN_HELD,
+        "1 while this instance holds the run's trainer lease, else 0."
+    );
     describe_gauge!(INSTANCE_INFO, "This instance's id and version.");
     describe_gauge!(
         READY,

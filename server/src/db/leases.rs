@@ -7,12 +7,12 @@
 
 use std::time::Duration;
 
-use sqlx::{AnyConnection, AnyExecutor, Row};
+use sqlx::{AnyConnection, AnyExecutor};
 
 use super::{Engine, postgres, sqlite};
 
 /// The SQL for "now, in milliseconds since the epoch" on `engine`.
-pub fn now_ms(engine: Engine) -> &'static str {
+fn now_ms(engine: Engine) -> &'static str {
     match engine {
         Engine::Sqlite => sqlite::NOW_MS,
         Engine::Postgres => postgres::NOW_MS,
@@ -54,35 +54,4 @@ pub async fn release(e: impl AnyExecutor<'_>, run_id: &str, holder: &str) -> any
         .execute(e)
         .await?;
     Ok(())
-}
-
-/// A lease as stored.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Lease {
-    /// The run.
-    pub run_id: String,
-    /// The instance holding it.
-    pub holder: String,
-    /// Whether it has not expired.
-    pub live: bool,
-}
-
-/// Every run's lease.
-pub async fn all(e: impl AnyExecutor<'_>, engine: Engine) -> anyhow::Result<Vec<Lease>> {
-    let rows = sqlx::query(&format!(
-        "SELECT run_id, holder, CASE WHEN expires_at > {} THEN 1 ELSE 0 END AS live
-         FROM trainer_leases ORDER BY run_id",
-        now_ms(engine)
-    ))
-    .fetch_all(e)
-    .await?;
-    rows.iter()
-        .map(|r| {
-            Ok(Lease {
-                run_id: r.try_get("run_id")?,
-                holder: r.try_get("holder")?,
-                live: r.try_get::<i64, _>("live")? != 0,
-            })
-        })
-        .collect()
 }

@@ -136,7 +136,7 @@ impl WriteConnection {
     /// Replaces the connection with a new one to the same database.
     pub async fn reconnect(&mut self) -> anyhow::Result<()> {
         let conn = match &self.target {
-            Target::Sqlite(path) => sqlite::connect(path, false).await?,
+            Target::Sqlite(path) => sqlite::connect_writer(path).await?,
             Target::Postgres(url) => postgres::connect_writer(url).await?,
         };
         self.conn = conn;
@@ -230,10 +230,20 @@ pub(crate) async fn fetch_in(
     select: &str,
     ids: &[&str],
 ) -> anyhow::Result<Vec<AnyRow>> {
+    fetch_in_then(e, select, ids, "").await
+}
+
+/// [`fetch_in`] with `tail` after the list (an `ORDER BY`, a `FOR UPDATE`).
+pub(crate) async fn fetch_in_then(
+    e: impl AnyExecutor<'_>,
+    select: &str,
+    ids: &[&str],
+    tail: &str,
+) -> anyhow::Result<Vec<AnyRow>> {
     if ids.is_empty() {
         return Ok(Vec::new());
     }
-    let sql = format!("{select} IN {}", sql::values(1, ids.len(), 1));
+    let sql = format!("{select} IN {}{tail}", sql::values(1, ids.len(), 1));
     let mut query = sqlx::query(&sql);
     for id in ids {
         query = query.bind(*id);

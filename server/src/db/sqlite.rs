@@ -17,9 +17,11 @@ pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations/sql
 /// Milliseconds since the Unix epoch on the database's clock.
 pub const NOW_MS: &str = "CAST(unixepoch('subsec') * 1000 AS INTEGER)";
 
-/// Set on every connection: sqlx's `Any` driver takes no SQLite options but the URL's.
-const PRAGMAS: &str = "PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL;
-    PRAGMA foreign_keys = ON; PRAGMA busy_timeout = 10000;";
+/// Set on every connection (sqlx's `Any` driver takes no SQLite options but the URL's).
+const READER_PRAGMAS: &str = "PRAGMA foreign_keys = ON; PRAGMA busy_timeout = 10000;";
+
+/// Set on the write connection besides [`READER_PRAGMAS`].
+const WRITER_PRAGMAS: &str = "PRAGMA journal_mode = WAL; PRAGMA synchronous = FULL;";
 
 fn options(path: &Path, read_only: bool) -> anyhow::Result<AnyConnectOptions> {
     let mode = if read_only { "ro" } else { "rwc" };
@@ -29,18 +31,14 @@ fn options(path: &Path, read_only: bool) -> anyhow::Result<AnyConnectOptions> {
         .disable_statement_logging())
 }
 
-/// A connection to the file with the store's pragmas (creating the file unless `read_only`).
-pub async fn connect(path: &Path, read_only: bool) -> anyhow::Result<AnyConnection> {
-    let mut conn = options(path, read_only)?
+/// The write connection to the file (created when missing), with the store's pragmas.
+pub async fn connect_writer(path: &Path) -> anyhow::Result<AnyConnection> {
+    let mut conn = options(path, false)?
         .connect()
         .await
         .with_context(|| format!("opening {}", path.display()))?;
-    let pragmas = if read_only {
-        "PRAGMA foreign_keys = ON; PRAGMA busy_timeout = 10000;"
-    } else {
-        PRAGMAS
-    };
-    conn.execute(pragmas).await?;
+    conn.execute(READER_PRAGMAS).await?;
+    conn.execute(WRITER_PRAGMAS).await?;
     Ok(conn)
 }
 
@@ -53,7 +51,7 @@ pub(super) async fn open(
     if path.exists() {
         check_is_ours(path).await?;
     }
-    let mut writer = connect(path, false).await?;
+    let mut writer = connect_writer(path).await?;
     MIGRATOR
         .run(&mut writer)
         .await
@@ -81,8 +79,7 @@ pub(super) async fn open(
         .min_connections(1)
         .after_connect(|conn, _| {
             Box::pin(async move {
-                conn.execute("PRAGMA foreign_keys = ON; PRAGMA busy_timeout = 10000;")
-                    .await?;
+                conn.execute(READER_PRAGMAS).await?;
                 Ok(())
             })
         })
@@ -185,7 +182,7 @@ mod tests {
     async fn open_steps_move_to_a_clustered_table_with_their_rows() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("t.sqlite");
-        let mut conn = connect(&path, false).await.unwrap();
+        let mut conn = connect_writer(&path).await.unwrap();
         sqlx::raw_sql(include_str!(
             "../../../migrations/sqlite/20261213000001_init.sql"
         ))

@@ -31,15 +31,8 @@ pub async fn lock_runs(conn: &mut AnyConnection, ids: &[&str]) -> anyhow::Result
     let mut sorted = ids.to_vec();
     sorted.sort_unstable();
     sorted.dedup();
-    let sql = format!(
-        "SELECT id FROM runs WHERE id IN {} ORDER BY id FOR UPDATE",
-        super::sql::values(1, sorted.len(), 1)
-    );
-    let mut query = sqlx::query(&sql);
-    for id in sorted {
-        query = query.bind(id);
-    }
-    query.fetch_all(conn).await?;
+    let select = "SELECT id FROM runs WHERE id";
+    super::fetch_in_then(conn, select, &sorted, " ORDER BY id FOR UPDATE").await?;
     Ok(())
 }
 
