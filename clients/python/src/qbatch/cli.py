@@ -1,0 +1,177 @@
+"""``qbatch``: the operator's commands (runs, tokens, deployment controls, reads).
+
+    qbatch --server URL --admin-token T runs create --task rotate [--set KEY=JSON ...]
+    qbatch runs create --spec spec.json [--name N] [--seed S] [--deployment JSON]
+    qbatch runs list | show RUN | token RUN | pin RUN VERSION | unpin RUN | rollback RUN
+    qbatch runs metrics RUN | versions RUN | events RUN | policies RUN
+
+``--server`` and ``--admin-token`` fall back to ``$QBATCH_SERVER`` and ``$QBATCH_ADMIN_TOKEN``
+(prefer the environment for the token, so it stays out of the process list). Every command
+prints a short human summary, or the server's JSON answer with ``--json``. A refusal prints the
+server's error code and message and exits with status 1; bad arguments exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+from .client import Client
+from .errors import ApiError, QbatchError
+
+
+def _json_value(text: str, what: str) -> Any:
+    try:
+        return json.loads(text)
+    except ValueError as e:
+        raise SystemExit(f"qbatch: {what} is not JSON: {e}") from None
+
+
+def _settings(pairs: List[str]) -> Dict[str, Any]:
+    out: Dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"qbatch: --set expects KEY=JSON, got {pair!r}")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value  # a bare word, e.g. --set rule=q-learning
+    return out
+
+
+def _summary(run: Dict[str, Any]) -> str:
+    trainer = run.get("trainer") or {}
+    return (
+        f"{run.get('id')}  {run.get('name')!s:<16} task {run.get('task')}, {run.get('episodes')} episodes, "
+        f"{run.get('iterations')} iterations, newest v{run.get('policy_version')}, "
+        f"deployed v{run.get('deployed_version')}, trainer {trainer.get('state')}"
+    )
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="qbatch", description="Operate a qbatch server.")
+    p.add_argument("--server", default=os.environ.get("QBATCH_SERVER", "http://127.0.0.1:8080"))
+    p.add_argument("--admin-token", default=None, help="the admin token (default $QBATCH_ADMIN_TOKEN)")
+    p.add_argument("--json", action="store_true", help="print the server's JSON answers")
+    sub = p.add_subparsers(dest="group", required=True)
+    runs = sub.add_parser("runs", help="runs and their deployment").add_subparsers(dest="command", required=True)
+    create = runs.add_parser("create", help="create a run (admin); prints its id and agent token")
+    what = create.add_mutually_exclusive_group(required=True)
+    what.add_argument("--task", help="a built-in task: rotate, dribble or pass")
+    what.add_argument("--spec", type=Path, help="a file holding a full task spec (JSON)")
+    create.add_argument("--name")
+    create.add_argument("--rule", choices=["q-batch", "q-learning"])
+    create.add_argument("--preset", choices=["ensemble", "paper"])
+    create.add_argument("--seed", type=int)
+    create.add_argument("--deployment", help='deployment settings as JSON, e.g. \'{"baseline_share": 0}\'')
+    create.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="override a top-level spec field (with --task)")
+    runs.add_parser("list", help="every run")
+    for name, text in [
+        ("show", "one run's summary"),
+        ("token", "issue a new agent token (admin); the old one stops working"),
+        ("unpin", "remove the pin (admin)"),
+        ("rollback", "make the previous champion the champion again (admin)"),
+        ("metrics", "the learning curve"),
+        ("versions", "every version measured per purpose"),
+        ("events", "the deployment events"),
+        ("policies", "the published versions"),
+    ]:
+        runs.add_parser(name, help=text).add_argument("run")
+    pin = runs.add_parser("pin", help="deploy one version to every agent (admin)")
+    pin.add_argument("run")
+    pin.add_argument("version", type=int)
+    return p
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = parser().parse_args(argv)
+    token = args.admin_token or os.environ.get("QBATCH_ADMIN_TOKEN")
+    try:
+        with Client(args.server, token) as client:
+            answer, text = _dispatch(client, args)
+    except ValueError as e:
+        print(f"qbatch: {e}", file=sys.stderr)
+        return 2
+    except ApiError as e:
+        if args.json:
+            print(json.dumps({"error": e.code, "detail": e.message, "field": e.field, "status": e.status}))
+        print(f"qbatch: the server refused: {e}", file=sys.stderr)
+        if e.denied and not token:
+            print("qbatch: this command needs the admin token: --admin-token or $QBATCH_ADMIN_TOKEN", file=sys.stderr)
+        return 1
+    except QbatchError as e:
+        print(f"qbatch: {e}", file=sys.stderr)
+        return 1
+    print(json.dumps(answer, indent=2) if args.json else text)
+    return 0
+
+
+def _dispatch(client: Client, args: argparse.Namespace) -> "tuple[Any, str]":
+    c = args.command
+    if c == "create":
+        deployment = _json_value(args.deployment, "--deployment") if args.deployment else None
+        if args.spec is not None:
+            if args.set:
+                raise ValueError("--set goes with --task; put the fields in the spec file")
+            try:
+                spec = _json_value(args.spec.read_text(), str(args.spec))
+            except OSError as e:
+                raise ValueError(f"cannot read {args.spec}: {e}") from None
+            answer = client.create_run(spec=spec, name=args.name, seed=args.seed, deployment=deployment)
+        else:
+            answer = client.create_run(
+                args.task, name=args.name, rule=args.rule, preset=args.preset, seed=args.seed,
+                deployment=deployment, **_settings(args.set),
+            )
+        return answer, f"run {answer['id']}\nagent token (shown once): {answer['agent_token']}"
+    if c == "list":
+        runs = client.list_runs()
+        return {"runs": runs}, "\n".join(_summary(r) for r in runs) or "no runs"
+    if c == "show":
+        run = client.get_run(args.run)
+        d = (run.get("deployment") or {}).get("deployment") or {}
+        return run, _summary(run) + (
+            f"\ndeployment: champion {d.get('champion')}, challenger {d.get('challenger')}, "
+            f"pinned {d.get('pinned')}, newest {d.get('newest')}"
+        )
+    if c == "token":
+        t = client.rotate_token(args.run)
+        return {"agent_token": t}, f"agent token (shown once): {t}"
+    if c in ("pin", "unpin", "rollback"):
+        event = client.pin(args.run, args.version) if c == "pin" else getattr(client, c)(args.run)
+        return event, f"{event.get('kind')}: version {event.get('version')}, champion {event.get('champion')}"
+    if c == "metrics":
+        rows = client.metrics(args.run)
+        return {"metrics": rows}, "\n".join(
+            f"iteration {m.get('iteration')}: v{m.get('policy_version')}, {m.get('episodes')} episodes, "
+            f"cost/cycle {m.get('mean_cost_per_cycle')}, success {m.get('success_rate')}"
+            for m in rows
+        ) or "no iterations yet"
+    if c == "versions":
+        rows = client.versions(args.run)
+        return {"versions": rows}, "\n".join(
+            f"v{v.get('version')}: evaluate {(v.get('evaluate') or {}).get('episodes')} episodes "
+            f"{(v.get('evaluate') or {}).get('mean_cost_per_cycle')}/cycle, explore {(v.get('explore') or {}).get('episodes')}"
+            for v in rows
+        )
+    if c == "events":
+        rows = client.deployment_events(args.run)
+        return {"events": rows}, "\n".join(
+            f"{e.get('seq')} {e.get('kind')} v{e.get('version')} by {e.get('actor')}, champion {e.get('champion')}"
+            for e in rows
+        ) or "no deployment events"
+    if c == "policies":
+        rows = client.list_policies(args.run)
+        return {"policies": rows}, "\n".join(
+            f"v{p.get('version')} {p.get('content_hash')} iteration {p.get('iteration')}" for p in rows
+        ) or "no policies yet"
+    raise ValueError(f"unknown command {c}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
