@@ -170,7 +170,6 @@ pub struct Store {
 ///
 /// `max_pages` caps an SQLite file's size (`max_page_count`), to test a full disk.
 pub async fn open(target: impl Into<Target>, max_pages: Option<u64>) -> anyhow::Result<Store> {
-    sqlx::any::install_default_drivers();
     let target = target.into();
     let (writer, readers, version) = match &target {
         Target::Sqlite(path) => sqlite::open(path, max_pages).await?,
@@ -185,6 +184,13 @@ pub async fn open(target: impl Into<Target>, max_pages: Option<u64>) -> anyhow::
         engine: target.engine(),
         version,
     })
+}
+
+/// Connection options for `url` over the `Any` driver. sqlx's drivers are installed first (once
+/// per process), so a connection made from these options works whichever entry point asked.
+fn any_options(url: &str) -> Result<sqlx::any::AnyConnectOptions, sqlx::Error> {
+    sqlx::any::install_default_drivers();
+    url.parse()
 }
 
 /// The version of the first migration of `migrator`: every qbatch database has it applied.

@@ -2,8 +2,6 @@
 //! write connection (an acknowledgement follows a durable commit), row locks where SQLite's one
 //! writer made them unnecessary, and the migrations in `migrations/postgres/`.
 
-use std::str::FromStr;
-
 use anyhow::Context;
 use sqlx::any::{AnyConnectOptions, AnyPoolOptions};
 use sqlx::{AnyConnection, AnyPool};
@@ -32,7 +30,7 @@ pub fn without_password(url: &str) -> String {
 }
 
 fn options(url: &str) -> anyhow::Result<AnyConnectOptions> {
-    Ok(AnyConnectOptions::from_str(url)
+    Ok(super::any_options(url)
         .with_context(|| format!("database URL {}", without_password(url)))?
         .disable_statement_logging())
 }

@@ -26,7 +26,7 @@ const WRITER_PRAGMAS: &str = "PRAGMA journal_mode = WAL; PRAGMA synchronous = FU
 fn options(path: &Path, read_only: bool) -> anyhow::Result<AnyConnectOptions> {
     let mode = if read_only { "ro" } else { "rwc" };
     let url = format!("sqlite://{}?mode={mode}", path.display());
-    Ok(AnyConnectOptions::from_str(&url)
+    Ok(super::any_options(&url)
         .with_context(|| format!("database path {}", path.display()))?
         .disable_statement_logging())
 }
