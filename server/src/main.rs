@@ -109,7 +109,7 @@ async fn serve() -> anyhow::Result<()> {
         settings.instance = instance;
     }
     settings.lease_ttl = std::time::Duration::from_secs(args.lease_seconds);
-    if cfg!(feature = "failpoints") {
+    if server::settings::FAILPOINTS_HONOURED {
         let list = std::env::var("QBATCH_FAILPOINT").unwrap_or_default();
         settings.failpoints =
             server::settings::Failpoints::parse(&list).map_err(anyhow::Error::msg)?;

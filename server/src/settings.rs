@@ -35,12 +35,18 @@ pub struct Settings {
     /// Most pages the database may grow to (SQLite `max_page_count`); `None` for no limit.
     /// Used to test a full disk without filling one.
     pub max_db_pages: Option<u64>,
-    /// Fault injection for the reliability tests; honoured only in builds with the
-    /// `failpoints` feature, ignored otherwise.
+    /// Fault injection for the reliability tests; honoured only where
+    /// [`FAILPOINTS_HONOURED`], ignored otherwise.
     pub failpoints: Failpoints,
 }
 
-/// Faults a test build can inject (feature `failpoints`; `main` reads `QBATCH_FAILPOINT`, a
+/// Whether this build honours [`Failpoints`]: builds with debug assertions (the dev and test
+/// profiles, which every test runs) and builds with the `failpoints` feature; never a default
+/// release build, which is what runs robots. The test binaries therefore share one server build
+/// with the fault tests instead of building a second one.
+pub const FAILPOINTS_HONOURED: bool = cfg!(any(feature = "failpoints", debug_assertions));
+
+/// Faults a test build can inject ([`FAILPOINTS_HONOURED`]; `main` reads `QBATCH_FAILPOINT`, a
 /// comma-separated list of the names below).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Failpoints {
@@ -156,9 +162,9 @@ impl Failpoints {
         Ok(f)
     }
 
-    /// The faults to inject: none unless built with the `failpoints` feature.
+    /// The faults to inject: none unless [`FAILPOINTS_HONOURED`].
     pub fn active(self) -> Self {
-        if cfg!(feature = "failpoints") {
+        if FAILPOINTS_HONOURED {
             self
         } else {
             Self::default()

@@ -7,7 +7,7 @@ use std::time::Duration;
 use serde_json::Value;
 
 use crate::ChildGuard;
-use crate::server::profile;
+use crate::binaries;
 
 /// A real `robot-agent run` process with its own data directory, restartable on the same
 /// outbox. Its logs go to `<dir>/agent-<n>.log`, one per start.
@@ -52,7 +52,7 @@ impl AgentProcess {
         let log = self
             .data_dir
             .with_file_name(format!("{}-{}.log", self.name(), self.starts));
-        let mut cmd = Command::new(profile().join("robot-agent"));
+        let mut cmd = Command::new(binaries().join("robot-agent"));
         cmd.args(&self.args)
             .args(more)
             .env("QBATCH_AGENT_TOKEN", &self.token)

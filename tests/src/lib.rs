@@ -11,11 +11,12 @@ pub mod server;
 
 pub use agent::AgentProcess;
 pub use api::{Answer, Api, Reconciliation, same_content};
-pub use server::{ADMIN, Server, ServerOptions, failpoint_binary, profile};
+pub use server::{ADMIN, Server, ServerOptions};
 
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::OnceLock;
 use std::thread::sleep;
 use std::time::{Duration, Instant};
 
@@ -37,9 +38,40 @@ pub fn profile_dir() -> PathBuf {
         .to_path_buf()
 }
 
-/// Builds the workspace binaries of `packages` into the test's own target directory and
-/// profile (a no-op when they are up to date) and returns that profile directory.
-pub fn build_binaries(packages: &[&str]) -> PathBuf {
+/// The directory holding the workspace binaries the end-to-end tests run (`qbatch-server`,
+/// `robot-agent`, `qbatch-demo`).
+///
+/// `scripts/test` names it in `QBATCH_E2E_BIN_DIR`: its build step built these binaries together
+/// with the test binaries, in one build, so no test builds anything. Without the variable (say
+/// `cargo test -p qbatch-e2e`) they are built here, once per test process, into the test's own
+/// target directory and profile, always as the same package set: a different set would unify
+/// the dependencies' features differently and rebuild them (a no-op when they are up to date).
+pub fn binaries() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| match std::env::var_os(BIN_DIR_VAR) {
+        Some(dir) => {
+            let dir = PathBuf::from(dir);
+            for bin in BINARIES {
+                assert!(
+                    dir.join(bin).is_file(),
+                    "{BIN_DIR_VAR} is {} but holds no {bin}: build the workspace's tests first",
+                    dir.display()
+                );
+            }
+            dir
+        }
+        None => build_binaries(),
+    })
+}
+
+/// The variable naming a directory of prebuilt binaries (see [`binaries`]).
+const BIN_DIR_VAR: &str = "QBATCH_E2E_BIN_DIR";
+
+/// The binaries [`binaries`] provides, and the packages they come from.
+const BINARIES: [&str; 3] = ["qbatch-server", "robot-agent", "qbatch-demo"];
+const PACKAGES: [&str; 3] = ["server", "robot-agent", "qbatch-demo"];
+
+fn build_binaries() -> PathBuf {
     let profile = profile_dir();
     let target = profile.parent().expect("a profile dir has a parent");
     let mut cmd = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
@@ -50,14 +82,17 @@ pub fn build_binaries(packages: &[&str]) -> PathBuf {
     if profile.file_name().is_some_and(|n| n == "release") {
         cmd.arg("--release");
     }
-    for p in packages {
-        cmd.arg("-p").arg(p);
+    for package in PACKAGES {
+        cmd.arg("-p").arg(package);
     }
     let status = cmd
         .current_dir(repo_root())
         .status()
         .expect("cargo can be started");
-    assert!(status.success(), "building {packages:?} failed: {status}");
+    assert!(
+        status.success(),
+        "building the e2e binaries failed: {status}"
+    );
     profile
 }
 

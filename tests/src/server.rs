@@ -1,52 +1,22 @@
-//! The real `qbatch-server` process for the end-to-end tests: built once per test binary
-//! (also with the `failpoints` feature), on a fixed loopback address and database, restartable.
+//! The real `qbatch-server` process for the end-to-end tests, on a fixed loopback address and
+//! database, restartable; with `QBATCH_FAILPOINT` set where a test injects faults (a test build
+//! honours failpoints, see `server::settings::FAILPOINTS_HONOURED`).
 
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
-use std::sync::OnceLock;
 use std::time::Duration;
 
 use crate::api::Api;
-use crate::{ChildGuard, build_binaries, free_port, repo_root, wait_ready};
+use crate::{ChildGuard, binaries, free_port, wait_ready};
 
 /// The admin token every test server runs with.
 pub const ADMIN: &str = "qbatch_admin_e2e_0f3c9a7d";
 
-/// The profile directory holding the normal server and `robot-agent` binaries (built once
-/// per test binary). Always the same package set: building `server` alone would unify its
-/// dependencies' features differently and rebuild it each time the set changes.
-pub fn profile() -> &'static Path {
-    static PROFILE: OnceLock<PathBuf> = OnceLock::new();
-    PROFILE.get_or_init(|| build_binaries(&["server", "robot-agent"]))
-}
-
-/// The server binary built with `--features failpoints`, in its own target directory below the
-/// test's, so the normal binary is never replaced by a faulty one.
-pub fn failpoint_binary() -> &'static Path {
-    static BIN: OnceLock<PathBuf> = OnceLock::new();
-    BIN.get_or_init(|| {
-        let profile = profile();
-        let target = profile
-            .parent()
-            .expect("a profile dir has a parent")
-            .join("failpoints");
-        let status = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
-            .args(["build", "-p", "server", "--bin", "qbatch-server"])
-            .args(["--features", "failpoints", "--target-dir"])
-            .arg(&target)
-            .current_dir(repo_root())
-            .status()
-            .expect("cargo can be started");
-        assert!(status.success(), "building the failpoints server failed");
-        target.join("debug").join("qbatch-server")
-    })
-}
-
 /// How to start a server.
 #[derive(Clone, Debug, Default)]
 pub struct ServerOptions {
-    /// The failpoint build with `QBATCH_FAILPOINT` set to this value.
+    /// `QBATCH_FAILPOINT` set to this value.
     pub failpoint: Option<String>,
     /// Extra command-line arguments.
     pub args: Vec<String>,
@@ -80,10 +50,7 @@ impl Server {
     }
 
     fn start_at(options: ServerOptions, db: Option<PathBuf>) -> Self {
-        let bin = match &options.failpoint {
-            Some(_) => failpoint_binary().to_path_buf(),
-            None => profile().join("qbatch-server"),
-        };
+        let bin = binaries().join("qbatch-server");
         let dir = tempfile::tempdir().expect("a temporary directory");
         let mut s = Self {
             bin,

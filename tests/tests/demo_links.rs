@@ -13,7 +13,7 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use qbatch_e2e::{ChildGuard, build_binaries, profile_dir, repo_root};
+use qbatch_e2e::{ChildGuard, binaries, profile_dir, repo_root};
 use serde_json::{Value, json};
 
 const TASKS: [&str; 3] = ["rotate", "dribble", "pass"];
@@ -55,7 +55,7 @@ fn every_url_the_demo_prints_opens_its_page_in_a_browser() {
         "the browser test needs Chromium at {} and the npm packages of tests/browser: run scripts/test, which installs them",
         chromium.display()
     );
-    let profile = build_binaries(&["qbatch-demo"]);
+    let bins = binaries();
     let data = tempfile::tempdir().expect("a temporary directory");
     let artifacts = profile_dir()
         .parent()
@@ -65,7 +65,7 @@ fn every_url_the_demo_prints_opens_its_page_in_a_browser() {
     let demo_log = artifacts.join("printed-links-demo.log");
     let mut demo = ChildGuard::spawn(
         "qbatch-demo",
-        Command::new(profile.join("qbatch-demo"))
+        Command::new(bins.join("qbatch-demo"))
             .current_dir(data.path())
             .args([
                 "--bind",

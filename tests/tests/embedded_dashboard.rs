@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use qbatch_e2e::{ChildGuard, build_binaries, repo_root};
+use qbatch_e2e::{ChildGuard, binaries, repo_root};
 use reqwest::header::{self, HeaderMap};
 
 /// The files of `web/` the binary embeds (everything but the docs and the vendored licence).
@@ -83,10 +83,10 @@ fn wait_for_address(log: &Path, server: &mut ChildGuard) -> String {
 
 #[tokio::test]
 async fn a_copied_binary_serves_the_embedded_dashboard_with_its_headers() {
-    let profile = build_binaries(&["server"]);
+    let bins = binaries();
     let home = tempfile::tempdir().expect("a temporary directory");
     let binary: PathBuf = home.path().join("qbatch-server");
-    std::fs::copy(profile.join("qbatch-server"), &binary).expect("the binary can be copied");
+    std::fs::copy(bins.join("qbatch-server"), &binary).expect("the binary can be copied");
     let log = home.path().join("server.log");
     let mut server = ChildGuard::spawn(
         "qbatch-server (copied)",

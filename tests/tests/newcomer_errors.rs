@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, ExitStatus};
 use std::time::{Duration, Instant};
 
-use qbatch_e2e::{ChildGuard, build_binaries, wait_ready};
+use qbatch_e2e::{ChildGuard, binaries, wait_ready};
 
 const ADMIN: &str = "qbatch_admin_newcomer_errors";
 
@@ -61,8 +61,8 @@ fn assert_one_line(what: &str, status: ExitStatus, stderr: &str, needles: &[&str
     );
 }
 
-fn server(profile: &Path, db: &Path, bind: &str) -> Command {
-    let mut cmd = Command::new(profile.join("qbatch-server"));
+fn server(bins: &Path, db: &Path, bind: &str) -> Command {
+    let mut cmd = Command::new(bins.join("qbatch-server"));
     cmd.arg("--db")
         .arg(db)
         .args(["--bind", bind, "--admin-token", ADMIN]);
@@ -71,13 +71,13 @@ fn server(profile: &Path, db: &Path, bind: &str) -> Command {
 
 #[test]
 fn a_port_in_use_is_refused_with_the_bind_flag_to_use() {
-    let profile = build_binaries(&["server", "qbatch-demo"]);
+    let bins = binaries();
     let dir = tempfile::tempdir().unwrap();
     let taken = TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = taken.local_addr().unwrap().to_string();
     let (status, stderr) = run_to_exit(
         "qbatch-server",
-        &mut server(&profile, &dir.path().join("a.sqlite"), &addr),
+        &mut server(bins, &dir.path().join("a.sqlite"), &addr),
         dir.path(),
     );
     assert_one_line(
@@ -91,7 +91,7 @@ fn a_port_in_use_is_refused_with_the_bind_flag_to_use() {
             "--bind 127.0.0.1:0",
         ],
     );
-    let mut demo = Command::new(profile.join("qbatch-demo"));
+    let mut demo = Command::new(bins.join("qbatch-demo"));
     demo.arg("--db")
         .arg(dir.path().join("demo.sqlite"))
         .arg("--agents-dir")
@@ -113,7 +113,7 @@ fn a_port_in_use_is_refused_with_the_bind_flag_to_use() {
 
 #[test]
 fn files_that_are_not_a_qbatch_database_are_refused_and_left_alone() {
-    let profile = build_binaries(&["server"]);
+    let bins = binaries();
     let dir = tempfile::tempdir().unwrap();
 
     let text: PathBuf = dir.path().join("notes.sqlite");
@@ -121,7 +121,7 @@ fn files_that_are_not_a_qbatch_database_are_refused_and_left_alone() {
     std::fs::write(&text, &bytes).unwrap();
     let (status, stderr) = run_to_exit(
         "server-text",
-        &mut server(&profile, &text, "127.0.0.1:0"),
+        &mut server(bins, &text, "127.0.0.1:0"),
         dir.path(),
     );
     assert_one_line(
@@ -159,7 +159,7 @@ fn files_that_are_not_a_qbatch_database_are_refused_and_left_alone() {
     let before = std::fs::read(&other).unwrap();
     let (status, stderr) = run_to_exit(
         "server-other",
-        &mut server(&profile, &other, "127.0.0.1:0"),
+        &mut server(bins, &other, "127.0.0.1:0"),
         dir.path(),
     );
     assert_one_line(
@@ -180,13 +180,13 @@ fn files_that_are_not_a_qbatch_database_are_refused_and_left_alone() {
 
 #[test]
 fn a_database_from_a_newer_qbatch_is_refused() {
-    let profile = build_binaries(&["server"]);
+    let bins = binaries();
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("newer.sqlite");
     // A real qbatch database, made by the server, then given a migration this build lacks.
     let port = qbatch_e2e::free_port();
     let addr = format!("127.0.0.1:{port}");
-    let mut first = ChildGuard::spawn("qbatch-server", &mut server(&profile, &db, &addr), None);
+    let mut first = ChildGuard::spawn("qbatch-server", &mut server(bins, &db, &addr), None);
     wait_ready(addr.parse().unwrap(), Duration::from_secs(60));
     first.terminate();
     assert!(
@@ -212,7 +212,7 @@ fn a_database_from_a_newer_qbatch_is_refused() {
     });
     let (status, stderr) = run_to_exit(
         "server-newer",
-        &mut server(&profile, &db, "127.0.0.1:0"),
+        &mut server(bins, &db, "127.0.0.1:0"),
         dir.path(),
     );
     assert_one_line(
@@ -229,7 +229,7 @@ fn a_database_from_a_newer_qbatch_is_refused() {
 
 #[test]
 fn an_agent_data_directory_that_cannot_be_used_is_refused_with_the_flag() {
-    let profile = build_binaries(&["robot-agent"]);
+    let bins = binaries();
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("a-file");
     std::fs::write(&file, "not a directory").unwrap();
@@ -237,7 +237,7 @@ fn an_agent_data_directory_that_cannot_be_used_is_refused_with_the_flag() {
         ("a file", file.clone()),
         ("below a file", file.join("agent-1")),
     ] {
-        let mut agent = Command::new(profile.join("robot-agent"));
+        let mut agent = Command::new(bins.join("robot-agent"));
         agent
             .args([
                 "run",
@@ -268,7 +268,7 @@ fn an_agent_data_directory_that_cannot_be_used_is_refused_with_the_flag() {
     use std::os::unix::fs::PermissionsExt;
     std::fs::set_permissions(&locked, std::fs::Permissions::from_mode(0o555)).unwrap();
     if std::fs::write(locked.join("probe"), "").is_err() {
-        let mut agent = Command::new(profile.join("robot-agent"));
+        let mut agent = Command::new(bins.join("robot-agent"));
         agent
             .args([
                 "run",

@@ -1,4 +1,4 @@
-//! The trainer's injected faults (test builds with the `failpoints` feature, see
+//! The trainer's injected faults (test builds, see [`crate::settings::FAILPOINTS_HONOURED`], and
 //! [`Failpoints`]), behind one hook: the trainer asks it for the next fit's fault and waits on
 //! it before a publish; nothing else in the trainer knows about faults.
 

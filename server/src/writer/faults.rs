@@ -1,4 +1,4 @@
-//! The writer's injected faults (test builds with the `failpoints` feature, from
+//! The writer's injected faults (test builds, see [`crate::settings::FAILPOINTS_HONOURED`], from
 //! [`crate::settings::Failpoints`]), each behind one hook of the task loop.
 //!
 //! Typed and per writer rather than the `fail` crate's process-global registry: in-process

@@ -1,4 +1,4 @@
-//! Injected faults (built with `--features failpoints`).
+//! Injected faults (in builds that honour them: `server::settings::FAILPOINTS_HONOURED`).
 
 use std::time::{Duration, Instant};
 

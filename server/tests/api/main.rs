@@ -8,7 +8,7 @@ pub const ENGINE: server::db::Engine = server::db::Engine::Sqlite;
 mod deployment;
 mod episodes;
 mod events;
-#[cfg(feature = "failpoints")]
+#[cfg(any(feature = "failpoints", debug_assertions))]
 mod faults;
 mod health;
 mod helpers;

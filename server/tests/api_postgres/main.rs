@@ -12,7 +12,7 @@ mod deployment;
 mod episodes;
 #[path = "../api/events.rs"]
 mod events;
-#[cfg(feature = "failpoints")]
+#[cfg(any(feature = "failpoints", debug_assertions))]
 #[path = "../api/faults.rs"]
 mod faults;
 #[path = "../api/health.rs"]
