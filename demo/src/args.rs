@@ -53,6 +53,10 @@ pub struct DemoArgs {
     /// Writes the deployment measurement of every run here as JSON at the end.
     #[arg(long, value_name = "FILE")]
     pub report_json: Option<PathBuf>,
+    /// How log lines are written: `text` (coloured only on a terminal) or `json` (one object
+    /// per line).
+    #[arg(long, value_enum, env = "QBATCH_LOG_FORMAT", default_value = "text")]
+    pub log_format: qbatch_logs::LogFormat,
 }
 
 /// `champion` or `newest`.

@@ -15,13 +15,11 @@ fn main() -> ExitCode {
 }
 
 async fn demo() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "warn,qbatch_demo=info".into()),
-        )
-        .init();
     let args = qbatch_demo::DemoArgs::parse();
+    qbatch_logs::init(
+        args.log_format,
+        qbatch_logs::Stream::Stderr,
+        "warn,qbatch_demo=info",
+    );
     qbatch_demo::run(args, server::shutdown_signal()).await
 }

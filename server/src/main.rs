@@ -56,6 +56,10 @@ struct Args {
     /// Cap the database at this many pages (SQLite max_page_count), e.g. to test a full disk.
     #[arg(long, env = "QBATCH_MAX_DB_PAGES")]
     max_db_pages: Option<u64>,
+    /// How log lines are written: `text` (coloured only on a terminal) or `json` (one object
+    /// per line).
+    #[arg(long, value_enum, env = "QBATCH_LOG_FORMAT", default_value = "text")]
+    log_format: qbatch_logs::LogFormat,
 }
 
 fn main() -> ExitCode {
@@ -69,13 +73,12 @@ fn main() -> ExitCode {
 }
 
 async fn serve() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,sqlx=warn,tower_http=info".into()),
-        )
-        .init();
     let args = Args::parse();
+    qbatch_logs::init(
+        args.log_format,
+        qbatch_logs::Stream::Stdout,
+        "info,sqlx=warn,tower_http=info",
+    );
     let admin_token = match args.admin_token {
         Some(t) if !t.trim().is_empty() => t,
         _ => {

@@ -74,6 +74,10 @@ pub struct RunArgs {
     /// version is published.
     #[arg(long)]
     pub version: Option<u64>,
+    /// How log lines are written: `text` (coloured only on a terminal) or `json` (one object
+    /// per line).
+    #[arg(long, value_enum, env = "QBATCH_LOG_FORMAT", default_value = "text")]
+    pub log_format: qbatch_logs::LogFormat,
 }
 
 impl RunArgs {
@@ -97,6 +101,7 @@ impl RunArgs {
             drain_timeout: 30.0,
             seed: None,
             version: None,
+            log_format: qbatch_logs::LogFormat::Text,
         }
     }
 

@@ -511,12 +511,7 @@ async fn wait(
 
 /// The command line's entry: a runtime, Ctrl-C / SIGTERM for a clean stop, the agent.
 pub fn run_blocking(args: RunArgs) -> anyhow::Result<()> {
-    let _ = tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .try_init();
+    qbatch_logs::init(args.log_format, qbatch_logs::Stream::Stderr, "info");
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
