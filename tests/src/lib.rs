@@ -51,7 +51,7 @@ pub fn binaries() -> &'static Path {
     DIR.get_or_init(|| match std::env::var_os(BIN_DIR_VAR) {
         Some(dir) => {
             let dir = PathBuf::from(dir);
-            for bin in BINARIES {
+            for (_, bin) in BINARIES {
                 assert!(
                     dir.join(bin).is_file(),
                     "{BIN_DIR_VAR} is {} but holds no {bin}: build the workspace's tests first",
@@ -67,9 +67,12 @@ pub fn binaries() -> &'static Path {
 /// The variable naming a directory of prebuilt binaries (see [`binaries`]).
 const BIN_DIR_VAR: &str = "QBATCH_E2E_BIN_DIR";
 
-/// The binaries [`binaries`] provides, and the packages they come from.
-const BINARIES: [&str; 3] = ["qbatch-server", "robot-agent", "qbatch-demo"];
-const PACKAGES: [&str; 3] = ["server", "robot-agent", "qbatch-demo"];
+/// The binaries [`binaries`] provides, each with the package it comes from.
+const BINARIES: [(&str, &str); 3] = [
+    ("server", "qbatch-server"),
+    ("robot-agent", "robot-agent"),
+    ("qbatch-demo", "qbatch-demo"),
+];
 
 fn build_binaries() -> PathBuf {
     let profile = profile_dir();
@@ -82,7 +85,7 @@ fn build_binaries() -> PathBuf {
     if profile.file_name().is_some_and(|n| n == "release") {
         cmd.arg("--release");
     }
-    for package in PACKAGES {
+    for (package, _) in BINARIES {
         cmd.arg("-p").arg(package);
     }
     let status = cmd
