@@ -1,12 +1,16 @@
-//! The built-in task specs (the paper's section 4), as data the server can offer as presets.
+//! The built-in task specs, as data the server can offer as presets: the paper's three tasks
+//! (section 4) and two classic control benchmarks, cart-pole and acrobot, as Gymnasium
+//! defines them ([`TaskName`]).
 //!
-//! The dynamics of these tasks (simulation, observation, cost) live in the robot agent; here
-//! is only what the learner needs. Where the paper is silent (bounds, exploration, output
-//! unit), the choice is documented in `docs/tasks.md` and `docs/algorithms.md`.
+//! The dynamics of these tasks (simulation, observation, cost) live in the simulator
+//! (`qbatch-sim`); here is only what the learner needs. Where the paper is silent (bounds,
+//! exploration, output unit), the choice is documented in `docs/tasks.md` and
+//! `docs/algorithms.md`.
 //!
-//! Each task is offered under two [`Regime`]s: the paper's ([`rotate`], [`dribble`], [`pass`]
-//! as written here) and the project's default, which changes only how the Q-function is
-//! learned (`docs/algorithms.md`, "Training regimes"). [`by_name`] gives the default.
+//! Each task is offered under two [`Regime`]s: the paper's ([`rotate`], [`dribble`], [`pass`],
+//! [`cartpole`], [`acrobot`] as written here) and the project's default, which changes only how
+//! the Q-function is learned (`docs/algorithms.md`, "Training regimes"). [`by_name`] gives the
+//! default.
 
 use std::f32::consts::PI;
 
@@ -17,8 +21,84 @@ use crate::rprop::RpropConfig;
 use crate::spec::{Bounds, EnsembleFit, Exploration, FitStart, Hint, NetworkSpec, TaskSpec};
 use crate::targets::UpdateRule;
 
-/// Names of the built-in tasks.
-pub const NAMES: [&str; 3] = ["rotate", "dribble", "pass"];
+/// A built-in task: the paper's three and the two classic control benchmarks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TaskName {
+    /// Rotate to a point (paper section 4.1).
+    Rotate,
+    /// Dribble the ball (section 4.2).
+    Dribble,
+    /// Receive a pass (section 4.3).
+    Pass,
+    /// Balance a pole on a cart (Gymnasium's CartPole-v1).
+    CartPole,
+    /// Swing the acrobot's tip up (Gymnasium's Acrobot-v1).
+    Acrobot,
+}
+
+impl TaskName {
+    /// Every built-in task, the paper's first.
+    pub const ALL: [TaskName; 5] = [
+        TaskName::Rotate,
+        TaskName::Dribble,
+        TaskName::Pass,
+        TaskName::CartPole,
+        TaskName::Acrobot,
+    ];
+
+    /// The task's name, as on the command line and in the API (`cartpole`, ...).
+    pub const fn name(self) -> &'static str {
+        match self {
+            TaskName::Rotate => "rotate",
+            TaskName::Dribble => "dribble",
+            TaskName::Pass => "pass",
+            TaskName::CartPole => "cartpole",
+            TaskName::Acrobot => "acrobot",
+        }
+    }
+
+    /// The task of this name.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|t| t.name() == name)
+    }
+
+    /// The task's spec in the paper's regime (for the classic tasks: the same learner settings).
+    pub fn paper_spec(self) -> TaskSpec {
+        match self {
+            TaskName::Rotate => rotate(),
+            TaskName::Dribble => dribble(),
+            TaskName::Pass => pass(),
+            TaskName::CartPole => cartpole(),
+            TaskName::Acrobot => acrobot(),
+        }
+    }
+}
+
+impl std::fmt::Display for TaskName {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for TaskName {
+    type Err = String;
+
+    fn from_str(name: &str) -> Result<Self, String> {
+        Self::from_name(name)
+            .ok_or_else(|| format!("unknown task {name:?}; known: {}", NAMES.join(", ")))
+    }
+}
+
+/// Names of the built-in tasks, in [`TaskName::ALL`]'s order.
+pub const NAMES: [&str; TaskName::ALL.len()] = {
+    let mut names = [""; TaskName::ALL.len()];
+    let mut i = 0;
+    while i < names.len() {
+        names[i] = TaskName::ALL[i].name();
+        i += 1;
+    }
+    names
+};
 
 /// How a built-in task is learned.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -78,13 +158,7 @@ pub fn by_name(name: &str) -> Option<TaskSpec> {
 
 /// The built-in spec with this name, under `regime`.
 pub fn in_regime(name: &str, regime: Regime) -> Option<TaskSpec> {
-    let paper = match name {
-        "rotate" => rotate(),
-        "dribble" => dribble(),
-        "pass" => pass(),
-        _ => return None,
-    };
-    Some(regime.apply(paper))
+    TaskName::from_name(name).map(|task| regime.apply(task.paper_spec()))
 }
 
 /// Every built-in spec under `regime`.
@@ -220,5 +294,106 @@ pub fn pass() -> TaskSpec {
         max_steps: 100,
         rprop: RpropConfig::default(),
         decision_cycles: 8,
+    }
+}
+
+/// Balance a pole on a cart (Gymnasium's CartPole-v1, `docs/tasks.md`): state ⟨x, ẋ, θ, θ̇⟩,
+/// actions a push of −10 or +10 N, 5-20-20-1, γ = 0.95 (NFQ's for the pole), 500 steps.
+///
+/// Costs: 1 and terminal when the pole falls or the cart leaves the track, else up to 0.01 a
+/// step outside the target region (pole upright, cart centred), so the longest episode's
+/// discounted step costs (0.01/(1 − γ) = 0.2) stay below a failure. The hint: the upright pole
+/// on the centred cart at rest costs nothing.
+pub fn cartpole() -> TaskSpec {
+    classic(
+        "cartpole",
+        vec![
+            Bounds::new(-2.4, 2.4),
+            Bounds::new(-3.0, 3.0),
+            Bounds::new(-0.21, 0.21),
+            Bounds::new(-3.5, 3.5),
+        ],
+        vec![vec![-10.0], vec![10.0]],
+        0.95,
+        vec![0.0; 4],
+    )
+}
+
+/// Swing the acrobot's tip up (Gymnasium's Acrobot-v1, `docs/tasks.md`): state
+/// ⟨cos θ1, sin θ1, cos θ2, sin θ2, θ̇1, θ̇2⟩, actions a torque of −1, 0 or +1 N·m,
+/// 7-20-20-1, γ = 0.99, at most 500 steps.
+///
+/// Costs: 0.01 a step until the tip is above the goal height, where the episode ends (0); with
+/// γ = 0.99 a state n steps from the goal is worth 1 − 0.99ⁿ, inside the sigmoid's range even
+/// from 500 steps away. The hint: the links upright at rest cost nothing.
+pub fn acrobot() -> TaskSpec {
+    classic(
+        "acrobot",
+        vec![
+            Bounds::new(-1.0, 1.0),
+            Bounds::new(-1.0, 1.0),
+            Bounds::new(-1.0, 1.0),
+            Bounds::new(-1.0, 1.0),
+            Bounds::new(-4.0 * PI, 4.0 * PI),
+            Bounds::new(-9.0 * PI, 9.0 * PI),
+        ],
+        vec![vec![-1.0], vec![0.0], vec![1.0]],
+        0.99,
+        vec![-1.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+    )
+}
+
+/// A classic benchmark's spec with the paper's learner settings (20-20 networks with a sigmoid
+/// output, Q-Batch, 10 episodes then 10 loops of 300 epochs, ε = 0.1, a decision every step),
+/// the goal state `hint` costing nothing, 500 steps (Gymnasium's limit).
+fn classic(
+    name: &str,
+    state_bounds: Vec<Bounds>,
+    actions: Vec<Vec<f32>>,
+    gamma: f32,
+    hint: Vec<f32>,
+) -> TaskSpec {
+    TaskSpec {
+        name: name.into(),
+        state_bounds,
+        actions,
+        network: network(20),
+        gamma,
+        rule: UpdateRule::QBatch,
+        loops: 10,
+        epochs: 300,
+        episodes_per_phase: 10,
+        hints: vec![Hint {
+            state: hint,
+            repeat: 100,
+        }],
+        exploration: Exploration::epsilon_greedy(0.1),
+        fit_start: FitStart::Fresh,
+        target_range: Some(SIGMOID_TARGETS),
+        max_steps: 500,
+        rprop: RpropConfig::default(),
+        decision_cycles: 1,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_task_name_reads_back_and_has_a_valid_spec_of_that_name() {
+        for task in TaskName::ALL {
+            assert_eq!(TaskName::from_name(task.name()), Some(task));
+            assert_eq!(task.name().parse::<TaskName>(), Ok(task));
+            for regime in Regime::ALL {
+                let spec = in_regime(task.name(), regime).expect("a preset");
+                assert_eq!(spec.name, task.name());
+                spec.validate().unwrap();
+            }
+        }
+        assert_eq!(NAMES, ["rotate", "dribble", "pass", "cartpole", "acrobot"]);
+        let e = "kick".parse::<TaskName>().unwrap_err();
+        assert!(e.contains("cartpole, acrobot"), "{e}");
+        assert!(by_name("CartPole-v1").is_none());
     }
 }

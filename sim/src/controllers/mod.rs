@@ -7,11 +7,16 @@
 //!   pass task).
 //! - [`dribble`]: turn-while-dribbling that slows down for large turns.
 //! - [`pass`]: the pass receiver that moves onto the ball's path and backs off on contact.
+//! - [`cartpole`]: bang-bang linear state feedback; [`acrobot`]: energy pumping.
 
+pub mod acrobot;
+pub mod cartpole;
 pub mod dribble;
 pub mod pass;
 pub mod rotate;
 
+pub use acrobot::EnergyPump;
+pub use cartpole::PoleFeedback;
 pub use dribble::Dribbler;
 pub use pass::Receiver;
 pub use rotate::RotationPd;

@@ -1,13 +1,17 @@
-//! The learning tasks on the simulated robot: observation (with the symmetry trick), cost,
-//! start distribution, action mapping and the task's hand-coded baseline.
+//! The learning tasks: observation (with the symmetry trick on the robot), cost, start
+//! distribution, action mapping and the task's hand-coded baseline.
 //!
 //! Layout:
 //! - [`rotate`]: rotate to a point (paper section 4.1).
 //! - [`dribble`]: dribble the ball into a new direction (section 4.2).
 //! - [`pass`]: receive a pass (section 4.3).
+//! - [`cartpole`], [`acrobot`]: the classic control benchmarks, as Gymnasium's CartPole-v1 and
+//!   Acrobot-v1.
 //! - [`cost`]: the smooth cost of Eq. 9; [`runner`]: whole episodes and their summaries.
 //! - [`quantised`]: a task's hand-coded controller through the task's own action set.
 
+pub mod acrobot;
+pub mod cartpole;
 pub mod cost;
 pub mod dribble;
 pub mod pass;
@@ -16,10 +20,12 @@ pub mod rotate;
 pub mod runner;
 
 use qbatch_core::TaskSpec;
+use qbatch_core::presets::{self, TaskName};
 use serde::Serialize;
 
 /// A velocity set-point in the robot frame: `vx` sideways (m/s), `vy` forward (m/s), `omega`
-/// counter-clockwise (rad/s).
+/// counter-clockwise (rad/s). The classic tasks have one actuator each and carry its command
+/// in one field: the cart-pole's force (N) in `vx`, the acrobot's torque (N·m) in `omega`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct Control {
     /// Sideways velocity set-point, m/s (+x to the robot's right).
@@ -74,7 +80,8 @@ pub struct TracePoint {
     pub error: f32,
 }
 
-/// A learning task on the simulated robot, one 33 ms control cycle per [`Task::step`].
+/// A learning task, one control cycle per [`Task::step`] (33 ms on the simulated robot; the
+/// classic tasks' own step, 0.02 s for the cart-pole and 0.2 s for the acrobot).
 pub trait Task: Send {
     /// The task spec the learner uses (a core preset).
     fn spec(&self) -> &TaskSpec;
@@ -104,17 +111,23 @@ pub trait Task: Send {
     fn trace_point(&self) -> TracePoint;
 }
 
-/// The names of the tasks this agent can simulate.
-pub const TASK_NAMES: [&str; 3] = ["rotate", "dribble", "pass"];
+/// The names of the tasks this agent can simulate: every built-in task.
+pub const TASK_NAMES: [&str; presets::NAMES.len()] = presets::NAMES;
+
+/// The simulated task.
+pub fn of(task: TaskName) -> Box<dyn Task> {
+    match task {
+        TaskName::Rotate => Box::new(rotate::Rotate::new()),
+        TaskName::Dribble => Box::new(dribble::Dribble::new()),
+        TaskName::Pass => Box::new(pass::Pass::new()),
+        TaskName::CartPole => Box::new(cartpole::CartPole::new()),
+        TaskName::Acrobot => Box::new(acrobot::Acrobot::new()),
+    }
+}
 
 /// The simulated task with this name.
 pub fn by_name(name: &str) -> Option<Box<dyn Task>> {
-    match name {
-        "rotate" => Some(Box::new(rotate::Rotate::new())),
-        "dribble" => Some(Box::new(dribble::Dribble::new())),
-        "pass" => Some(Box::new(pass::Pass::new())),
-        _ => None,
-    }
+    TaskName::from_name(name).map(of)
 }
 
 /// The task with this name as an evaluation runs it: its own starts, or with `turn_180`
