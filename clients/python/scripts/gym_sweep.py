@@ -18,7 +18,8 @@ printed):
     gym_sweep.py CartPole-v1 --seeds 1-5 --phases 30 --level 195 --out docs/results/gym
     gym_sweep.py Acrobot-v1 --seeds 11-15 --level -100 -- --terminal-cost 0 --reward-range=-1:0
 
-Arguments after ``--`` go to ``qbatch-gym``. ``--jobs`` runs that many seeds at once;
+Arguments after ``--`` go to ``qbatch-gym`` (a value that starts with ``-`` takes the ``=``
+form: ``--reward-range=-1:0``). ``--jobs`` runs that many seeds at once;
 ``--reuse`` takes a seed's phases from its CSV in ``--out`` when it holds all of them (a cut
 sweep resumes; a summary is redrawn without running anything).
 """
@@ -185,7 +186,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     p.add_argument("--jobs", type=int, default=1, help="seeds run at once (default 1)")
     p.add_argument("--out", type=Path, default=REPO / "docs" / "results" / "gym")
     p.add_argument("--reuse", action="store_true", help="take a seed's phases from its CSV in --out when it has all of them")
-    p.add_argument("--tag", default="", help="appended to the summary's file name, e.g. -confirm")
+    p.add_argument("--tag", default="", help="appended to the summary's file name, e.g. --tag=-confirm")
     p.add_argument("--server-bin", type=Path, default=Path(os.environ.get("QBATCH_SERVER_BIN", REPO / "target" / "debug" / "qbatch-server")))
     args = p.parse_args(raw)
     args.gym_args = gym_args
