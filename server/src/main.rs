@@ -1,4 +1,5 @@
-//! `qbatch-server`: the training server's command line (serves by default).
+//! `qbatch-server`: the training server's command line (serves by default; `runs ...` is the
+//! operator's client of a running server, `qbatch_operator`).
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -7,9 +8,25 @@ use std::process::ExitCode;
 use clap::Parser;
 use server::{Application, Settings};
 
-/// The qbatch training server: runs, episode ingestion, the background trainer and the dashboard.
+/// The qbatch training server: runs, episode ingestion, the background trainer and the
+/// dashboard. With no command it serves; `runs` creates and steers runs on a running server.
 #[derive(Debug, Parser)]
-#[command(version, about)]
+#[command(version, about, args_conflicts_with_subcommands = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    serve: Args,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum Command {
+    /// Create runs and steer their deployment on a running server, over its HTTP API.
+    Runs(qbatch_operator::Runs),
+}
+
+/// The flags of serving.
+#[derive(Debug, clap::Args)]
 struct Args {
     /// The database: an SQLite file (created when missing; `sqlite://FILE` also works) or a
     /// PostgreSQL URL (`postgres://USER@HOST:PORT/DB`), which several instances can share.
@@ -63,17 +80,26 @@ struct Args {
 }
 
 fn main() -> ExitCode {
+    let cli = Cli::parse();
     let result = tokio::runtime::Runtime::new()
         .map_err(anyhow::Error::from)
-        .and_then(|runtime| runtime.block_on(serve()));
+        .and_then(|runtime| {
+            runtime.block_on(async {
+                match cli.command {
+                    Some(Command::Runs(runs)) => {
+                        qbatch_operator::run(runs, &mut std::io::stdout()).await
+                    }
+                    None => serve(cli.serve).await,
+                }
+            })
+        });
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => server::cli::fail("qbatch-server", &e),
     }
 }
 
-async fn serve() -> anyhow::Result<()> {
-    let args = Args::parse();
+async fn serve(args: Args) -> anyhow::Result<()> {
     qbatch_logs::init(
         args.log_format,
         qbatch_logs::Stream::Stdout,
