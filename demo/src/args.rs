@@ -15,6 +15,13 @@ pub struct DemoArgs {
     /// The address the server listens on (port 0: any free port).
     #[arg(long, env = "QBATCH_BIND", default_value = "127.0.0.1:8080")]
     pub bind: SocketAddr,
+    /// HTTPS for the server (its certificate must name the --bind address).
+    #[command(flatten)]
+    pub tls: server::tls::TlsFlags,
+    /// CA certificates (PEM) the agents and the demo trust for the server's certificate,
+    /// besides the platform's roots.
+    #[arg(long, env = "QBATCH_CA_CERT", value_name = "FILE")]
+    pub ca_cert: Option<PathBuf>,
     /// The tasks to learn, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "rotate,dribble,pass")]
     pub tasks: Vec<String>,

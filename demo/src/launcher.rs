@@ -30,16 +30,19 @@ pub async fn run(
     let admin_token = server::auth::generate("qbatch_admin_");
     let mut settings = Settings::for_database(&args.db);
     settings.bind = args.bind;
+    settings.tls = args.tls.files()?;
     settings.admin_token = admin_token.clone();
     settings.fit_threads = args.fit_threads.into();
     settings.max_concurrent_fits = args.max_concurrent_fits.into();
     // Its errors name the address or database and say what to do.
     let app = Application::build(settings).await?;
-    let base = format!("http://{}", app.local_addr());
+    let base = app.base_url();
     let server_stop = CancellationToken::new();
     let server_task = tokio::spawn(app.run_until(server_stop.clone().cancelled_owned()));
 
-    let http = reqwest::Client::new();
+    let http = robot_agent::agent::http::http_client(&robot_agent::agent::tls::client_config(
+        args.ca_cert.as_deref(),
+    )?)?;
     let overrides = args.override_map();
     let mut runs: Vec<CreatedRun> = Vec::new();
     for (i, task) in args.tasks.iter().enumerate() {
@@ -85,6 +88,7 @@ pub async fn run(
             let stats = dir.join("stats.json");
             let mut agent = RunArgs::for_run(&base, &r.id, &r.agent_token, dir);
             agent.stats = Some(stats);
+            agent.ca_cert = args.ca_cert.clone();
             agent.name = Some(format!("{}-{k}", r.task));
             agent.realtime = args.realtime;
             agent.episodes_per_version = Some(per_version);

@@ -22,6 +22,7 @@
 //! - [`relay`]: the same events between the instances of one PostgreSQL database.
 //! - [`telemetry`]: the Prometheus metrics; [`readiness`]: whether this instance can commit;
 //!   [`startup`]: what the server answers while its store opens.
+//! - [`tls`]: HTTPS on the server's own listener (`--tls-cert`, `--tls-key`).
 
 pub mod api;
 pub mod auth;
@@ -37,6 +38,7 @@ pub mod settings;
 pub mod startup;
 pub mod state;
 pub mod telemetry;
+pub mod tls;
 pub mod trainer;
 pub mod writer;
 
@@ -57,6 +59,8 @@ use telemetry::Telemetry;
 /// A built server, listening but not yet serving.
 pub struct Application {
     listener: TcpListener,
+    /// The TLS configuration, when the server speaks HTTPS.
+    tls: Option<Arc<rustls::ServerConfig>>,
     state: AppState,
     writer_task: tokio::task::JoinHandle<()>,
     writer_stop: CancellationToken,
@@ -65,6 +69,7 @@ pub struct Application {
 /// A server whose listener is bound but whose store is not open yet ([`Application::bind`]).
 pub struct Starting {
     listener: TcpListener,
+    tls: Option<Arc<rustls::ServerConfig>>,
     settings: Settings,
     telemetry: Telemetry,
     /// The engine, and its version as far as known before the store opens.
@@ -79,12 +84,13 @@ impl Application {
         Self::bind(settings).await?.open().await
     }
 
-    /// Binds the listener (port 0 picks a free port); nothing is served until
-    /// [`Starting::open`].
+    /// Reads the TLS files, if any, and binds the listener (port 0 picks a free port);
+    /// nothing is served until [`Starting::open`].
     pub async fn bind(settings: Settings) -> anyhow::Result<Starting> {
         if settings.admin_token.trim().is_empty() {
             anyhow::bail!("an admin token is required");
         }
+        let tls = settings.tls.as_ref().map(tls::TlsFiles::load).transpose()?;
         let listener = match TcpListener::bind(settings.bind).await {
             Ok(listener) => listener,
             Err(e) if e.kind() == std::io::ErrorKind::AddrInUse => anyhow::bail!(
@@ -100,6 +106,7 @@ impl Application {
         };
         Ok(Starting {
             listener,
+            tls,
             telemetry: Telemetry::new(&settings.instance),
             settings,
             database: (engine, version.into()),
@@ -121,13 +128,20 @@ impl Starting {
     pub async fn open(self) -> anyhow::Result<Application> {
         let Self {
             listener,
+            tls,
             settings,
             telemetry,
             database,
         } = self;
         let opening = db::open(&settings.database, settings.max_db_pages);
-        let (listener, store) =
-            startup::serve_while(listener, database, telemetry.readiness().clone(), opening).await;
+        let (listener, store) = startup::serve_while(
+            listener,
+            tls.clone(),
+            database,
+            telemetry.readiness().clone(),
+            opening,
+        )
+        .await;
         let store = store?;
         telemetry.readiness().opened();
         tracing::info!(
@@ -194,6 +208,7 @@ impl Starting {
         tokio::spawn(state.telemetry.clone().upkeep(state.cancel.clone()));
         Ok(Application {
             listener,
+            tls,
             state,
             writer_task,
             writer_stop,
@@ -207,6 +222,12 @@ impl Application {
         self.listener
             .local_addr()
             .expect("a bound listener has an address")
+    }
+
+    /// The server's base URL: `https://ADDRESS` with TLS, else `http://ADDRESS`.
+    pub fn base_url(&self) -> String {
+        let scheme = if self.tls.is_some() { "https" } else { "http" };
+        format!("{scheme}://{}", self.local_addr())
     }
 
     /// The trainer, for tests that drive it step by step.
@@ -232,6 +253,7 @@ impl Application {
     ) -> anyhow::Result<()> {
         let Self {
             listener,
+            tls,
             state,
             writer_task,
             writer_stop,
@@ -252,9 +274,7 @@ impl Application {
                 tracing::warn!(error = %e, "cannot set TCP_NODELAY");
             }
         });
-        let served = axum::serve(listener, app)
-            .with_graceful_shutdown(cancel.clone().cancelled_owned())
-            .await;
+        let served = tls::serve(listener, tls, app, cancel.clone().cancelled_owned()).await;
         cancel.cancel();
         tracker.close();
         tracker.wait().await;

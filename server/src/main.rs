@@ -77,6 +77,8 @@ struct Args {
     /// per line).
     #[arg(long, value_enum, env = "QBATCH_LOG_FORMAT", default_value = "text")]
     log_format: qbatch_logs::LogFormat,
+    #[command(flatten)]
+    tls: server::tls::TlsFlags,
 }
 
 fn main() -> ExitCode {
@@ -124,6 +126,7 @@ async fn serve(args: Args) -> anyhow::Result<()> {
     }
     let mut settings = Settings::for_database(server::db::Target::parse(&args.db));
     settings.bind = args.bind;
+    settings.tls = args.tls.files()?;
     settings.admin_token = admin_token;
     settings.web_dir = args.web_dir;
     settings.fit_threads = args.fit_threads.into();
@@ -144,6 +147,6 @@ async fn serve(args: Args) -> anyhow::Result<()> {
             server::settings::Failpoints::parse(&list).map_err(anyhow::Error::msg)?;
     }
     let app = Application::build(settings).await?;
-    println!("listening on http://{}", app.local_addr());
+    println!("listening on {}", app.base_url());
     app.run_until(server::shutdown_signal()).await
 }

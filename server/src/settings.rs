@@ -12,6 +12,8 @@ pub struct Settings {
     pub database: crate::db::Target,
     /// The address to listen on; port 0 picks a free port.
     pub bind: SocketAddr,
+    /// The certificate and key to serve HTTPS with; `None`: plain HTTP.
+    pub tls: Option<crate::tls::TlsFiles>,
     /// The admin token (creating runs). Kept only as a digest once the server is built.
     pub admin_token: String,
     /// A folder to serve the dashboard's files from instead of the copy embedded in the binary
@@ -211,6 +213,7 @@ impl Settings {
         Self {
             database: database.into(),
             bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            tls: None,
             admin_token: String::new(),
             web_dir: None,
             fit_threads: 1,

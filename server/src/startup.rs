@@ -3,7 +3,7 @@
 //! migrating) and every other request `503` with the JSON envelope and `Retry-After`, so a load
 //! balancer and a client see an instance that is starting rather than a refused connection.
 
-use std::future::{Future, IntoFuture};
+use std::future::Future;
 use std::io::ErrorKind;
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -74,21 +74,24 @@ fn router(database: (Engine, Arc<str>), readiness: Readiness) -> Router {
         })
 }
 
-/// Serves the starting phase on `listener` until `opening` completes; returns the listener,
-/// with no connection of that phase left on it, and what `opening` returned.
+/// Serves the starting phase on `listener` (through TLS when `tls` is given) until `opening`
+/// completes; returns the listener, with no connection of that phase left on it, and what
+/// `opening` returned.
 pub async fn serve_while<T>(
     listener: TcpListener,
+    tls: Option<Arc<rustls::ServerConfig>>,
     database: (Engine, Arc<str>),
     readiness: Readiness,
     opening: impl Future<Output = T>,
 ) -> (TcpListener, T) {
     let listener = Arc::new(listener);
     let done = CancellationToken::new();
-    let mut server = tokio::spawn(
-        axum::serve(Lent(listener.clone()), router(database, readiness))
-            .with_graceful_shutdown(done.clone().cancelled_owned())
-            .into_future(),
-    );
+    let mut server = tokio::spawn(crate::tls::serve(
+        Lent(listener.clone()),
+        tls,
+        router(database, readiness),
+        done.clone().cancelled_owned(),
+    ));
     let opened = opening.await;
     done.cancel();
     // Its connections close after their current request; one that never sends one is dropped.

@@ -2,21 +2,24 @@
 //! child processes that are killed when dropped, free loopback ports, and waiting for a
 //! server to answer `/readyz`; the one restartable harness every test starts from
 //! ([`server::Server`], [`api::Api`], [`agent::AgentProcess`]); [`fault_proxy`], a TCP proxy
-//! that injects network faults.
+//! that injects network faults; [`tls`], throwaway certificates.
 
 pub mod agent;
 pub mod api;
 pub mod fault_proxy;
 pub mod server;
+pub mod tls;
 
 pub use agent::AgentProcess;
 pub use api::{Answer, Api, Reconciliation, same_content};
 pub use server::{ADMIN, Server, ServerOptions};
+pub use tls::TestPki;
 
+use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 use std::thread::sleep;
 use std::time::{Duration, Instant};
 
@@ -109,9 +112,28 @@ pub fn free_port() -> u16 {
 
 /// The HTTP status of `GET path` on `addr`, or `None` when nothing answers.
 pub fn http_status(addr: SocketAddr, path: &str) -> Option<u16> {
-    use std::io::{Read, Write};
-    let mut stream = TcpStream::connect_timeout(&addr, Duration::from_millis(500)).ok()?;
+    status_over(addr, path, None)
+}
+
+/// [`http_status`] over TLS with `tls` when given (the server's name: its IP address).
+fn status_over(
+    addr: SocketAddr,
+    path: &str,
+    tls: Option<&Arc<rustls::ClientConfig>>,
+) -> Option<u16> {
+    let stream = TcpStream::connect_timeout(&addr, Duration::from_millis(500)).ok()?;
     stream.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
+    match tls {
+        None => get_status(stream, addr, path),
+        Some(config) => {
+            let name = rustls::pki_types::ServerName::IpAddress(addr.ip().into());
+            let connection = rustls::ClientConnection::new(config.clone(), name).ok()?;
+            get_status(rustls::StreamOwned::new(connection, stream), addr, path)
+        }
+    }
+}
+
+fn get_status(mut stream: impl Read + Write, addr: SocketAddr, path: &str) -> Option<u16> {
     write!(
         stream,
         "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
@@ -126,8 +148,13 @@ pub fn http_status(addr: SocketAddr, path: &str) -> Option<u16> {
 /// Waits until something accepts connections and answers `GET /readyz` with 200 (a server
 /// answers `/healthz` already while its store opens, `/readyz` only once it can commit).
 pub fn wait_ready(addr: SocketAddr, limit: Duration) {
+    wait_ready_over(addr, limit, None);
+}
+
+/// [`wait_ready`] over TLS with `tls` when given.
+pub fn wait_ready_over(addr: SocketAddr, limit: Duration, tls: Option<&Arc<rustls::ClientConfig>>) {
     let deadline = Instant::now() + limit;
-    while http_status(addr, "/readyz") != Some(200) {
+    while status_over(addr, "/readyz", tls) != Some(200) {
         assert!(
             Instant::now() < deadline,
             "the server at {addr} did not answer /readyz with 200 within {limit:?}"
@@ -219,4 +246,27 @@ impl Drop for ChildGuard {
     fn drop(&mut self) {
         self.kill();
     }
+}
+
+/// Asserts how a command line fails: exit status 1 and one line on `stderr` holding every one of
+/// `needles`, with no backtrace and no panic.
+pub fn assert_one_line(what: &str, status: ExitStatus, stderr: &str, needles: &[&str]) {
+    assert_eq!(
+        status.code(),
+        Some(1),
+        "{what}: exit status; stderr:\n{stderr}"
+    );
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "{what}: one line on stderr, got:\n{stderr}");
+    for needle in needles {
+        assert!(
+            lines[0].contains(needle),
+            "{what}: {needle:?} in {:?}",
+            lines[0]
+        );
+    }
+    assert!(
+        !stderr.contains("Stack backtrace") && !stderr.contains("panicked"),
+        "{what}: {stderr}"
+    );
 }

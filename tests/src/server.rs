@@ -8,7 +8,7 @@ use std::process::Command;
 use std::time::Duration;
 
 use crate::api::Api;
-use crate::{ChildGuard, binaries, free_port, wait_ready};
+use crate::{ChildGuard, TestPki, binaries, free_port, wait_ready_over};
 
 /// The admin token every test server runs with.
 pub const ADMIN: &str = "qbatch_admin_e2e_0f3c9a7d";
@@ -22,6 +22,8 @@ pub struct ServerOptions {
     pub args: Vec<String>,
     /// A database URL (`postgres://...`) instead of a fresh SQLite file.
     pub database: Option<String>,
+    /// HTTPS with this certificate (`--tls-cert`, `--tls-key`); the test client trusts its CA.
+    pub tls: Option<TestPki>,
 }
 
 /// The real `qbatch-server` on a fixed loopback address and database, restartable.
@@ -79,13 +81,15 @@ impl Server {
             .arg("--admin-token")
             .arg(ADMIN)
             .args(&self.options.args)
+            .args(self.options.tls.iter().flat_map(TestPki::server_args))
             .env("RUST_LOG", "info");
         match &self.options.failpoint {
             Some(f) => cmd.env("QBATCH_FAILPOINT", f),
             None => cmd.env_remove("QBATCH_FAILPOINT"),
         };
         self.child = Some(ChildGuard::spawn("qbatch-server", &mut cmd, Some(&log)));
-        wait_ready(self.addr, Duration::from_secs(60));
+        let tls = self.options.tls.as_ref().map(TestPki::client_config);
+        wait_ready_over(self.addr, Duration::from_secs(60), tls.as_ref());
     }
 
     /// SIGKILL, and reap.
@@ -110,9 +114,14 @@ impl Server {
         self.child.as_mut().is_some_and(ChildGuard::is_running)
     }
 
-    /// `http://<addr>`.
+    /// `http://<addr>`, or `https://<addr>` with TLS.
     pub fn base(&self) -> String {
-        format!("http://{}", self.addr)
+        let scheme = if self.options.tls.is_some() {
+            "https"
+        } else {
+            "http"
+        };
+        format!("{scheme}://{}", self.addr)
     }
 
     /// Every log the server wrote so far, concatenated.
@@ -127,8 +136,12 @@ impl Server {
 
     /// An API client for this server.
     pub fn api(&self) -> Api {
+        let mut http = reqwest::Client::builder();
+        if let Some(pki) = &self.options.tls {
+            http = http.use_preconfigured_tls(rustls::ClientConfig::clone(&pki.client_config()));
+        }
         Api {
-            http: reqwest::Client::builder()
+            http: http
                 .timeout(Duration::from_secs(30))
                 // A refused oversized body closes its connection: never reuse one.
                 .pool_max_idle_per_host(0)

@@ -20,6 +20,9 @@ pub struct RunArgs {
     /// The server's base URL.
     #[arg(long, env = "QBATCH_SERVER", default_value = "http://127.0.0.1:8080")]
     pub server: String,
+    /// CA certificates (PEM) to trust for an `https://` server, besides the platform's roots.
+    #[arg(long, env = "QBATCH_CA_CERT", value_name = "FILE")]
+    pub ca_cert: Option<PathBuf>,
     /// The run to join (its id).
     #[arg(long, env = "QBATCH_RUN")]
     pub run: String,
@@ -85,6 +88,7 @@ impl RunArgs {
     pub fn for_run(server: &str, run: &str, token: &str, data_dir: PathBuf) -> Self {
         Self {
             server: server.into(),
+            ca_cert: None,
             run: run.into(),
             token: token.into(),
             task: None,

@@ -132,7 +132,13 @@ mod tests {
     #[tokio::test]
     async fn a_push_reaches_the_watch_while_the_polls_fail() {
         // Nothing listens on the discard port: every poll fails, pushes still arrive.
-        let client = ServerClient::new("http://127.0.0.1:9", "r", "t").unwrap();
+        let client = ServerClient::new(
+            "http://127.0.0.1:9",
+            "r",
+            "t",
+            crate::agent::tls::client_config(None).unwrap(),
+        )
+        .unwrap();
         let (tx, rx) = mpsc::channel(4);
         let (source, mut known) = DeploymentSource::new(
             client,
@@ -169,7 +175,13 @@ mod tests {
 
     #[tokio::test]
     async fn an_older_deployment_never_replaces_a_newer_one() {
-        let client = ServerClient::new("http://127.0.0.1:9", "r", "t").unwrap();
+        let client = ServerClient::new(
+            "http://127.0.0.1:9",
+            "r",
+            "t",
+            crate::agent::tls::client_config(None).unwrap(),
+        )
+        .unwrap();
         let (tx, rx) = mpsc::channel(4);
         let (source, mut known) =
             DeploymentSource::new(client, "robot-1".into(), None, rx, Duration::from_secs(60));

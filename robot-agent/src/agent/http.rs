@@ -1,6 +1,7 @@
 //! The server's HTTP API as the agent uses it: the run's spec, policy documents, the agent's
 //! assignment, and whole-episode uploads (the fallback when the WebSocket is not available).
 
+use std::sync::Arc;
 use std::time::Duration;
 
 use reqwest::StatusCode;
@@ -9,6 +10,8 @@ use reqwest::header::{AUTHORIZATION, ETAG, IF_NONE_MATCH, RETRY_AFTER};
 use qbatch_core::wire::{
     AssignmentAnswer, EpisodeUpload, ErrorBody, RunSummary, UploadRequest, UploadResult,
 };
+
+use super::tls::TlsProblem;
 
 /// Most bytes of a policy document the agent accepts.
 pub const MAX_POLICY_BYTES: usize = 4 * 1024 * 1024;
@@ -40,6 +43,10 @@ pub enum RequestError {
         /// The server's explanation.
         detail: String,
     },
+    /// The server's certificate cannot be verified, or it does not speak TLS: retrying will
+    /// not help ([`TlsProblem::explain`]).
+    #[error("{0}")]
+    Tls(String),
 }
 
 /// A policy fetch's outcome.
@@ -62,6 +69,7 @@ pub enum PolicyFetch {
 #[derive(Clone, Debug)]
 pub struct ServerClient {
     http: reqwest::Client,
+    tls: Arc<rustls::ClientConfig>,
     base: String,
     run_id: String,
     token: String,
@@ -104,30 +112,58 @@ async fn classify(response: reqwest::Response) -> RequestError {
     }
 }
 
-fn unreachable(e: reqwest::Error) -> RequestError {
-    RequestError::Unavailable {
-        detail: e.to_string(),
-        retry_after: None,
-    }
+/// An HTTP client whose `https://` connections use `tls` (built once per process, so the
+/// WebSocket and HTTP trust the same CAs).
+pub fn http_client(tls: &Arc<rustls::ClientConfig>) -> reqwest::Result<reqwest::Client> {
+    reqwest::Client::builder()
+        .use_preconfigured_tls(rustls::ClientConfig::clone(tls))
+        .connect_timeout(Duration::from_secs(5))
+        .timeout(Duration::from_secs(30))
+        .build()
 }
 
 impl ServerClient {
-    /// A client for run `run_id` at `base` (e.g. `http://127.0.0.1:8080`) with the run's agent token.
-    pub fn new(base: &str, run_id: &str, token: &str) -> anyhow::Result<Self> {
+    /// A client for run `run_id` at `base` (e.g. `http://127.0.0.1:8080`) with the run's agent
+    /// token, over `tls` for an `https://` base ([`super::tls::client_config`]).
+    pub fn new(
+        base: &str,
+        run_id: &str,
+        token: &str,
+        tls: Arc<rustls::ClientConfig>,
+    ) -> anyhow::Result<Self> {
         let base = base.trim_end_matches('/').to_string();
         if !(base.starts_with("http://") || base.starts_with("https://")) {
             anyhow::bail!("--server must be an http:// or https:// URL, got {base:?}");
         }
-        let http = reqwest::Client::builder()
-            .connect_timeout(Duration::from_secs(5))
-            .timeout(Duration::from_secs(30))
-            .build()?;
         Ok(Self {
-            http,
+            http: http_client(&tls)?,
+            tls,
             base,
             run_id: run_id.into(),
             token: token.into(),
         })
+    }
+
+    /// The TLS configuration of `wss://` connections.
+    pub fn tls(&self) -> Arc<rustls::ClientConfig> {
+        self.tls.clone()
+    }
+
+    /// The server's base URL.
+    pub fn base(&self) -> &str {
+        &self.base
+    }
+
+    /// A request or body that failed: a TLS problem retrying cannot mend, else the server is
+    /// unavailable for now.
+    fn unreachable(&self, e: reqwest::Error) -> RequestError {
+        match TlsProblem::of(&e) {
+            Some(problem) => RequestError::Tls(problem.explain(&self.base)),
+            None => RequestError::Unavailable {
+                detail: e.to_string(),
+                retry_after: None,
+            },
+        }
     }
 
     /// The run's id.
@@ -159,11 +195,11 @@ impl ServerClient {
             .header(AUTHORIZATION, self.bearer())
             .send()
             .await
-            .map_err(unreachable)?;
+            .map_err(|e| self.unreachable(e))?;
         if !response.status().is_success() {
             return Err(classify(response).await);
         }
-        response.json().await.map_err(unreachable)
+        response.json().await.map_err(|e| self.unreachable(e))
     }
 
     /// `GET /api/runs/{id}/policy` (the newest) or `.../policies/{version}`, conditional on
@@ -182,7 +218,7 @@ impl ServerClient {
         if let Some(hash) = if_none_match {
             request = request.header(IF_NONE_MATCH, format!("\"{hash}\""));
         }
-        let response = request.send().await.map_err(unreachable)?;
+        let response = request.send().await.map_err(|e| self.unreachable(e))?;
         match response.status() {
             StatusCode::NOT_MODIFIED => Ok(PolicyFetch::NotModified),
             StatusCode::NOT_FOUND => Ok(PolicyFetch::NoPolicy),
@@ -205,7 +241,11 @@ impl ServerClient {
                         },
                     });
                 }
-                let bytes = response.bytes().await.map_err(unreachable)?.to_vec();
+                let bytes = response
+                    .bytes()
+                    .await
+                    .map_err(|e| self.unreachable(e))?
+                    .to_vec();
                 Ok(PolicyFetch::Document { bytes, etag })
             }
             _ => Err(classify(response).await),
@@ -223,10 +263,14 @@ impl ServerClient {
             .header(AUTHORIZATION, self.bearer())
             .send()
             .await
-            .map_err(unreachable)?;
+            .map_err(|e| self.unreachable(e))?;
         match response.status() {
             StatusCode::NOT_FOUND => Ok(None),
-            s if s.is_success() => response.json().await.map(Some).map_err(unreachable),
+            s if s.is_success() => response
+                .json()
+                .await
+                .map(Some)
+                .map_err(|e| self.unreachable(e)),
             _ => Err(classify(response).await),
         }
     }
@@ -243,11 +287,11 @@ impl ServerClient {
             })
             .send()
             .await
-            .map_err(unreachable)?;
+            .map_err(|e| self.unreachable(e))?;
         if !response.status().is_success() {
             return Err(classify(response).await);
         }
-        response.json().await.map_err(unreachable)
+        response.json().await.map_err(|e| self.unreachable(e))
     }
 }
 
@@ -288,7 +332,13 @@ mod tests {
     #[tokio::test]
     async fn the_assignment_names_the_agent_and_a_404_means_no_deployment() {
         let (base, seen) = stub(1).await;
-        let client = ServerClient::new(&base, "r1", "qbatch_agent_abc").unwrap();
+        let client = ServerClient::new(
+            &base,
+            "r1",
+            "qbatch_agent_abc",
+            crate::agent::tls::client_config(None).unwrap(),
+        )
+        .unwrap();
         assert!(matches!(client.assignment("robot 1&x").await, Ok(None)));
         let heads = tokio::time::timeout(Duration::from_secs(10), seen)
             .await
@@ -305,7 +355,13 @@ mod tests {
     #[tokio::test]
     async fn policy_and_run_reads_carry_the_agent_token() {
         let (base, seen) = stub(3).await;
-        let client = ServerClient::new(&base, "r1", "qbatch_agent_abc").unwrap();
+        let client = ServerClient::new(
+            &base,
+            "r1",
+            "qbatch_agent_abc",
+            crate::agent::tls::client_config(None).unwrap(),
+        )
+        .unwrap();
         assert!(matches!(
             client.policy(None, Some("sha256:00")).await,
             Ok(PolicyFetch::NoPolicy)

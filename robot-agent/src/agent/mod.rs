@@ -9,6 +9,8 @@
 //! - [`outbox`]: recorded episodes on disk until the server acknowledges them.
 //! - [`uplink`]: WebSocket or HTTP, with backoff and jitter (backon); [`ws`]: one WebSocket
 //!   session, streaming live steps and the outbox; [`http`]: the HTTP API.
+//! - [`tls`]: the one TLS client configuration of both (`--ca-cert`), and the certificate
+//!   failures no retry mends.
 //! - [`policy_source`]: announced, polled and assigned policy versions, verified before use.
 //! - [`deployment`]: the run's deployment and the agent's slot, pushed and polled;
 //!   [`assignment`]: what each episode runs, decided at its start.
@@ -26,6 +28,7 @@ pub mod outbox;
 pub mod policy_source;
 pub mod run;
 pub mod stats;
+pub mod tls;
 pub mod uplink;
 pub mod ws;
 

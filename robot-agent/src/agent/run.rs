@@ -33,6 +33,7 @@ use super::live::{self, LIVE_CAPACITY, LiveSender};
 use super::outbox::Outbox;
 use super::policy_source::{PolicySlot, PolicySource, VerifiedPolicy};
 use super::stats::{AgentStats, StatsReport, write_report};
+use super::tls;
 use super::uplink::{self, Transport, Uplink, retry_delays};
 use super::ws::SessionContext;
 use crate::robot::{Robot, SimulatedRobot};
@@ -84,6 +85,8 @@ async fn join(
         _ = cancel.cancelled() => Ok(None),
         joined = joining => match joined {
             Ok(info) => Ok(Some(info.spec)),
+            // Its message names the server and the fix already.
+            Err(RequestError::Tls(why)) => Err(anyhow::anyhow!(why)),
             Err(e) => Err(e).context(format!("joining run {}", client.run_id())),
         },
     }
@@ -151,7 +154,8 @@ pub async fn run(
     stats.recovered(recovery.pending as u64);
     tracing::info!(agent = %name, pending = recovery.pending, removed_partial = recovery.removed_partial, "outbox open");
 
-    let client = ServerClient::new(&args.server, &args.run, &args.token)?;
+    let tls = tls::client_config(args.ca_cert.as_deref())?;
+    let client = ServerClient::new(&args.server, &args.run, &args.token, tls)?;
     let Some(spec) = join(&client, &shutdown).await? else {
         return Ok(stats.report(&name, &args.run, args.realtime, outbox.len()? as u64));
     };

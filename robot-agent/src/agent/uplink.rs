@@ -8,13 +8,14 @@ use std::time::Duration;
 use backon::{BackoffBuilder, ExponentialBackoff, ExponentialBuilder};
 use reqwest::header::AUTHORIZATION;
 use tokio::time::Instant;
-use tokio_tungstenite::tungstenite;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::{Connector, tungstenite};
 use tokio_util::sync::CancellationToken;
 
 use super::http::{RequestError, ServerClient};
 use super::live::LiveReceiver;
 use super::outbox::Entry;
+use super::tls::TlsProblem;
 use super::ws::{SessionContext, SessionError, run_session};
 
 /// The uplink's retry delays: the first at most 100 ms, doubling up to 5 s.
@@ -60,6 +61,9 @@ pub enum UplinkError {
     /// The outbox failed.
     #[error("outbox: {0}")]
     Outbox(#[from] std::io::Error),
+    /// The server's certificate cannot be verified, or it does not speak TLS.
+    #[error("{0}")]
+    Tls(String),
 }
 
 /// The uplink's configuration and state.
@@ -183,7 +187,12 @@ impl Uplink {
         }
         let connecting = tokio::time::timeout(
             Duration::from_secs(10),
-            tokio_tungstenite::connect_async_with_config(request, Some(socket_config()), true),
+            tokio_tungstenite::connect_async_tls_with_config(
+                request,
+                Some(socket_config()),
+                true,
+                Some(Connector::Rustls(self.client.tls())),
+            ),
         );
         let connected = tokio::select! {
             _ = cancel.cancelled() => return Ok(Connect::Session(Ok(()))),
@@ -208,7 +217,10 @@ impl Uplink {
                     Ok(Connect::NoWebSocket(format!("{status}: {body}")))
                 }
             }
-            Ok(Err(e)) => Ok(Connect::Unreachable(e.to_string())),
+            Ok(Err(e)) => match TlsProblem::of(&e) {
+                Some(problem) => Err(UplinkError::Tls(problem.explain(self.client.base()))),
+                None => Ok(Connect::Unreachable(e.to_string())),
+            },
             Ok(Ok((socket, _))) => {
                 use futures::StreamExt;
                 let (sink, stream) = socket.split();
@@ -265,6 +277,7 @@ impl Uplink {
             Err(RequestError::Denied { status, detail }) => {
                 Err(UplinkError::Denied(format!("{status}: {detail}")))
             }
+            Err(RequestError::Tls(why)) => Err(UplinkError::Tls(why)),
             Err(RequestError::Unavailable {
                 detail,
                 retry_after,
