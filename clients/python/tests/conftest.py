@@ -4,6 +4,8 @@ The binary is ``$QBATCH_SERVER_BIN``; when unset, it is built once with
 ``cargo build -p server --bin qbatch-server`` in the repository and taken from
 ``target/debug/qbatch-server``. Each server gets a fresh SQLite file in a temporary directory
 and a fixed admin token; its log goes to that directory and is printed when a test fails.
+A server given ``ca_cert`` serves HTTPS (its ``args`` name ``--tls-cert`` and ``--tls-key``)
+and is asked for ``/readyz`` through that CA.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import httpx
 import pytest
 
 import qbatch
+from qbatch.tls import ssl_context
 
 ADMIN = "qbatch_admin_python_tests_5d1e"
 REPO = Path(__file__).resolve().parents[3]
@@ -52,8 +55,15 @@ def free_port() -> int:
 class Server:
     """One ``qbatch-server`` process on a fixed port and database."""
 
-    def __init__(self, binary: Path, workdir: Path, args: Optional[List[str]] = None) -> None:
+    def __init__(
+        self,
+        binary: Path,
+        workdir: Path,
+        args: Optional[List[str]] = None,
+        ca_cert: Optional[Path] = None,
+    ) -> None:
         self.binary = binary
+        self.ca_cert = ca_cert
         self.workdir = workdir
         self.db = workdir / "server.sqlite"
         self.port = free_port()
@@ -63,7 +73,8 @@ class Server:
 
     @property
     def base(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
+        scheme = "https" if self.ca_cert else "http"
+        return f"{scheme}://127.0.0.1:{self.port}"
 
     def start(self) -> None:
         self.starts += 1
@@ -84,12 +95,13 @@ class Server:
             env={**os.environ, "RUST_LOG": "info"},
         )
         log.close()
+        verify = ssl_context(self.ca_cert) if self.ca_cert else True
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
                 raise RuntimeError(f"qbatch-server exited at start:\n{self.logs()[-3000:]}")
             try:
-                if httpx.get(f"{self.base}/readyz", timeout=1).status_code == 200:
+                if httpx.get(f"{self.base}/readyz", timeout=1, verify=verify).status_code == 200:
                     return
             except httpx.TransportError:
                 pass
@@ -131,15 +143,19 @@ def server_binary() -> Path:
     return _server_binary()
 
 
-@pytest.fixture
-def server(server_binary: Path, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Server]:
-    s = Server(server_binary, tmp_path)
+def serve(s: Server, request: pytest.FixtureRequest) -> Iterator[Server]:
+    """Starts ``s`` for one test, prints its log if the test failed, kills it."""
     s.start()
     yield s
     failed = getattr(request.node, "rep_call", None)
     if failed is not None and failed.failed:
         print(f"--- server log ---\n{s.logs()[-6000:]}")
     s.kill()
+
+
+@pytest.fixture
+def server(server_binary: Path, tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Server]:
+    yield from serve(Server(server_binary, tmp_path), request)
 
 
 @pytest.hookimpl(tryfirst=True, hookwrapper=True)

@@ -4,7 +4,8 @@ Layout:
 
 - :mod:`qbatch.client`: the HTTP API (runs, tokens, episodes, policies, assignment, deployment
   controls, metrics, events) with the retry rules of the Rust robot agent.
-- :mod:`qbatch.errors`: :class:`ApiError` (the server's error envelope) and :class:`Unreachable`.
+- :mod:`qbatch.errors`: :class:`ApiError` (the server's error envelope), :class:`Unreachable`
+  and :class:`UntrustedCertificate`; :mod:`qbatch.tls`: the TLS context (``ca_cert``).
 - :mod:`qbatch.retry`: exponential backoff with jitter, bounded.
 - :mod:`qbatch.policy`: policy documents: canonical hash, checks, numpy evaluation, held
   decisions and exploration.
@@ -19,7 +20,7 @@ Layout:
 from .client import Client, PolicyFetch
 from .deployment import Assignment, Deployment, assign
 from .episode import Episode
-from .errors import ApiError, QbatchError, Unreachable
+from .errors import ApiError, QbatchError, Unreachable, UntrustedCertificate
 from .outbox import Outbox
 from .policy import GreedyPolicy, HeldDecision, PolicyDocument, PolicyError, verify_policy
 from .retry import RetryPolicy
@@ -43,6 +44,7 @@ __all__ = [
     "Runner",
     "RunnerConfig",
     "Unreachable",
+    "UntrustedCertificate",
     "assign",
     "run",
     "verify_policy",

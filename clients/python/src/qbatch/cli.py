@@ -5,8 +5,9 @@
     qbatch runs list | show RUN | token RUN | pin RUN VERSION | unpin RUN | rollback RUN
     qbatch runs metrics RUN | versions RUN | events RUN | policies RUN
 
-``--server`` and ``--admin-token`` fall back to ``$QBATCH_SERVER`` and ``$QBATCH_ADMIN_TOKEN``
-(prefer the environment for the token, so it stays out of the process list). Every command
+``--server``, ``--admin-token`` and ``--ca-cert`` (CA certificates trusted for an ``https://``
+server) fall back to ``$QBATCH_SERVER``, ``$QBATCH_ADMIN_TOKEN`` and ``$QBATCH_CA_CERT`` (prefer
+the environment for the token, so it stays out of the process list). Every command
 prints a short human summary, or the server's JSON answer with ``--json``. A refusal prints the
 server's error code and message and exits with status 1; bad arguments exit with status 2.
 """
@@ -57,6 +58,12 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qbatch", description="Operate a qbatch server.")
     p.add_argument("--server", default=os.environ.get("QBATCH_SERVER", "http://127.0.0.1:8080"))
     p.add_argument("--admin-token", default=None, help="the admin token (default $QBATCH_ADMIN_TOKEN)")
+    p.add_argument(
+        "--ca-cert",
+        default=os.environ.get("QBATCH_CA_CERT"),
+        metavar="FILE",
+        help="CA certificates (PEM) to trust for an https:// server, besides the platform's (default $QBATCH_CA_CERT)",
+    )
     p.add_argument("--json", action="store_true", help="print the server's JSON answers")
     sub = p.add_subparsers(dest="group", required=True)
     runs = sub.add_parser("runs", help="runs and their deployment").add_subparsers(dest="command", required=True)
@@ -92,7 +99,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser().parse_args(argv)
     token = args.admin_token or os.environ.get("QBATCH_ADMIN_TOKEN")
     try:
-        with Client(args.server, token) as client:
+        with Client(args.server, token, ca_cert=args.ca_cert) as client:
             answer, text = _dispatch(client, args)
     except ValueError as e:
         print(f"qbatch: {e}", file=sys.stderr)

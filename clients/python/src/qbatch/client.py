@@ -13,7 +13,8 @@ uploads are idempotent (an upload's episodes carry the ids chosen when they were
 retry never stores one twice) and are retried on every such failure. The writes that are not
 idempotent (creating a run, a new agent token, pin, unpin, rollback) are retried only when the
 server certainly did nothing: the connection was never made, or the server answered ``429``
-or ``503`` (refused before doing anything).
+or ``503`` (refused before doing anything). A certificate the client cannot verify raises
+:class:`~qbatch.errors.UntrustedCertificate` at once: no retry mends it.
 """
 
 from __future__ import annotations
@@ -22,12 +23,14 @@ import json
 import random
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Union
 
 import httpx
 
 from .errors import ApiError, QbatchError, Unreachable
 from .retry import RetryPolicy, parse_retry_after
+from .tls import ssl_context, untrusted
 
 JSON = Dict[str, Any]
 
@@ -64,8 +67,10 @@ class Client:
 
     ``base_url``: ``http://HOST:PORT`` (``https://`` too). ``token``: sent as
     ``Authorization: Bearer`` on every request when given. ``timeout``: seconds per attempt.
-    ``retry``: the bound on retries of each request. ``transport``: an ``httpx`` transport
-    (tests pass ``httpx.MockTransport``).
+    ``retry``: the bound on retries of each request. ``ca_cert``: a PEM file of CA certificates
+    trusted for an ``https://`` server besides the platform's roots (:attr:`ssl_context`, which
+    the runner's WebSocket uses too). ``transport``: an ``httpx`` transport (tests pass
+    ``httpx.MockTransport``).
     """
 
     def __init__(
@@ -75,6 +80,7 @@ class Client:
         *,
         timeout: float = 30.0,
         retry: Optional[RetryPolicy] = None,
+        ca_cert: Optional[Union[str, Path]] = None,
         transport: Optional[httpx.BaseTransport] = None,
         rng: Optional[random.Random] = None,
     ) -> None:
@@ -86,6 +92,7 @@ class Client:
         self.base_url = base
         self.token = token
         self.retry = retry or RetryPolicy()
+        self.ssl_context = ssl_context(ca_cert)
         self._rng = rng or random.Random()
         headers = {"User-Agent": "qbatch-python/0.1"}
         if token:
@@ -94,6 +101,7 @@ class Client:
             base_url=base,
             headers=headers,
             timeout=httpx.Timeout(timeout, connect=min(timeout, 5.0)),
+            verify=self.ssl_context,
             transport=transport,
         )
 
@@ -146,6 +154,9 @@ class Client:
                     method, path, content=content, params=params, headers=all_headers
                 )
             except (httpx.ConnectError, httpx.ConnectTimeout) as e:
+                refused = untrusted(self.base_url, e)
+                if refused is not None:
+                    raise refused from None
                 # Never sent: safe to retry whatever the request.
                 if last:
                     raise Unreachable(f"cannot connect: {e}", method, path) from e
@@ -395,6 +406,9 @@ class Client:
                     )
                 yield from _server_sent_events(response.iter_lines())
         except httpx.TransportError as e:
+            refused = untrusted(self.base_url, e)
+            if refused is not None:
+                raise refused from None
             raise Unreachable(f"the event stream failed: {e}", "GET", "/api/events") from e
 
 

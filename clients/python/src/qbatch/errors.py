@@ -1,4 +1,5 @@
-"""The errors of the client: one for what the server refused, one for a server out of reach.
+"""The errors of the client: one for what the server refused, one for a server out of reach,
+one for a server whose TLS certificate cannot be verified.
 
 Every refusal of the server is one JSON envelope, ``{"error": "<code>", "detail": "...",
 "field": "..."}`` (``docs/protocol.md``, section 2); :class:`ApiError` carries it as ``code``,
@@ -84,3 +85,14 @@ class Unreachable(QbatchError):
         self.method = method
         self.url = url
         super().__init__(f"{message} ({method} {url})" if method else message)
+
+
+class UntrustedCertificate(QbatchError):
+    """The server's TLS certificate cannot be verified (an unknown CA, another host's name, an
+    expired certificate): no retry can succeed. ``reason`` is OpenSSL's, and the message names
+    the fix (usually ``ca_cert`` / ``--ca-cert`` with the CA that signed it)."""
+
+    def __init__(self, base_url: str, reason: str, fix: str) -> None:
+        self.base_url = base_url
+        self.reason = reason
+        super().__init__(f"cannot verify the server's TLS certificate for {base_url} ({reason}): {fix}")

@@ -33,6 +33,7 @@ from .client import Client
 from .errors import QbatchError
 from .policy import GreedyPolicy, HeldDecision, PolicyDocument, verify_policy
 from .runner import Runner, RunnerConfig
+from .tls import ssl_context
 
 
 def _require_gymnasium() -> Any:
@@ -220,6 +221,7 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("env", help="the environment id, e.g. CartPole-v1")
     p.add_argument("--server", default="http://127.0.0.1:8080", help="the server's URL")
+    p.add_argument("--ca-cert", metavar="FILE", help="CA certificates (PEM) to trust for an https:// server (or $QBATCH_CA_CERT)")
     p.add_argument("--admin-token", help="create a run with this admin token (or $QBATCH_ADMIN_TOKEN)")
     p.add_argument("--run", help="join this run instead of creating one (with --token)")
     p.add_argument("--token", help="the run's agent token (or $QBATCH_AGENT_TOKEN)")
@@ -273,6 +275,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 def _learn(args: argparse.Namespace, env: Any, environ: Mapping[str, str]) -> int:
     spec, source = task_spec(args, env)
+    ca_cert = args.ca_cert or environ.get("QBATCH_CA_CERT")
+    if ca_cert:
+        try:
+            ssl_context(ca_cert)
+        except ValueError as e:
+            raise SystemExit(f"qbatch-gym: --ca-cert: {e}") from None
     if args.run:
         token = args.token or environ.get("QBATCH_AGENT_TOKEN")
         if not token:
@@ -282,7 +290,7 @@ def _learn(args: argparse.Namespace, env: Any, environ: Mapping[str, str]) -> in
         admin_token = args.admin_token or environ.get("QBATCH_ADMIN_TOKEN")
         if not admin_token:
             raise SystemExit("creating a run needs --admin-token (or $QBATCH_ADMIN_TOKEN); or join one with --run and --token")
-        with Client(args.server, admin_token) as admin:
+        with Client(args.server, admin_token, ca_cert=ca_cert) as admin:
             created = admin.create_run(
                 spec=spec,
                 name=f"gym {args.env}",
@@ -296,7 +304,7 @@ def _learn(args: argparse.Namespace, env: Any, environ: Mapping[str, str]) -> in
     robot = GymRobot(env, CostMap(args.reward_range, args.step_cost, args.terminal_cost))
     runner = Runner(
         robot,
-        RunnerConfig(server=args.server, run_id=run_id, token=token, data_dir=data_dir, seed=args.seed, transport=args.transport, poll_interval=0.5),
+        RunnerConfig(server=args.server, run_id=run_id, token=token, data_dir=data_dir, seed=args.seed, transport=args.transport, poll_interval=0.5, ca_cert=ca_cert),
     )
     outcome: Dict[str, Any] = {}
 
@@ -309,7 +317,7 @@ def _learn(args: argparse.Namespace, env: Any, environ: Mapping[str, str]) -> in
     thread = threading.Thread(target=drive, name="qbatch-gym-runner", daemon=True)
     thread.start()
     seeds = [args.eval_seed + i for i in range(args.eval_starts)]
-    reader = Client(args.server, token)
+    reader = Client(args.server, token, ca_cert=ca_cert)
     started = time.monotonic()
     seen_iterations = 0
     cache: Dict[int, Tuple[PolicyDocument, float]] = {}

@@ -36,7 +36,7 @@ import numpy as np
 from .client import Client
 from .deployment import BASELINE_RUNS, EXPLORE, NEWEST, Plan, plan
 from .episode import Episode, f32, f32_row
-from .errors import ApiError, QbatchError, Unreachable
+from .errors import ApiError, QbatchError, Unreachable, UntrustedCertificate
 from .outbox import Outbox, append_recorded, episodes_recorded
 from .policy import Explorer, GreedyPolicy, HeldDecision, TaskShape
 from .retry import RetryPolicy
@@ -89,6 +89,8 @@ class RunnerConfig:
     ``evaluate``, ignoring the deployment. ``transport``: ``auto`` (the WebSocket, falling back
     to HTTP uploads for a minute when the server does not offer it), ``ws`` or ``http``.
     ``stream``: ``live`` (each cycle over the WebSocket as recorded) or ``episodes``.
+    ``ca_cert``: CA certificates (PEM) trusted for an ``https://`` server besides the
+    platform's roots, over HTTPS and WSS alike.
     """
 
     server: str
@@ -106,6 +108,7 @@ class RunnerConfig:
     stream: str = "live"
     drain_timeout: float = 10.0
     seed: Optional[int] = None
+    ca_cert: Optional[Union[str, Path]] = None
 
     def validate(self) -> None:
         if self.period is not None and not (self.period > 0 and math.isfinite(self.period)):
@@ -214,7 +217,11 @@ class Runner:
         log.info("outbox open: %d pending, %d half-written removed", outbox.recovered, outbox.removed_partial)
         # Background requests are tried once: the next poll (or the uplink's backoff) retries.
         once = RetryPolicy.never()
-        join_client = Client(c.server, c.token, retry=once)
+
+        def client() -> Client:
+            return Client(c.server, c.token, retry=once, ca_cert=c.ca_cert)
+
+        join_client = client()
         spec = self._join(join_client)
         if spec is None:
             return self.stats.report(agent=self.agent, run_id=c.run_id, outbox_pending=len(outbox))
@@ -226,9 +233,9 @@ class Runner:
         changed = Signal()
         recorded = Signal()
         background = threading.Event()
-        deployments = DeploymentSource(Client(c.server, c.token, retry=once), c.run_id, self.agent, c.poll_interval, changed)
+        deployments = DeploymentSource(client(), c.run_id, self.agent, c.poll_interval, changed)
         policies = PolicySource(
-            Client(c.server, c.token, retry=once), c.run_id, spec, deployments, c.poll_interval, self.stats, changed, c.version
+            client(), c.run_id, spec, deployments, c.poll_interval, self.stats, changed, c.version
         )
         deployments.on_change = policies.deployment_changed
         if c.version is None:
@@ -245,7 +252,7 @@ class Runner:
             begun_live=set(),
             begun_lock=threading.Lock(),
         )
-        uplink = Uplink(Client(c.server, c.token, retry=once), ctx, c.transport, live, c.seed)
+        uplink = Uplink(client(), ctx, c.transport, live, c.seed)
         # The uplink stops only after the drain, the other threads with the recording.
         uplink_stop = threading.Event()
         threads = [
@@ -268,6 +275,8 @@ class Runner:
             background.set()
             for t in threads:
                 t.join(timeout=15)
+        if isinstance(uplink.error, UntrustedCertificate):
+            raise uplink.error
         if uplink.error is not None:
             raise QbatchError(f"the uplink stopped: {uplink.error}") from uplink.error
         return self.stats.report(agent=self.agent, run_id=c.run_id, outbox_pending=len(outbox))
@@ -447,8 +456,8 @@ def run(robot: Robot, config: Optional[RunnerConfig] = None, **settings: Any) ->
     """Runs ``robot`` until ``episodes``, ``duration`` or Ctrl-C / SIGTERM (in the main thread),
     then sends the backlog and returns the statistics. Settings are :class:`RunnerConfig`'s,
     given as ``config`` or as keywords (``server``, ``run_id``, ``token``, ``data_dir``, ...);
-    ``QBATCH_SERVER``, ``QBATCH_RUN``, ``QBATCH_AGENT_TOKEN`` and ``QBATCH_DATA_DIR`` fill the
-    ones not given."""
+    ``QBATCH_SERVER``, ``QBATCH_RUN``, ``QBATCH_AGENT_TOKEN``, ``QBATCH_DATA_DIR`` and
+    ``QBATCH_CA_CERT`` fill the ones not given."""
     if config is None:
         env = {
             "server": "QBATCH_SERVER",
@@ -459,6 +468,8 @@ def run(robot: Robot, config: Optional[RunnerConfig] = None, **settings: Any) ->
         for key, var in env.items():
             if key not in settings and os.environ.get(var):
                 settings[key] = os.environ[var]
+        if "ca_cert" not in settings and os.environ.get("QBATCH_CA_CERT"):
+            settings["ca_cert"] = os.environ["QBATCH_CA_CERT"]
         missing = [k for k in env if k not in settings]
         if missing:
             raise ValueError(

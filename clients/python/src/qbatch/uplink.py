@@ -23,6 +23,7 @@ import json
 import logging
 import queue
 import random
+import ssl
 import threading
 import time
 from collections import OrderedDict, deque
@@ -36,6 +37,7 @@ from .outbox import Entry, Outbox
 from .retry import Backoff, RetryPolicy
 from .sources import Signal
 from .stats import Stats
+from .tls import untrusted
 
 log = logging.getLogger("qbatch.runner")
 
@@ -199,13 +201,15 @@ class Uplink:
         from websockets.sync.client import connect
 
         acked_before = self.ctx.stats.episodes_acknowledged
+        url = self.client.ws_url(self.ctx.run_id)
         try:
             socket = connect(
-                self.client.ws_url(self.ctx.run_id),
+                url,
                 additional_headers={"Authorization": f"Bearer {self.client.token}"},
                 open_timeout=10,
                 max_size=1 << 20,
                 compression=None,
+                ssl=self.client.ssl_context if url.startswith("wss://") else None,
             )
         except InvalidHandshake as e:
             status = _handshake_status(e)
@@ -218,6 +222,8 @@ class Uplink:
                 self.http_until = time.monotonic() + HTTP_FALLBACK_SECONDS
                 return None
             return self._reconnect_delay(str(e))
+        except ssl.SSLCertVerificationError as e:
+            raise untrusted(self.client.base_url, e) or e from None
         except (OSError, TimeoutError) as e:
             return self._reconnect_delay(f"cannot reach the server: {e}")
         try:
