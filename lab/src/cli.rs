@@ -71,7 +71,7 @@ impl From<PresetArg> for Regime {
 enum Command {
     /// Learns a task in-process; prints one JSON object per iteration.
     Learn {
-        /// The task (rotate, dribble, pass).
+        /// The task (rotate, dribble, pass, cartpole, acrobot).
         #[arg(long, default_value = "rotate")]
         task: String,
         /// The training regime of the task's preset.
@@ -112,7 +112,7 @@ enum Command {
     },
     /// Evaluates a controller; prints one JSON object.
     Eval {
-        /// The task (rotate, dribble, pass).
+        /// The task (rotate, dribble, pass, cartpole, acrobot).
         #[arg(long, default_value = "rotate")]
         task: String,
         /// `hand-coded`; `baseline` (the hand-coded controller quantised to the task's action
@@ -138,7 +138,8 @@ enum Command {
     /// Runs one experiment per seed and evaluates each seed's kept policy and the hand-coded
     /// controller on the same fresh starts; writes `sweep.json` and `sweep.svg`.
     Sweep {
-        /// The task (rotate, dribble, pass; the dribble is selected and tested on 180° turns).
+        /// The task (rotate, dribble, pass, cartpole, acrobot; the dribble is selected and tested
+        /// on 180° turns).
         #[arg(long, default_value = "rotate")]
         task: String,
         /// The seeds: a range (`1-10`), a list (`1,3,5`) or both.

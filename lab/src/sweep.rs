@@ -15,7 +15,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use anyhow::Context;
 use plotters::prelude::*;
 use qbatch_core::UpdateRule;
-use qbatch_core::presets::Regime;
+use qbatch_core::presets::{Regime, TaskName};
 use serde::Serialize;
 
 use crate::evaluation::{Evaluation, evaluate_hand_coded, evaluate_policy, start_seeds};
@@ -79,9 +79,20 @@ pub fn parse_seeds(text: &str) -> anyhow::Result<Vec<u64>> {
 /// What a task's success level is and which goals a kept policy is checked against.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Level {
-    /// The selection-set success rate that counts as success (rotate 0.95; dribble and pass:
-    /// the hand-coded controller's on the same selection starts).
+    /// The selection-set success rate that counts as success (rotate, cartpole, acrobot 0.95;
+    /// dribble and pass: the hand-coded controller's on the same selection starts).
     pub success_rate: f64,
+}
+
+impl Level {
+    /// The task's level, given the hand-coded controller's selection-set success rate.
+    fn of(task: TaskName, hand_coded_success_rate: f64) -> Self {
+        let success_rate = match task {
+            TaskName::Rotate | TaskName::CartPole | TaskName::Acrobot => 0.95,
+            TaskName::Dribble | TaskName::Pass => hand_coded_success_rate,
+        };
+        Self { success_rate }
+    }
 }
 
 /// One iteration's evaluation on the selection set.
@@ -165,14 +176,17 @@ pub struct Sweep {
 }
 
 /// The goal of each task, in words (`docs/results.md`).
-fn goal(task: &str) -> &'static str {
+fn goal(task: TaskName) -> &'static str {
     match task {
-        "rotate" => {
+        TaskName::Rotate => {
             "≥ 95 % within 10 iterations, ≥ 90 % of later iterations still ≥ 95 %, kept cost per cycle ≤ 1.05 × hand-coded"
         }
-        "dribble" => "kept 180° turn cycles ≤ 0.85 × hand-coded and ball lost ≤ hand-coded",
-        "pass" => "kept receives more passes than hand-coded",
-        _ => "kept success ≥ hand-coded",
+        TaskName::Dribble => "kept 180° turn cycles ≤ 0.85 × hand-coded and ball lost ≤ hand-coded",
+        TaskName::Pass => "kept receives more passes than hand-coded",
+        TaskName::CartPole => {
+            "kept balances ≥ 475 of the 500 steps on average (CartPole-v1's level)"
+        }
+        TaskName::Acrobot => "kept reaches the goal in ≤ 100 steps on average (Acrobot-v1's level)",
     }
 }
 
@@ -181,19 +195,21 @@ fn measure(e: &Evaluation, name: &str) -> f64 {
 }
 
 /// Whether a seed meets its task's goal against the hand-coded controller.
-fn meets_goal(task: &str, seed: &SeedResult, hand_coded: &Evaluation) -> bool {
+fn meets_goal(task: TaskName, seed: &SeedResult, hand_coded: &Evaluation) -> bool {
     let kept = &seed.kept;
     match task {
-        "rotate" => {
+        TaskName::Rotate => {
             seed.first_success_iteration.is_some_and(|i| i <= 10)
                 && seed.hold_share.is_none_or(|s| s >= 0.9)
                 && kept.mean_cost_per_cycle <= 1.05 * hand_coded.mean_cost_per_cycle
         }
-        "dribble" => {
+        TaskName::Dribble => {
             measure(kept, "turn_cycles") <= 0.85 * measure(hand_coded, "turn_cycles")
                 && measure(kept, "ball_lost") <= measure(hand_coded, "ball_lost")
         }
-        _ => kept.success_rate > hand_coded.success_rate,
+        TaskName::Pass => kept.success_rate > hand_coded.success_rate,
+        TaskName::CartPole => measure(kept, "balanced_steps") >= 475.0,
+        TaskName::Acrobot => measure(kept, "steps") <= 100.0,
     }
 }
 
@@ -277,19 +293,14 @@ pub fn run(
         config.test_starts > 0,
         "the test set needs at least one start"
     );
-    let turn_180 = config.task == "dribble";
+    let name: TaskName = config.task.parse().map_err(anyhow::Error::msg)?;
+    let turn_180 = name == TaskName::Dribble;
     let selection = start_seeds(SELECTION_SEED, config.selection_starts);
     let test = start_seeds(config.test_seed, config.test_starts);
     let mut eval_task = tasks::for_evaluation(&config.task, turn_180)?;
     let hand_coded_selection = evaluate_hand_coded(eval_task.as_mut(), &selection);
     let hand_coded = evaluate_hand_coded(eval_task.as_mut(), &test);
-    let level = Level {
-        success_rate: if config.task == "rotate" {
-            0.95
-        } else {
-            hand_coded_selection.success_rate
-        },
-    };
+    let level = Level::of(name, hand_coded_selection.success_rate);
     let seeds = config
         .seeds
         .first()
@@ -306,7 +317,7 @@ pub fn run(
         for _ in 0..config.jobs.clamp(1, config.seeds.len()) {
             scope.spawn(|| {
                 while let Some(&seed) = config.seeds.get(next.fetch_add(1, Ordering::Relaxed)) {
-                    match run_seed(config, seed, level, &test, &hand_coded) {
+                    match run_seed(config, name, seed, level, &test, &hand_coded) {
                         Ok(result) => {
                             (progress.lock().unwrap())(&result);
                             results.lock().unwrap().push(result);
@@ -333,7 +344,7 @@ pub fn run(
         threads: config.threads,
         spec_patch: config.spec_patch.clone(),
         level,
-        goal: goal(&config.task),
+        goal: goal(name),
         seeds_meeting_goal: seeds.iter().filter(|s| s.meets_goal).count(),
         median_stability_share: median(seeds.iter().filter_map(|s| s.stability_share)),
         median_hold_share: median(seeds.iter().filter_map(|s| s.hold_share)),
@@ -365,6 +376,7 @@ fn experiment_config(config: &SweepConfig, seed: u64) -> ExperimentConfig {
 
 fn run_seed(
     config: &SweepConfig,
+    name: TaskName,
     seed: u64,
     level: Level,
     test: &[u64],
@@ -380,7 +392,7 @@ fn run_seed(
         });
     })?
     .context("a sweep evaluates every iteration, so it keeps a policy")?;
-    let mut task = tasks::for_evaluation(&config.task, config.task == "dribble")?;
+    let mut task = tasks::for_evaluation(&config.task, name == TaskName::Dribble)?;
     let mut policy = qbatch_core::GreedyPolicy::from_document(&best.document)?;
     let kept = evaluate_policy(task.as_mut(), &mut policy, test);
     let held = shares(&config.task, &curve, level.success_rate);
@@ -395,7 +407,7 @@ fn run_seed(
         meets_goal: false,
         curve,
     };
-    result.meets_goal = meets_goal(&config.task, &result, hand_coded);
+    result.meets_goal = meets_goal(name, &result, hand_coded);
     Ok(result)
 }
 

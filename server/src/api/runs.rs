@@ -71,7 +71,10 @@ pub fn build_spec(req: &CreateRun) -> Result<TaskSpec, ApiError> {
             let preset = presets::in_regime(task, regime).ok_or_else(|| {
                 spec_error(
                     "task",
-                    format!("task: must be one of rotate, dribble, pass, got {task:?}"),
+                    format!(
+                        "task: must be one of {}, got {task:?}",
+                        presets::NAMES.join(", ")
+                    ),
                 )
             })?;
             preset.patched(&req.overrides).map_err(invalid_spec)?

@@ -49,6 +49,29 @@ async fn a_run_is_created_from_a_full_spec_and_the_rule_can_be_chosen() {
 }
 
 #[tokio::test]
+async fn the_cart_pole_and_the_acrobot_are_presets_too() {
+    let app = TestApp::spawn().await;
+    for (task, state_size, actions) in [("cartpole", 4, 2), ("acrobot", 6, 3)] {
+        let v = json_of(app.create_run(&json!({"task": task})).await, 201).await;
+        let spec = &v["run"]["spec"];
+        assert_eq!(v["run"]["task"], task);
+        assert_eq!(spec["state_bounds"].as_array().unwrap().len(), state_size);
+        assert_eq!(spec["actions"].as_array().unwrap().len(), actions);
+        assert_eq!(spec["max_steps"], 500);
+    }
+    let v = assert_error(
+        app.create_run(&json!({"task": "juggle"})).await,
+        400,
+        "invalid_spec",
+    )
+    .await;
+    assert!(
+        v["detail"].as_str().unwrap().contains("cartpole, acrobot"),
+        "{v}"
+    );
+}
+
+#[tokio::test]
 async fn invalid_run_requests_name_the_field() {
     let app = TestApp::spawn().await;
     for (body, field) in [
