@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, ExitStatus};
 use std::time::{Duration, Instant};
 
-use qbatch_e2e::{ChildGuard, binaries, wait_ready};
+use qbatch_e2e::{ChildGuard, assert_one_line, binaries, wait_ready};
 
 const ADMIN: &str = "qbatch_admin_newcomer_errors";
 
@@ -37,28 +37,6 @@ fn run_to_exit(name: &str, cmd: &mut Command, dir: &Path) -> (ExitStatus, String
         std::thread::sleep(Duration::from_millis(50));
     };
     (status, std::fs::read_to_string(stderr).unwrap_or_default())
-}
-
-/// The one line of `stderr`, checked to mention every part of `needles`.
-fn assert_one_line(what: &str, status: ExitStatus, stderr: &str, needles: &[&str]) {
-    assert_eq!(
-        status.code(),
-        Some(1),
-        "{what}: exit status; stderr:\n{stderr}"
-    );
-    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
-    assert_eq!(lines.len(), 1, "{what}: one line on stderr, got:\n{stderr}");
-    for needle in needles {
-        assert!(
-            lines[0].contains(needle),
-            "{what}: {needle:?} in {:?}",
-            lines[0]
-        );
-    }
-    assert!(
-        !stderr.contains("Stack backtrace") && !stderr.contains("panicked"),
-        "{what}: {stderr}"
-    );
 }
 
 fn server(bins: &Path, db: &Path, bind: &str) -> Command {
