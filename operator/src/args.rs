@@ -27,6 +27,10 @@ pub struct Runs {
         hide_env_values = true
     )]
     pub admin_token: Option<String>,
+    /// A PEM file of CA certificates to trust for an `https://` server, besides the platform's
+    /// (a server with its own `--tls-cert`).
+    #[arg(long, global = true, env = "QBATCH_CA_CERT", value_name = "FILE")]
+    pub ca_cert: Option<PathBuf>,
     /// Print the server's JSON answer, one document on stdout, instead of a summary.
     #[arg(long, global = true)]
     pub json: bool,

@@ -4,6 +4,7 @@
 //! all). Nothing is retried: creating a run or a token is not idempotent, and an operator at a
 //! terminal sees a refusal at once and decides.
 
+use std::path::Path;
 use std::time::Duration;
 
 use qbatch_core::wire::ErrorBody;
@@ -32,8 +33,13 @@ pub struct Client {
 
 impl Client {
     /// A client of the server at `server` (`http://HOST:PORT`, a path prefix allowed), with
-    /// the admin token when one is given (blank counts as none).
-    pub fn new(server: &str, admin_token: Option<String>) -> Result<Self, ClientError> {
+    /// the admin token when one is given (blank counts as none), trusting the CAs of
+    /// `ca_cert` (PEM) besides the platform's for `https://`.
+    pub fn new(
+        server: &str,
+        admin_token: Option<String>,
+        ca_cert: Option<&Path>,
+    ) -> Result<Self, ClientError> {
         let bad = || ClientError::BadServer(server.to_string());
         let mut base = Url::parse(server).map_err(|_| bad())?;
         if !matches!(base.scheme(), "http" | "https") || base.cannot_be_a_base() {
@@ -43,7 +49,13 @@ impl Client {
             let path = format!("{}/", base.path());
             base.set_path(&path);
         }
-        let http = reqwest::Client::builder()
+        let mut builder = reqwest::Client::builder();
+        if let Some(path) = ca_cert {
+            for certificate in certificates(path)? {
+                builder = builder.add_root_certificate(certificate);
+            }
+        }
+        let http = builder
             .connect_timeout(Duration::from_secs(5))
             .timeout(Duration::from_secs(30))
             .build()
@@ -159,6 +171,23 @@ impl Client {
     }
 }
 
+/// The certificates of a `--ca-cert` PEM file, at least one.
+fn certificates(path: &Path) -> Result<Vec<reqwest::Certificate>, ClientError> {
+    let problem = |cause: String| ClientError::CaCert {
+        path: path.display().to_string(),
+        cause,
+    };
+    let pem = std::fs::read(path).map_err(|e| problem(format!("cannot read the file: {e}")))?;
+    let certificates = reqwest::Certificate::from_pem_bundle(&pem)
+        .map_err(|e| problem(format!("not a PEM certificate file: {}", innermost(&e))))?;
+    if certificates.is_empty() {
+        return Err(problem(
+            "holds no PEM certificate (\"-----BEGIN CERTIFICATE-----\")".into(),
+        ));
+    }
+    Ok(certificates)
+}
+
 /// The start of a body that is not the expected JSON, for the error message.
 fn excerpt(bytes: &[u8]) -> String {
     let text = String::from_utf8_lossy(bytes);
@@ -177,7 +206,7 @@ mod tests {
     fn the_server_url_must_be_http_or_https() {
         for bad in ["127.0.0.1:8080", "ftp://h/", "not a url", "mailto:a@b"] {
             assert!(
-                matches!(Client::new(bad, None), Err(ClientError::BadServer(_))),
+                matches!(Client::new(bad, None, None), Err(ClientError::BadServer(_))),
                 "{bad}"
             );
         }
@@ -185,17 +214,33 @@ mod tests {
 
     #[test]
     fn routes_join_below_the_servers_path() {
-        let c = Client::new("http://h:1/qbatch", Some(" ".into())).unwrap();
+        let c = Client::new("http://h:1/qbatch", Some(" ".into()), None).unwrap();
         assert_eq!(
             c.base.join("api/runs").unwrap().as_str(),
             "http://h:1/qbatch/api/runs"
         );
         assert_eq!(c.admin_token, None, "a blank token counts as none");
-        let c = Client::new("http://h:1", None).unwrap();
+        let c = Client::new("http://h:1", None, None).unwrap();
         assert_eq!(
             c.base.join("api/runs").unwrap().as_str(),
             "http://h:1/api/runs"
         );
+    }
+
+    #[test]
+    fn a_ca_file_that_is_missing_or_holds_no_certificate_is_refused_by_name() {
+        let missing = Path::new("/nonexistent/ca.pem");
+        let e = Client::new("https://h:1", None, Some(missing)).unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with("--ca-cert /nonexistent/ca.pem: cannot read"),
+            "{e}"
+        );
+        let file = std::env::temp_dir().join(format!("qbatch-operator-ca-{}", std::process::id()));
+        std::fs::write(&file, "not a certificate\n").unwrap();
+        let e = Client::new("https://h:1", None, Some(&file)).unwrap_err();
+        std::fs::remove_file(&file).unwrap();
+        assert!(e.to_string().contains("holds no PEM certificate"), "{e}");
     }
 
     #[test]

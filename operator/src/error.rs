@@ -8,6 +8,14 @@ pub enum ClientError {
     /// `--server` is not an `http://` or `https://` URL.
     #[error("--server (or QBATCH_SERVER) must be an http:// or https:// URL, got {0:?}")]
     BadServer(String),
+    /// The `--ca-cert` file cannot be read or holds no PEM certificate.
+    #[error("--ca-cert {path}: {cause}")]
+    CaCert {
+        /// The file, as given.
+        path: String,
+        /// What is wrong with it.
+        cause: String,
+    },
     /// An admin command without the admin token.
     #[error("this command needs the admin token: set QBATCH_ADMIN_TOKEN (or pass --admin-token)")]
     NoAdminToken,

@@ -41,7 +41,12 @@ use error::ClientError;
 /// error is returned either way, its context naming the command (`runs create: ...`).
 pub async fn run(runs: Runs, out: &mut impl Write) -> anyhow::Result<()> {
     let context = format!("runs {}", runs.command.name());
-    let client = Client::new(&runs.server, runs.admin_token.clone()).context(context.clone())?;
+    let client = Client::new(
+        &runs.server,
+        runs.admin_token.clone(),
+        runs.ca_cert.as_deref(),
+    )
+    .context(context.clone())?;
     match commands::execute(&client, &runs.command).await {
         Ok(answer) if runs.json => print_json(out, &answer.json),
         Ok(answer) => writeln!(out, "{}", answer.text).map_err(Into::into),
