@@ -129,16 +129,16 @@ mod tests {
     use super::*;
     use qbatch_core::wire::DeploymentConfig;
 
+    /// A client of a server that is not there (the discard port).
+    fn client() -> ServerClient {
+        let tls = crate::agent::tls::client_config(None).unwrap();
+        ServerClient::new("http://127.0.0.1:9", "r", "t", tls).unwrap()
+    }
+
     #[tokio::test]
     async fn a_push_reaches_the_watch_while_the_polls_fail() {
         // Nothing listens on the discard port: every poll fails, pushes still arrive.
-        let client = ServerClient::new(
-            "http://127.0.0.1:9",
-            "r",
-            "t",
-            crate::agent::tls::client_config(None).unwrap(),
-        )
-        .unwrap();
+        let client = client();
         let (tx, rx) = mpsc::channel(4);
         let (source, mut known) = DeploymentSource::new(
             client,
@@ -175,13 +175,7 @@ mod tests {
 
     #[tokio::test]
     async fn an_older_deployment_never_replaces_a_newer_one() {
-        let client = ServerClient::new(
-            "http://127.0.0.1:9",
-            "r",
-            "t",
-            crate::agent::tls::client_config(None).unwrap(),
-        )
-        .unwrap();
+        let client = client();
         let (tx, rx) = mpsc::channel(4);
         let (source, mut known) =
             DeploymentSource::new(client, "robot-1".into(), None, rx, Duration::from_secs(60));

@@ -301,6 +301,12 @@ mod tests {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     use tokio::net::TcpListener;
 
+    /// A client of run `r1` at `base` with a test agent token.
+    fn client(base: &str) -> ServerClient {
+        let tls = crate::agent::tls::client_config(None).unwrap();
+        ServerClient::new(base, "r1", "qbatch_agent_abc", tls).unwrap()
+    }
+
     /// A loopback stub that answers every request `404` and returns the request heads it saw.
     async fn stub(requests: usize) -> (String, tokio::task::JoinHandle<Vec<String>>) {
         let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
@@ -332,13 +338,7 @@ mod tests {
     #[tokio::test]
     async fn the_assignment_names_the_agent_and_a_404_means_no_deployment() {
         let (base, seen) = stub(1).await;
-        let client = ServerClient::new(
-            &base,
-            "r1",
-            "qbatch_agent_abc",
-            crate::agent::tls::client_config(None).unwrap(),
-        )
-        .unwrap();
+        let client = client(&base);
         assert!(matches!(client.assignment("robot 1&x").await, Ok(None)));
         let heads = tokio::time::timeout(Duration::from_secs(10), seen)
             .await
@@ -355,13 +355,7 @@ mod tests {
     #[tokio::test]
     async fn policy_and_run_reads_carry_the_agent_token() {
         let (base, seen) = stub(3).await;
-        let client = ServerClient::new(
-            &base,
-            "r1",
-            "qbatch_agent_abc",
-            crate::agent::tls::client_config(None).unwrap(),
-        )
-        .unwrap();
+        let client = client(&base);
         assert!(matches!(
             client.policy(None, Some("sha256:00")).await,
             Ok(PolicyFetch::NoPolicy)
