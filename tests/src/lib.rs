@@ -270,26 +270,3 @@ pub fn assert_one_line(what: &str, status: ExitStatus, stderr: &str, needles: &[
         "{what}: {stderr}"
     );
 }
-
-/// Asserts how a command line fails: exit status 1 and one line on `stderr` holding every one of
-/// `needles`, with no backtrace and no panic.
-pub fn assert_one_line(what: &str, status: ExitStatus, stderr: &str, needles: &[&str]) {
-    assert_eq!(
-        status.code(),
-        Some(1),
-        "{what}: exit status; stderr:\n{stderr}"
-    );
-    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
-    assert_eq!(lines.len(), 1, "{what}: one line on stderr, got:\n{stderr}");
-    for needle in needles {
-        assert!(
-            lines[0].contains(needle),
-            "{what}: {needle:?} in {:?}",
-            lines[0]
-        );
-    }
-    assert!(
-        !stderr.contains("Stack backtrace") && !stderr.contains("panicked"),
-        "{what}: {stderr}"
-    );
-}
