@@ -1,6 +1,6 @@
 """``qbatch``: the operator's commands (runs, tokens, deployment controls, reads).
 
-    qbatch --server URL --admin-token T runs create --task rotate [--set KEY=JSON ...]
+    qbatch --server URL --admin-token T runs create --task rotate [--set KEY=VALUE ...]
     qbatch runs create --spec spec.json [--name N] [--seed S] [--deployment JSON]
     qbatch runs list | show RUN | token RUN | pin RUN VERSION | unpin RUN | rollback RUN
     qbatch runs metrics RUN | versions RUN | events RUN | policies RUN
@@ -32,17 +32,29 @@ def _json_value(text: str, what: str) -> Any:
         raise SystemExit(f"qbatch: {what} is not JSON: {e}") from None
 
 
-def _settings(pairs: List[str]) -> Dict[str, Any]:
-    out: Dict[str, Any] = {}
+def _settings(pairs: List[str], body: Dict[str, Any]) -> Dict[str, Any]:
+    """Applies ``--set KEY=VALUE`` pairs to ``body`` (the fields the flags gave), as
+    ``qbatch-server runs create`` does: the value is JSON when it parses, else the text; a
+    dotted key names a field inside an object (``deployment.baseline_share=0``); a field given
+    twice is refused rather than replaced."""
     for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"qbatch: --set expects KEY=JSON, got {pair!r}")
+        key, sep, text = pair.partition("=")
+        path = key.split(".")
+        if not sep or any(not name.strip() for name in path):
+            raise ValueError(f"--set expects KEY=VALUE with a key of field names joined by dots, got {pair!r}")
         try:
-            out[key] = json.loads(value)
+            value = json.loads(text)
         except ValueError:
-            out[key] = value  # a bare word, e.g. --set rule=q-learning
-    return out
+            value = text  # a bare word, e.g. --set rule=q-learning
+        target = body
+        for depth, name in enumerate(path[:-1]):
+            target = target.setdefault(name, {})
+            if not isinstance(target, dict):
+                raise ValueError(f"--set {key}: {'.'.join(path[: depth + 1])} is not an object")
+        if path[-1] in target:
+            raise ValueError(f"--set {key}: the field is already given (by a flag or another --set)")
+        target[path[-1]] = value
+    return body
 
 
 def _summary(run: Dict[str, Any]) -> str:
@@ -76,7 +88,7 @@ def parser() -> argparse.ArgumentParser:
     create.add_argument("--preset", choices=["ensemble", "paper"])
     create.add_argument("--seed", type=int)
     create.add_argument("--deployment", help='deployment settings as JSON, e.g. \'{"baseline_share": 0}\'')
-    create.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="override a top-level spec field (with --task)")
+    create.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="set a field of the request (with --task; dotted keys nest, e.g. deployment.baseline_share=0)")
     runs.add_parser("list", help="every run")
     for name, text in [
         ("show", "one run's summary"),
@@ -131,10 +143,10 @@ def _dispatch(client: Client, args: argparse.Namespace) -> "tuple[Any, str]":
                 raise ValueError(f"cannot read {args.spec}: {e}") from None
             answer = client.create_run(spec=spec, name=args.name, seed=args.seed, deployment=deployment)
         else:
-            answer = client.create_run(
-                args.task, name=args.name, rule=args.rule, preset=args.preset, seed=args.seed,
-                deployment=deployment, **_settings(args.set),
-            )
+            flags = {"name": args.name, "rule": args.rule, "preset": args.preset, "seed": args.seed,
+                     "deployment": deployment}
+            body = _settings(args.set, {k: v for k, v in flags.items() if v is not None})
+            answer = client.create_run(args.task, **body)
         return answer, f"run {answer['id']}\nagent token (shown once): {answer['agent_token']}"
     if c == "list":
         runs = client.list_runs()
