@@ -40,7 +40,7 @@ pub async fn run(
     let server_stop = CancellationToken::new();
     let server_task = tokio::spawn(app.run_until(server_stop.clone().cancelled_owned()));
 
-    let http = robot_agent::agent::http::http_client(&robot_agent::agent::tls::client_config(
+    let http = robot_agent::agent::http::http_client(&qbatch_tls_client::client_config(
         args.ca_cert.as_deref(),
     )?)?;
     let overrides = args.override_map();

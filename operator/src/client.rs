@@ -8,6 +8,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use qbatch_core::wire::ErrorBody;
+use qbatch_tls_client::TlsProblem;
 use reqwest::{Method, Url};
 use serde_json::{Map, Value, json};
 
@@ -49,13 +50,10 @@ impl Client {
             let path = format!("{}/", base.path());
             base.set_path(&path);
         }
-        let mut builder = reqwest::Client::builder();
-        if let Some(path) = ca_cert {
-            for certificate in certificates(path)? {
-                builder = builder.add_root_certificate(certificate);
-            }
-        }
-        let http = builder
+        let tls = qbatch_tls_client::client_config(ca_cert)
+            .map_err(|e| ClientError::CaCert(format!("{e:#}")))?;
+        let http = reqwest::Client::builder()
+            .use_preconfigured_tls(rustls::ClientConfig::clone(&tls))
             .connect_timeout(Duration::from_secs(5))
             .timeout(Duration::from_secs(30))
             .build()
@@ -138,7 +136,9 @@ impl Client {
         }
         let response = request.send().await.map_err(|e| {
             let cause = innermost(&e);
-            if e.is_connect() {
+            if let Some(problem) = TlsProblem::of(&e) {
+                ClientError::Tls(problem.explain(self.base.as_str()))
+            } else if e.is_connect() {
                 ClientError::Unreachable {
                     url: self.base.to_string(),
                     cause,
@@ -169,23 +169,6 @@ impl Client {
             body,
         })
     }
-}
-
-/// The certificates of a `--ca-cert` PEM file, at least one.
-fn certificates(path: &Path) -> Result<Vec<reqwest::Certificate>, ClientError> {
-    let problem = |cause: String| ClientError::CaCert {
-        path: path.display().to_string(),
-        cause,
-    };
-    let pem = std::fs::read(path).map_err(|e| problem(format!("cannot read the file: {e}")))?;
-    let certificates = reqwest::Certificate::from_pem_bundle(&pem)
-        .map_err(|e| problem(format!("not a PEM certificate file: {}", innermost(&e))))?;
-    if certificates.is_empty() {
-        return Err(problem(
-            "holds no PEM certificate (\"-----BEGIN CERTIFICATE-----\")".into(),
-        ));
-    }
-    Ok(certificates)
 }
 
 /// The start of a body that is not the expected JSON, for the error message.
@@ -240,7 +223,11 @@ mod tests {
         std::fs::write(&file, "not a certificate\n").unwrap();
         let e = Client::new("https://h:1", None, Some(&file)).unwrap_err();
         std::fs::remove_file(&file).unwrap();
-        assert!(e.to_string().contains("holds no PEM certificate"), "{e}");
+        assert!(
+            e.to_string().contains("qbatch-operator-ca-")
+                && e.to_string().contains("holds no PEM certificate"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -8,14 +8,14 @@ pub enum ClientError {
     /// `--server` is not an `http://` or `https://` URL.
     #[error("--server (or QBATCH_SERVER) must be an http:// or https:// URL, got {0:?}")]
     BadServer(String),
-    /// The `--ca-cert` file cannot be read or holds no PEM certificate.
-    #[error("--ca-cert {path}: {cause}")]
-    CaCert {
-        /// The file, as given.
-        path: String,
-        /// What is wrong with it.
-        cause: String,
-    },
+    /// The `--ca-cert` file cannot be read or holds no PEM certificate: what is wrong,
+    /// naming the file.
+    #[error("{0}")]
+    CaCert(String),
+    /// The server's certificate cannot be verified, or the server does not speak TLS: the
+    /// reason and the fix ([`qbatch_tls_client::TlsProblem::explain`]).
+    #[error("{0}")]
+    Tls(String),
     /// An admin command without the admin token.
     #[error("this command needs the admin token: set QBATCH_ADMIN_TOKEN (or pass --admin-token)")]
     NoAdminToken,
@@ -29,7 +29,7 @@ pub enum ClientError {
         /// The innermost cause (e.g. "Connection refused").
         cause: String,
     },
-    /// The connection was made but the exchange failed (a timeout, a reset, a TLS failure).
+    /// The connection was made but the exchange failed (a timeout, a reset).
     #[error("the request to {url} failed: {cause}")]
     Failed {
         /// The request's URL.

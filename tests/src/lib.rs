@@ -7,11 +7,13 @@
 pub mod agent;
 pub mod api;
 pub mod fault_proxy;
+pub mod operator;
 pub mod server;
 pub mod tls;
 
 pub use agent::AgentProcess;
 pub use api::{Answer, Api, Reconciliation, same_content};
+pub use operator::operator;
 pub use server::{ADMIN, Server, ServerOptions};
 pub use tls::TestPki;
 

@@ -7,27 +7,8 @@
 use std::process::Output;
 use std::time::{Duration, Instant};
 
-use qbatch_e2e::{ADMIN, Api, Server, ServerOptions, assert_one_line, binaries, free_port};
+use qbatch_e2e::{ADMIN, Api, Server, ServerOptions, assert_one_line, free_port, operator};
 use serde_json::{Value, json};
-
-/// `qbatch-server runs ARGS` against `server` with `admin_token` in `QBATCH_ADMIN_TOKEN`.
-async fn runs(server: &str, admin_token: Option<&str>, args: &[&str]) -> Output {
-    let mut cmd = tokio::process::Command::new(binaries().join("qbatch-server"));
-    cmd.arg("runs")
-        .args(args)
-        .env("QBATCH_SERVER", server)
-        .env_remove("QBATCH_ADMIN_TOKEN")
-        .env_remove("RUST_BACKTRACE")
-        .env_remove("RUST_LIB_BACKTRACE")
-        .kill_on_drop(true);
-    if let Some(token) = admin_token {
-        cmd.env("QBATCH_ADMIN_TOKEN", token);
-    }
-    tokio::time::timeout(Duration::from_secs(60), cmd.output())
-        .await
-        .unwrap_or_else(|_| panic!("runs {args:?} did not exit within 60 s"))
-        .expect("qbatch-server can be started")
-}
 
 /// The stdout of a command that succeeded.
 fn ok(what: &str, out: &Output) -> String {
@@ -105,7 +86,7 @@ async fn a_run_is_created_pinned_rolled_back_listed_and_given_a_new_token() {
     // after 2 evaluation episodes a side, no baseline episodes.
     let created = ok_json(
         "runs create",
-        &runs(
+        &operator(
             &base,
             admin,
             &[
@@ -196,13 +177,13 @@ async fn a_run_is_created_pinned_rolled_back_listed_and_given_a_new_token() {
 
     let pinned = ok_json(
         "runs pin",
-        &runs(&base, admin, &["--json", "pin", &run, "1"]).await,
+        &operator(&base, admin, &["--json", "pin", &run, "1"]).await,
     );
     assert_eq!(
         (pinned["kind"].as_str(), pinned["version"].as_u64()),
         (Some("pin"), Some(1))
     );
-    let shown = ok("runs show", &runs(&base, None, &["show", &run]).await);
+    let shown = ok("runs show", &operator(&base, None, &["show", &run]).await);
     let fields: Vec<String> = shown
         .lines()
         .map(|l| l.split_whitespace().collect::<Vec<_>>().join(" "))
@@ -215,14 +196,17 @@ async fn a_run_is_created_pinned_rolled_back_listed_and_given_a_new_token() {
     ] {
         assert!(fields.contains(&field), "{field:?} in runs show:\n{shown}");
     }
-    let unpinned = ok("runs unpin", &runs(&base, admin, &["unpin", &run]).await);
+    let unpinned = ok(
+        "runs unpin",
+        &operator(&base, admin, &["unpin", &run]).await,
+    );
     assert!(
         unpinned.starts_with("unpin: ") && unpinned.trim().ends_with("champion 2"),
         "{unpinned}"
     );
     let rolled = ok_json(
         "runs rollback",
-        &runs(&base, admin, &["rollback", &run, "--json"]).await,
+        &operator(&base, admin, &["rollback", &run, "--json"]).await,
     );
     assert_eq!(
         (rolled["kind"].as_str(), rolled["champion"].as_u64()),
@@ -231,11 +215,14 @@ async fn a_run_is_created_pinned_rolled_back_listed_and_given_a_new_token() {
     assert_eq!(deployment(&api.run(&run).await, "champion"), Some(1));
     one_line_failure(
         "a second rollback",
-        &runs(&base, admin, &["rollback", &run]).await,
+        &operator(&base, admin, &["rollback", &run]).await,
         &["qbatch-server: runs rollback: the server refused the request (409 conflict): "],
     );
 
-    let listed = ok_json("runs list", &runs(&base, None, &["--json", "list"]).await);
+    let listed = ok_json(
+        "runs list",
+        &operator(&base, None, &["--json", "list"]).await,
+    );
     let ids: Vec<&str> = listed["runs"]
         .as_array()
         .expect("a run list")
@@ -243,7 +230,7 @@ async fn a_run_is_created_pinned_rolled_back_listed_and_given_a_new_token() {
         .filter_map(|r| r["id"].as_str())
         .collect();
     assert_eq!(ids, [run.as_str()]);
-    let table = ok("runs list", &runs(&base, None, &["list"]).await);
+    let table = ok("runs list", &operator(&base, None, &["list"]).await);
     let lines: Vec<&str> = table.lines().collect();
     assert!(
         lines[0].starts_with("ID ") && lines[0].contains("DEPLOYED"),
@@ -251,7 +238,10 @@ async fn a_run_is_created_pinned_rolled_back_listed_and_given_a_new_token() {
     );
     assert!(lines[1].starts_with(&format!("{run}  rotate")), "{table}");
 
-    let rotated = ok("runs token", &runs(&base, admin, &["token", &run]).await);
+    let rotated = ok(
+        "runs token",
+        &operator(&base, admin, &["token", &run]).await,
+    );
     let new_token = rotated
         .trim()
         .strip_prefix("agent token (shown once): ")
@@ -271,7 +261,7 @@ async fn a_refusal_is_one_line_with_the_servers_code_and_message() {
 
     one_line_failure(
         "a wrong admin token",
-        &runs(
+        &operator(
             &base,
             Some("qbatch_admin_wrong"),
             &["create", "--task", "rotate"],
@@ -284,12 +274,12 @@ async fn a_refusal_is_one_line_with_the_servers_code_and_message() {
     );
     one_line_failure(
         "no admin token",
-        &runs(&base, None, &["create", "--task", "rotate"]).await,
+        &operator(&base, None, &["create", "--task", "rotate"]).await,
         &["qbatch-server: runs create: ", "QBATCH_ADMIN_TOKEN"],
     );
     one_line_failure(
         "an unknown setting",
-        &runs(
+        &operator(
             &base,
             Some(ADMIN),
             &["create", "--task", "rotate", "--set", "loopz=3"],
@@ -302,7 +292,7 @@ async fn a_refusal_is_one_line_with_the_servers_code_and_message() {
     );
     one_line_failure(
         "an unknown deployment setting",
-        &runs(
+        &operator(
             &base,
             Some(ADMIN),
             &["create", "--task", "rotate", "--set", "deployment.share=1"],
@@ -316,12 +306,12 @@ async fn a_refusal_is_one_line_with_the_servers_code_and_message() {
     let missing = "00000000-0000-0000-0000-000000000000";
     one_line_failure(
         "an unknown run",
-        &runs(&base, None, &["show", missing]).await,
+        &operator(&base, None, &["show", missing]).await,
         &["qbatch-server: runs show: the server refused the request (404 not_found): "],
     );
 
     // With --json a script reads the refusal's envelope on stdout too.
-    let out = runs(
+    let out = operator(
         &base,
         Some(ADMIN),
         &["--json", "create", "--task", "juggle"],
@@ -334,7 +324,10 @@ async fn a_refusal_is_one_line_with_the_servers_code_and_message() {
         (Some("invalid_spec"), Some(400))
     );
     assert_eq!(
-        ok_json("runs list", &runs(&base, None, &["list", "--json"]).await)["runs"],
+        ok_json(
+            "runs list",
+            &operator(&base, None, &["list", "--json"]).await
+        )["runs"],
         json!([]),
         "nothing refused was created"
     );
@@ -345,7 +338,7 @@ async fn a_server_that_is_not_running_is_named_with_the_flag_that_chooses_it() {
     let base = format!("http://127.0.0.1:{}", free_port());
     one_line_failure(
         "no server",
-        &runs(&base, None, &["list"]).await,
+        &operator(&base, None, &["list"]).await,
         &[
             &format!("qbatch-server: runs list: cannot reach the server at {base}/: "),
             "--server",
@@ -354,7 +347,7 @@ async fn a_server_that_is_not_running_is_named_with_the_flag_that_chooses_it() {
     );
     one_line_failure(
         "a server that is not a URL",
-        &runs("127.0.0.1:8080", Some(ADMIN), &["token", "abc"]).await,
+        &operator("127.0.0.1:8080", Some(ADMIN), &["token", "abc"]).await,
         &[
             "qbatch-server: runs token: --server (or QBATCH_SERVER) must be an http:// or https:// URL",
         ],

@@ -9,11 +9,17 @@
 //!   CA, and with another CA, the agent exits with an error within seconds, naming the
 //!   certificate problem and `--ca-cert`, instead of retrying.
 //!
+//! - `the_operator_command_line_works_over_https_and_names_an_unverified_certificate`:
+//!   `qbatch-server runs list` with `--ca-cert` lists the run; without it, one line names the
+//!   certificate problem and `--ca-cert`.
+//!
 //! Quiet unless `TEST_LOG=1`.
 
 use std::time::Duration;
 
-use qbatch_e2e::{AgentProcess, Server, ServerOptions, TestPki, http_status};
+use qbatch_e2e::{
+    ADMIN, AgentProcess, Server, ServerOptions, TestPki, assert_one_line, http_status, operator,
+};
 
 /// A server with HTTPS from a fresh CA, and the CA's files.
 struct TlsSetup {
@@ -119,4 +125,33 @@ async fn an_agent_that_cannot_verify_the_certificate_stops_at_once_naming_the_fi
             "{name}: the agent retried a certificate it cannot verify:\n{logs}"
         );
     }
+}
+
+#[tokio::test]
+async fn the_operator_command_line_works_over_https_and_names_an_unverified_certificate() {
+    let TlsSetup { server, pki, .. } = &tls_server();
+    let (run, _token) = server.api().quiet_run().await;
+    let ca = pki.ca.display().to_string();
+    let listed = operator(
+        &server.base(),
+        Some(ADMIN),
+        &["list", "--json", "--ca-cert", &ca],
+    )
+    .await;
+    let stdout = String::from_utf8_lossy(&listed.stdout);
+    assert!(
+        listed.status.success() && stdout.contains(&run),
+        "runs list over https: {listed:?}"
+    );
+    let refused = operator(&server.base(), Some(ADMIN), &["list"]).await;
+    assert_one_line(
+        "runs list without the CA",
+        refused.status,
+        &String::from_utf8_lossy(&refused.stderr),
+        &[
+            "cannot verify the server's TLS certificate",
+            "UnknownIssuer",
+            "pass --ca-cert FILE",
+        ],
+    );
 }

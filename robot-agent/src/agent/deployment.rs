@@ -131,7 +131,7 @@ mod tests {
 
     /// A client of a server that is not there (the discard port).
     fn client() -> ServerClient {
-        let tls = crate::agent::tls::client_config(None).unwrap();
+        let tls = qbatch_tls_client::client_config(None).unwrap();
         ServerClient::new("http://127.0.0.1:9", "r", "t", tls).unwrap()
     }
 

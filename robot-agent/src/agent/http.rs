@@ -11,7 +11,7 @@ use qbatch_core::wire::{
     AssignmentAnswer, EpisodeUpload, ErrorBody, RunSummary, UploadRequest, UploadResult,
 };
 
-use super::tls::TlsProblem;
+use qbatch_tls_client::TlsProblem;
 
 /// Most bytes of a policy document the agent accepts.
 pub const MAX_POLICY_BYTES: usize = 4 * 1024 * 1024;
@@ -124,7 +124,7 @@ pub fn http_client(tls: &Arc<rustls::ClientConfig>) -> reqwest::Result<reqwest::
 
 impl ServerClient {
     /// A client for run `run_id` at `base` (e.g. `http://127.0.0.1:8080`) with the run's agent
-    /// token, over `tls` for an `https://` base ([`super::tls::client_config`]).
+    /// token, over `tls` for an `https://` base ([`qbatch_tls_client::client_config`]).
     pub fn new(
         base: &str,
         run_id: &str,
@@ -303,7 +303,7 @@ mod tests {
 
     /// A client of run `r1` at `base` with a test agent token.
     fn client(base: &str) -> ServerClient {
-        let tls = crate::agent::tls::client_config(None).unwrap();
+        let tls = qbatch_tls_client::client_config(None).unwrap();
         ServerClient::new(base, "r1", "qbatch_agent_abc", tls).unwrap()
     }
 

@@ -28,7 +28,6 @@ pub mod outbox;
 pub mod policy_source;
 pub mod run;
 pub mod stats;
-pub mod tls;
 pub mod uplink;
 pub mod ws;
 

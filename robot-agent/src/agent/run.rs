@@ -33,7 +33,6 @@ use super::live::{self, LIVE_CAPACITY, LiveSender};
 use super::outbox::Outbox;
 use super::policy_source::{PolicySlot, PolicySource, VerifiedPolicy};
 use super::stats::{AgentStats, StatsReport, write_report};
-use super::tls;
 use super::uplink::{self, Transport, Uplink, retry_delays};
 use super::ws::SessionContext;
 use crate::robot::{Robot, SimulatedRobot};
@@ -154,7 +153,7 @@ pub async fn run(
     stats.recovered(recovery.pending as u64);
     tracing::info!(agent = %name, pending = recovery.pending, removed_partial = recovery.removed_partial, "outbox open");
 
-    let tls = tls::client_config(args.ca_cert.as_deref())?;
+    let tls = qbatch_tls_client::client_config(args.ca_cert.as_deref())?;
     let client = ServerClient::new(&args.server, &args.run, &args.token, tls)?;
     let Some(spec) = join(&client, &shutdown).await? else {
         return Ok(stats.report(&name, &args.run, args.realtime, outbox.len()? as u64));

@@ -15,8 +15,8 @@ use tokio_util::sync::CancellationToken;
 use super::http::{RequestError, ServerClient};
 use super::live::LiveReceiver;
 use super::outbox::Entry;
-use super::tls::TlsProblem;
 use super::ws::{SessionContext, SessionError, run_session};
+use qbatch_tls_client::TlsProblem;
 
 /// The uplink's retry delays: the first at most 100 ms, doubling up to 5 s.
 const RETRY_FIRST: Duration = Duration::from_millis(100);

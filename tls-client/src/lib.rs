@@ -1,7 +1,8 @@
-//! TLS for the agent's connections: one rustls client configuration (the ring provider),
-//! trusting the platform's root certificates plus the CAs of `--ca-cert`, shared by the HTTP
-//! client and the WebSocket so both trust the same set; and what tells a certificate the
-//! agent cannot verify (no retry helps) apart from a server that is away.
+//! TLS for the Rust clients' connections (`robot-agent`, `qbatch-demo`, `qbatch-server runs`):
+//! one rustls client configuration (the ring provider), trusting the platform's root
+//! certificates plus the CAs of `--ca-cert`, shared by a client's HTTP and WebSocket
+//! connections so both trust the same set; and what tells a certificate the client cannot
+//! verify (no retry helps) apart from a server that is away.
 
 use std::error::Error;
 use std::path::Path;
@@ -123,7 +124,7 @@ impl TlsProblem {
     }
 }
 
-/// What to do about a certificate the agent cannot verify.
+/// What to do about a certificate the client cannot verify.
 fn fix_for(error: &CertificateError) -> &'static str {
     match error {
         CertificateError::NotValidForName | CertificateError::NotValidForNameContext { .. } => {
