@@ -76,6 +76,21 @@ fn deployment(summary: &Value, key: &str) -> Option<u64> {
     summary["deployment"]["deployment"][key].as_u64()
 }
 
+/// Waits for `version` to go on trial, uploads two evaluation episodes of it at `costs`, and
+/// waits for the referee to promote it.
+async fn promote_on_trial(api: &Api, run: &str, token: &str, version: u64, costs: [f32; 2]) {
+    wait_for(api, run, &format!("version {version} on trial"), |s| {
+        deployment(s, "challenger") == Some(version)
+    })
+    .await;
+    let evaluations = costs.map(|cost| episode(Some(version), "evaluate", cost));
+    upload(api, run, token, &evaluations).await;
+    wait_for(api, run, &format!("version {version} promoted"), |s| {
+        deployment(s, "champion") == Some(version)
+    })
+    .await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_run_is_created_pinned_rolled_back_listed_and_given_a_new_token() {
     let server = Server::start(ServerOptions::default());
@@ -137,43 +152,9 @@ async fn a_run_is_created_pinned_rolled_back_listed_and_given_a_new_token() {
         ],
     )
     .await;
-    wait_for(&api, &run, "version 1 on trial", |s| {
-        deployment(s, "challenger") == Some(1)
-    })
-    .await;
-    upload(
-        &api,
-        &run,
-        &token,
-        &[
-            episode(Some(1), "evaluate", 0.50),
-            episode(Some(1), "evaluate", 0.52),
-        ],
-    )
-    .await;
-    wait_for(&api, &run, "version 1 promoted", |s| {
-        deployment(s, "champion") == Some(1)
-    })
-    .await;
+    promote_on_trial(&api, &run, &token, 1, [0.50, 0.52]).await;
     upload(&api, &run, &token, &[episode(Some(1), "explore", 0.5)]).await;
-    wait_for(&api, &run, "version 2 on trial", |s| {
-        deployment(s, "challenger") == Some(2)
-    })
-    .await;
-    upload(
-        &api,
-        &run,
-        &token,
-        &[
-            episode(Some(2), "evaluate", 0.010),
-            episode(Some(2), "evaluate", 0.012),
-        ],
-    )
-    .await;
-    wait_for(&api, &run, "version 2 promoted", |s| {
-        deployment(s, "champion") == Some(2)
-    })
-    .await;
+    promote_on_trial(&api, &run, &token, 2, [0.010, 0.012]).await;
 
     let pinned = ok_json(
         "runs pin",
