@@ -2,7 +2,8 @@
 //! one rustls client configuration (the ring provider), trusting the platform's root
 //! certificates plus the CAs of `--ca-cert`, shared by a client's HTTP and WebSocket
 //! connections so both trust the same set; and what tells a certificate the client cannot
-//! verify (no retry helps) apart from a server that is away.
+//! verify (no retry helps) apart from a server that is away. The crypto provider and the
+//! reading of PEM certificate files are the server's too (`--tls-cert`).
 
 use std::error::Error;
 use std::path::Path;
@@ -23,7 +24,7 @@ pub fn client_config(ca_cert: Option<&Path>) -> anyhow::Result<Arc<rustls::Clien
     }
     roots.add_parsable_certificates(platform.certs);
     if let Some(path) = ca_cert {
-        for cert in read_certificates(path)? {
+        for cert in read_certificates("--ca-cert", path)? {
             roots.add(cert).with_context(|| {
                 format!(
                     "--ca-cert {}: a certificate rustls cannot use as a root",
@@ -43,25 +44,23 @@ pub fn client_config(ca_cert: Option<&Path>) -> anyhow::Result<Arc<rustls::Clien
 /// rustls's ring provider. Deprecated since rustls 0.23.48 for lacking post-quantum key
 /// exchange; used because the alternative, aws-lc-rs, needs cmake and a long C build.
 #[allow(deprecated)]
-fn provider() -> Arc<rustls::crypto::CryptoProvider> {
+pub fn provider() -> Arc<rustls::crypto::CryptoProvider> {
     Arc::new(rustls::crypto::ring::default_provider())
 }
 
-/// The PEM certificates of a `--ca-cert` file, at least one.
-fn read_certificates(path: &Path) -> anyhow::Result<Vec<CertificateDer<'static>>> {
+/// The PEM certificates of the file given to `flag` (`--ca-cert`, `--tls-cert`), at least
+/// one; each failure names the flag and the file.
+pub fn read_certificates(flag: &str, path: &Path) -> anyhow::Result<Vec<CertificateDer<'static>>> {
     let bytes = std::fs::read(path)
-        .with_context(|| format!("--ca-cert {}: cannot read the file", path.display()))?;
+        .with_context(|| format!("{flag} {}: cannot read the file", path.display()))?;
     let certs = CertificateDer::pem_slice_iter(&bytes)
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| {
-            anyhow::anyhow!(
-                "--ca-cert {}: not a PEM certificate file: {e}",
-                path.display()
-            )
+            anyhow::anyhow!("{flag} {}: not a PEM certificate file: {e}", path.display())
         })?;
     if certs.is_empty() {
         anyhow::bail!(
-            "--ca-cert {}: holds no PEM certificate (\"-----BEGIN CERTIFICATE-----\")",
+            "{flag} {}: holds no PEM certificate (\"-----BEGIN CERTIFICATE-----\")",
             path.display()
         );
     }

@@ -2,12 +2,12 @@
 //! and the rustls configuration built from their PEM files, with one-line errors naming the
 //! file and what is wrong with it.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::Context;
+use rustls::pki_types::PrivateKeyDer;
 use rustls::pki_types::pem::PemObject;
-use rustls::pki_types::{CertificateDer, PrivateKeyDer};
 
 /// The TLS flags, shared by `qbatch-server` and the demo.
 #[derive(Clone, Debug, Default, clap::Args)]
@@ -53,27 +53,16 @@ impl TlsFiles {
     /// Reads both files and builds the server's TLS configuration (HTTP/1.1, which carries the
     /// WebSocket upgrade).
     pub fn load(&self) -> anyhow::Result<Arc<rustls::ServerConfig>> {
-        let certs = CertificateDer::pem_slice_iter(&read("--tls-cert", &self.cert)?)
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| {
-                anyhow::anyhow!(
-                    "--tls-cert {}: not a PEM certificate file: {e}",
-                    self.cert.display()
-                )
-            })?;
-        if certs.is_empty() {
-            anyhow::bail!(
-                "--tls-cert {}: holds no PEM certificate (\"-----BEGIN CERTIFICATE-----\")",
-                self.cert.display()
-            );
-        }
-        let key = PrivateKeyDer::from_pem_slice(&read("--tls-key", &self.key)?).map_err(|e| {
+        let certs = qbatch_tls_client::read_certificates("--tls-cert", &self.cert)?;
+        let key = std::fs::read(&self.key)
+            .with_context(|| format!("--tls-key {}: cannot read the file", self.key.display()))?;
+        let key = PrivateKeyDer::from_pem_slice(&key).map_err(|e| {
             anyhow::anyhow!(
                 "--tls-key {}: holds no PEM private key (PKCS#8, PKCS#1 or SEC1): {e}",
                 self.key.display()
             )
         })?;
-        let mut config = rustls::ServerConfig::builder_with_provider(provider())
+        let mut config = rustls::ServerConfig::builder_with_provider(qbatch_tls_client::provider())
             .with_safe_default_protocol_versions()
             .context("the TLS protocol versions")?
             .with_no_client_auth()
@@ -90,19 +79,10 @@ impl TlsFiles {
     }
 }
 
-fn read(flag: &str, path: &Path) -> anyhow::Result<Vec<u8>> {
-    std::fs::read(path).with_context(|| format!("{flag} {}: cannot read the file", path.display()))
-}
-
-/// rustls's ring provider. Deprecated since rustls 0.23.48 for lacking post-quantum key
-/// exchange; used because the alternative, aws-lc-rs, needs cmake and a long C build.
-#[allow(deprecated)]
-fn provider() -> Arc<rustls::crypto::CryptoProvider> {
-    Arc::new(rustls::crypto::ring::default_provider())
-}
-
 #[cfg(test)]
 mod tests {
+    use std::path::Path;
+
     use super::*;
 
     /// A self-signed certificate for 127.0.0.1 and its key, written to `dir`.
