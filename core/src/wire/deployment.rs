@@ -199,8 +199,9 @@ impl Assignment {
 /// Otherwise the episode draws its role from a low-discrepancy sequence over the agent's
 /// episodes, offset per slot so that agents at the same count take different roles, with the
 /// configured shares: the challenger (the champion when no trial is open), exploration, the
-/// baseline, or the champion (the baseline before there is one, or exploration when the run
-/// has no baseline share).
+/// baseline, or the champion. Before the first champion, the champion's share evaluates the
+/// challenger on trial, so that a first version is decided sooner; with no trial open it runs
+/// the baseline (exploration when the run has no baseline share).
 pub fn assign(d: &Deployment, slot: u32, episode: u64) -> Assignment {
     let c = &d.config;
     if c.serving == Serving::Newest {
@@ -210,10 +211,13 @@ pub fn assign(d: &Deployment, slot: u32, episode: u64) -> Assignment {
         return Assignment::new(Some(v), Purpose::Evaluate, Role::Pinned);
     }
     let u = draw(slot, episode);
-    let champion = || match d.champion {
-        Some(v) => Assignment::new(Some(v), Purpose::Evaluate, Role::Champion),
-        None if c.baseline_share > 0.0 => Assignment::new(None, Purpose::Baseline, Role::Baseline),
-        None => Assignment::new(d.newest, Purpose::Explore, Role::Explore),
+    let champion = || match (d.champion, d.challenger) {
+        (Some(v), _) => Assignment::new(Some(v), Purpose::Evaluate, Role::Champion),
+        (None, Some(v)) => Assignment::new(Some(v), Purpose::Evaluate, Role::Challenger),
+        (None, None) if c.baseline_share > 0.0 => {
+            Assignment::new(None, Purpose::Baseline, Role::Baseline)
+        }
+        (None, None) => Assignment::new(d.newest, Purpose::Explore, Role::Explore),
     };
     if u < c.challenger_share {
         match d.challenger {
@@ -528,6 +532,19 @@ mod tests {
         let s = shares(&no_baseline, 2, 0..300);
         assert_eq!(s[2], 0.0);
         assert!((s[1] - 1.0).abs() < 1e-9, "{s:?}");
+    }
+
+    #[test]
+    fn before_a_champion_a_trial_takes_the_champions_share_too() {
+        let d = Deployment {
+            revision: 0,
+            champion: None,
+            ..deployment()
+        };
+        let s = shares(&d, 1, 0..300);
+        assert!((s[0] - (1.0 - 1.0 / 3.0 - 0.1)).abs() < 0.02, "{s:?}");
+        assert!((s[2] - 0.1).abs() < 0.02, "{s:?}");
+        assert_eq!(s[3], 0.0);
     }
 
     #[test]

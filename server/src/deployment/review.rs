@@ -2,7 +2,7 @@
 //! evaluation episodes measured, the trial to open or the rule's decision to apply. Pure; the
 //! referee task (`tasks::referee`) reads the inputs and sends the action to the writer.
 
-use super::rule::{Against, Verdict, judge, judge_alone};
+use super::rule::{Against, Verdict, give_way, judge, judge_alone};
 use super::transition::Action;
 use crate::domain::{Measured, Stored};
 use qbatch_core::wire::Serving;
@@ -23,8 +23,9 @@ pub struct Measurements {
 /// With a trial open: against the champion when there is one; for a first version against
 /// the baseline once it has `min_episodes` episodes, or alone when the run has no baseline
 /// share (promoted after `min_episodes`) or the baseline never got its minimum by the time the
-/// challenger has `max_episodes`. Without a trial: the newest version, when it is newer than
-/// every version trialled so far. Nothing while pinned, or under newest serving.
+/// challenger has `max_episodes`. An undecided challenger gives way once a newer version is
+/// published ([`give_way`]). Without a trial: the newest version, when it is newer than every
+/// version trialled so far. Nothing while pinned, or under newest serving.
 pub fn review(stored: &Stored, m: &Measurements) -> Option<Action> {
     let d = &stored.deployment;
     if d.config.serving == Serving::Newest || d.pinned.is_some() {
@@ -42,6 +43,11 @@ pub fn review(stored: &Stored, m: &Measurements) -> Option<Action> {
             }
             None => judge_alone(&m.challenger, rule),
         };
+        let decision = if d.newest > d.challenger {
+            give_way(decision)
+        } else {
+            decision
+        };
         return (decision.verdict != Verdict::Wait).then(|| Action::Judge(Box::new(decision)));
     }
     let newest = d.newest?;
@@ -52,6 +58,7 @@ pub fn review(stored: &Stored, m: &Measurements) -> Option<Action> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::deployment::rule::Reason;
     use crate::domain::Sample;
     use crate::domain::deployment_record::synthetic;
     use qbatch_core::wire::Version;
@@ -116,6 +123,43 @@ mod tests {
             panic!("no verdict")
         };
         assert_eq!((d.verdict, d.incumbent), (Verdict::Promote, None));
+    }
+
+    #[test]
+    fn an_undecided_challenger_gives_way_to_a_newer_version_unless_it_is_ahead() {
+        // Equal on success, at a cost spread of 0.4: undecided after the minimum.
+        let noisy = |n, mean| crate::domain::measured::synthetic(n, mean, 0.4 * mean, 1.0, 7);
+        let level = Measurements {
+            challenger: noisy(25, 0.0102),
+            champion: Some(noisy(40, 0.010)),
+            baseline: Measured::default(),
+        };
+        // A budget at which a small gain could still be shown, so the outlook keeps it on.
+        let long = |newest| {
+            let mut s = synthetic(v(1), v(2), v(newest));
+            s.deployment.config.max_episodes = 2000;
+            s
+        };
+        let decide = |s: &Stored, m: &Measurements| match review(s, m) {
+            Some(Action::Judge(d)) => Some((d.verdict, d.reason)),
+            None => None,
+            Some(other) => panic!("{other:?}"),
+        };
+        assert_eq!(decide(&long(2), &level), None, "none newer");
+        assert_eq!(
+            decide(&long(3), &level),
+            Some((Verdict::Retire, Reason::Superseded))
+        );
+        let ahead = Measurements {
+            challenger: noisy(25, 0.0090),
+            ..level
+        };
+        assert_eq!(decide(&long(3), &ahead), None, "ahead runs on");
+        let thin = Measurements {
+            challenger: noisy(10, 0.0102),
+            ..level
+        };
+        assert_eq!(decide(&long(3), &thin), None, "below the minimum");
     }
 
     #[test]

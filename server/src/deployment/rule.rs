@@ -85,6 +85,9 @@ pub enum Reason {
     OutOfEpisodes,
     /// A first version with nothing to compare it with, after `min_episodes`.
     Alone,
+    /// Undecided after `min_episodes`, not ahead of the incumbent on its estimates, while a
+    /// newer version waits ([`give_way`]).
+    Superseded,
 }
 
 /// The verdict and the figures that decided it (stored with promotion and retirement events).
@@ -173,6 +176,32 @@ pub fn judge_alone(challenger: &Measured, config: &DeploymentConfig) -> Decision
         cost: None,
         success: None,
         confidence: config.confidence,
+    }
+}
+
+/// Ends an undecided trial in favour of a newer version: a challenger with `min_episodes`
+/// and no verdict is retired unless its estimates are ahead of the incumbent's (cheaper per
+/// cycle, and at least as successful where both report). It only ever retires, so it adds no
+/// wrong promotion; it spends the trial's remaining episodes on the newer version instead of a
+/// challenger that is, as far as can be seen, no better.
+pub fn give_way(decision: Decision) -> Decision {
+    let ahead = decision.incumbent.is_some_and(|i| {
+        let c = &decision.challenger;
+        let cheaper = c.mean_cost_per_cycle < i.mean_cost_per_cycle;
+        let as_successful = match (c.success_rate(), i.success_rate()) {
+            (Some(c), Some(i)) => c >= i,
+            _ => true,
+        };
+        cheaper && as_successful
+    });
+    if decision.reason == Reason::Undecided && !ahead {
+        Decision {
+            verdict: Verdict::Retire,
+            reason: Reason::Superseded,
+            ..decision
+        }
+    } else {
+        decision
     }
 }
 
