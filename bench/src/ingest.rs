@@ -231,7 +231,7 @@ fn breakdown(bank: &EpisodeBank, n: usize, repeats: u32) -> anyhow::Result<Value
             .map(|(i, e)| validate_upload(&spec, e, &format!("episodes[{i}]")))
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| anyhow::anyhow!("the body does not validate: {e}"))?;
-        let with_digest = t.elapsed().as_secs_f64();
+        validate.push(t.elapsed().as_secs_f64());
 
         let t = Instant::now();
         for e in &valid {
@@ -243,9 +243,7 @@ fn breakdown(bank: &EpisodeBank, n: usize, repeats: u32) -> anyhow::Result<Value
                 e.purpose,
             ));
         }
-        let d = t.elapsed().as_secs_f64();
-        digests.push(d);
-        validate.push((with_digest - d).max(0.0));
+        digests.push(t.elapsed().as_secs_f64());
 
         let t = Instant::now();
         for e in &valid {
@@ -257,10 +255,11 @@ fn breakdown(bank: &EpisodeBank, n: usize, repeats: u32) -> anyhow::Result<Value
     }
     let per_transition_us =
         |samples: &[f64]| Summary::of(samples).map(|s| s.median / transitions * 1e6);
+    // The validation computes the digest: it is timed with it, and the digest alone beside it
+    // (a difference of the two would be noise around the validation's few nanoseconds).
     let stages = [
         ("json_parse", per_transition_us(&parse)),
-        ("validate", per_transition_us(&validate)),
-        ("digest", per_transition_us(&digests)),
+        ("validate_with_digest", per_transition_us(&validate)),
         ("blob_pack", per_transition_us(&pack)),
     ];
     let total: f64 = stages.iter().filter_map(|(_, v)| *v).sum();
@@ -271,6 +270,7 @@ fn breakdown(bank: &EpisodeBank, n: usize, repeats: u32) -> anyhow::Result<Value
         "bytes_per_transition": body.len() as f64 / transitions,
         "us_per_transition": stages.iter().map(|(k, v)| (k.to_string(), json!(v))).collect::<serde_json::Map<_, _>>(),
         "us_per_transition_total": total,
+        "digest_us_per_transition": per_transition_us(&digests),
         "one_core_ceiling_transitions_per_s": 1e6 / total.max(1e-12),
         "repeats": repeats,
     }))

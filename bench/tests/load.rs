@@ -134,13 +134,14 @@ fn the_ingest_subcommand_reports_throughput_raw_sqlite_and_the_breakdown() {
     );
     let b = only(&f, "ingest_breakdown");
     assert_eq!(b.len(), 1);
-    for stage in ["json_parse", "validate", "digest", "blob_pack"] {
+    for stage in ["json_parse", "validate_with_digest", "blob_pack"] {
         assert!(
             b[0]["us_per_transition"][stage].as_f64().unwrap() > 0.0,
             "{stage}: {}",
             b[0]
         );
     }
+    assert!(b[0]["digest_us_per_transition"].as_f64().unwrap() > 0.0);
 }
 
 #[test]
