@@ -91,9 +91,10 @@ pub fn policy_runs(
 }
 
 /// Runs the hand-coded controller through the learner's action set and decision period from
-/// every start seed: at each decision its set-point is quantised to an action
-/// ([`QuantisedHandCoded`]), held for the spec's `decision_cycles` (the baseline the
-/// networked agent runs on a simulated robot).
+/// every start seed: at each decision it chooses one of the set's actions
+/// ([`QuantisedHandCoded`]: the nearest set-point, on dribble a lookahead that keeps the ball),
+/// held for the spec's `decision_cycles` (the baseline the networked agent runs on a
+/// simulated robot).
 pub fn evaluate_quantised_baseline(task: &mut dyn Task, seeds: &[u64]) -> Evaluation {
     Evaluation::of(&quantised_baseline_runs(task, seeds))
 }
@@ -187,14 +188,14 @@ mod tests {
 
     /// The figures of `docs/deviations.md` (200 starts of seed 7; `qbatch-lab eval
     /// --controller baseline`), with some slack: the quantised baseline stays near the
-    /// continuous controller on rotate and pass and is far weaker on dribble.
+    /// continuous controller on every task (on dribble by its lookahead).
     #[test]
     fn the_quantised_baseline_against_the_continuous_controller() {
         let seeds = start_seeds(7, 200);
         // (task, least quantised success, most quantised cost over the continuous one's)
         for (name, success, cost_ratio) in [
             (TaskName::Rotate, 0.95, 1.6),
-            (TaskName::Dribble, 0.25, 12.0),
+            (TaskName::Dribble, 0.9, 1.6),
             (TaskName::Pass, 0.7, 1.3),
         ] {
             let mut task = tasks::of(name);
@@ -202,7 +203,7 @@ mod tests {
             let quantised = evaluate_quantised_baseline(task.as_mut(), &seeds);
             assert!(quantised.success_rate >= success, "{name}: {quantised:?}");
             assert!(
-                quantised.success_rate <= continuous.success_rate,
+                quantised.success_rate <= continuous.success_rate + 0.05,
                 "{name}: {quantised:?} {continuous:?}"
             );
             let ratio = quantised.mean_cost_per_cycle / continuous.mean_cost_per_cycle;

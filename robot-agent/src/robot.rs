@@ -130,7 +130,8 @@ impl Robot for SimulatedRobot {
         true
     }
 
-    /// The task's hand-coded controller through the action set ([`QuantisedHandCoded`]).
+    /// The task's hand-coded controller through the action set ([`QuantisedHandCoded`]): the
+    /// quantised baseline.
     fn baseline_action(&mut self) -> Option<usize> {
         Some(self.baseline.choose(self.task.as_mut()))
     }

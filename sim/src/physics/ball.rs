@@ -177,6 +177,11 @@ impl Ball {
         self.grip
     }
 
+    /// Sets the grip factor (a model that assumes a grip rather than knowing the episode's).
+    pub fn set_grip(&mut self, grip: f32) {
+        self.grip = grip;
+    }
+
     /// Draws a new grip factor for a new episode.
     pub fn draw_grip(&mut self, rng: &mut impl Rng) {
         let v = self.params.grip_variation;

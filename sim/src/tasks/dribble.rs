@@ -17,7 +17,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::cost::smooth_cost;
-use super::{Control, EpisodeMeasures, StepResult, Task, TracePoint};
+use super::{Control, EpisodeMeasures, PlanOutcome, StepResult, Task, TracePoint};
 use crate::controllers::Dribbler;
 use crate::physics::{
     BallParams, ParamError, Pose, RobotParams, TrackerParams, Vec2, Velocity, World, sign,
@@ -51,6 +51,11 @@ pub const CARRY_SPEED: (f32, f32) = (1.5, 2.5);
 pub const CARRY_CYCLES: usize = 30;
 /// Most cycles the approach may take before the ball is placed in the grabber directly.
 pub const APPROACH_MAX_CYCLES: usize = 120;
+
+/// The grip factor the quantised baseline's lookahead assumes ([`Task::predict_plan`]): the
+/// share of the grabber's limits the hand-coded dribbler budgets for (4.9 of 7 m/s² sideways,
+/// 3.15 of 4.5 m/s² pulling), since no controller knows the episode's drawn grip.
+pub const LOOKAHEAD_GRIP: f32 = 0.7;
 
 /// The dribbling task on the simulated robot.
 #[derive(Clone, Debug)]
@@ -253,6 +258,24 @@ impl Task for Dribble {
         let (e, v) = self.predicted();
         let (vx, vy, omega) = self.controller.control(e, v.vy, v.omega);
         Control { vx, vy, omega }
+    }
+
+    /// The simulator's motion model run on a copy of the world, with the grip the dribbler
+    /// assumes ([`LOOKAHEAD_GRIP`]) instead of the episode's: the plan fails if the grabber
+    /// releases the ball in any cycle (stricter than the filtered loss), and its error is the
+    /// heading error at its end. The copy draws its own noise, not the episode's.
+    fn predict_plan(&self, plan: &[Control]) -> Option<PlanOutcome> {
+        let mut world = self.world.clone();
+        world.ball.set_grip(LOOKAHEAD_GRIP);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let kept = plan.iter().all(|&control| {
+            world.step(control.into(), &mut rng);
+            world.ball.engaged()
+        });
+        Some(PlanOutcome {
+            fails: !kept,
+            error: wrap_angle(self.target - world.robot.pose().theta).abs(),
+        })
     }
 
     fn step(&mut self, control: Control) -> StepResult {

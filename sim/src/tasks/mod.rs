@@ -42,6 +42,16 @@ impl From<Control> for crate::physics::Velocity {
     }
 }
 
+/// What a task's model predicts for a plan of set-points ([`Task::predict_plan`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PlanOutcome {
+    /// Whether the plan runs into the task's failure.
+    pub fails: bool,
+    /// How far from its goal the task is at the end of the plan (dribble: the heading
+    /// error, rad).
+    pub error: f32,
+}
+
 /// What one control cycle cost and whether it ended the episode.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StepResult {
@@ -100,6 +110,13 @@ pub trait Task: Send {
 
     /// The hand-coded baseline's set-point for the current situation.
     fn hand_coded_control(&mut self) -> Control;
+
+    /// What the task's model predicts for the set-points of `plan`, one per cycle from now
+    /// (the quantised baseline's lookahead, [`quantised`]); `None` (the default) when the task
+    /// offers no model.
+    fn predict_plan(&self, _plan: &[Control]) -> Option<PlanOutcome> {
+        None
+    }
 
     /// Advances one control cycle with this set-point.
     fn step(&mut self, control: Control) -> StepResult;
