@@ -43,7 +43,7 @@ pub struct Summary {
     /// The version the robots run greedily (the champion or a pinned version).
     #[serde(default)]
     pub deployed_version: Option<u64>,
-    /// Champion, challenger, pin, settings and the champion against the baseline.
+    /// Champion, challenger, pin, settings and the champion against the quantised baseline.
     #[serde(default)]
     pub deployment: Option<DeploymentStatus>,
     /// The run's spec.

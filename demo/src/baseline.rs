@@ -1,4 +1,5 @@
-//! The champion against the baseline controller as the server measured them on the robots' own
+//! The champion against the quantised baseline (the robots' own controller through the action
+//! set, `docs/deployment.md`, "Two references") as the server measured them on the robots' own
 //! episodes (`deployment.champion_vs_baseline` of the run summary).
 
 use qbatch_core::wire::{BaselineComparison, Interval, Serving};
@@ -23,17 +24,19 @@ fn interval(i: &Interval, scale: f64, digits: usize) -> String {
 /// difference with their intervals, and the verdict.
 pub fn lines(summary: &Summary) -> Vec<String> {
     let Some(status) = &summary.deployment else {
-        return vec!["  champion against the baseline: the server reports no deployment".into()];
+        return vec![
+            "  champion against the quantised baseline: the server reports no deployment".into(),
+        ];
     };
     if status.deployment.config.serving == Serving::Newest {
-        return vec!["  champion against the baseline: none (newest serving)".into()];
+        return vec!["  champion against the quantised baseline: none (newest serving)".into()];
     }
     let champion = summary
         .deployed_version
         .map_or("the champion".into(), |v| format!("champion v{v}"));
     let Some(c) = &status.champion_vs_baseline else {
         return vec![format!(
-            "  {champion} against the baseline: not measured yet (each needs 2 episodes)"
+            "  {champion} against the quantised baseline: not measured yet (each needs 2 episodes)"
         )];
     };
     comparison_lines(&champion, c)
@@ -49,7 +52,7 @@ fn comparison_lines(champion: &str, c: &BaselineComparison) -> Vec<String> {
         .as_ref()
         .map_or("-".into(), |i| interval(i, 100.0, 1));
     vec![
-        format!("  {champion} against the baseline (the robots' episodes):"),
+        format!("  {champion} against the quantised baseline (the robots' episodes):"),
         format!(
             "    champion {:>6} evaluation episodes, success {}",
             c.champion_episodes,
@@ -125,7 +128,7 @@ pub(crate) mod tests {
         };
         let got = lines(&summary(Serving::Champion, Some(7), Some(vs))).join("\n");
         for want in [
-            "  champion v7 against the baseline (the robots' episodes):",
+            "  champion v7 against the quantised baseline (the robots' episodes):",
             "    champion    412 evaluation episodes, success 97.1 %",
             "    baseline     61 baseline episodes,   success 88.5 %",
             "cost advantage per cycle (baseline minus champion) +0.0012 (95 % interval +0.0004 to +0.0020)",
@@ -140,11 +143,13 @@ pub(crate) mod tests {
     fn missing_figures_say_why() {
         assert_eq!(
             lines(&summary(Serving::Champion, None, None)),
-            ["  the champion against the baseline: not measured yet (each needs 2 episodes)"]
+            [
+                "  the champion against the quantised baseline: not measured yet (each needs 2 episodes)"
+            ]
         );
         assert_eq!(
             lines(&summary(Serving::Newest, None, None)),
-            ["  champion against the baseline: none (newest serving)"]
+            ["  champion against the quantised baseline: none (newest serving)"]
         );
         let mut bare = summary(Serving::Champion, None, None);
         bare.deployment = None;

@@ -1,4 +1,4 @@
-//! A learned policy against the task's hand-coded controller on the same starts: the figures,
+//! A learned policy against the task's continuous hand-coded controller on the same starts: the figures,
 //! 95 % intervals of the paired per-start differences, and a one-word verdict.
 
 use qbatch_sim::tasks::runner::EpisodeRun;
@@ -64,7 +64,7 @@ impl Interval {
     }
 }
 
-/// How a learned policy compares with the hand-coded controller.
+/// How a learned policy compares with the continuous hand-coded controller.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Verdict {
     /// Succeeds more often, or as often at a lower cost per cycle (95 % intervals).
@@ -101,7 +101,7 @@ impl Verdict {
     }
 }
 
-/// A policy version against the hand-coded controller, start by start.
+/// A policy version against the continuous hand-coded controller, start by start.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Comparison {
     /// The policy version.
@@ -110,7 +110,7 @@ pub struct Comparison {
     pub starts: usize,
     /// The policy's figures.
     pub policy: Figures,
-    /// The hand-coded controller's figures.
+    /// The continuous hand-coded controller's figures.
     pub hand_coded: Figures,
     /// Policy minus hand-coded success (0 or 1 per start).
     pub success_diff: Interval,
@@ -172,8 +172,8 @@ impl Comparison {
         )
     }
 
-    /// The one-line verdict with both intervals, e.g. `v12 is better than the hand-coded
-    /// controller: success +4.0 points (95 % interval +1.2 to +6.8), cost per cycle -0.0017
+    /// The one-line verdict with both intervals, e.g. `v12 is better than the continuous
+    /// hand-coded controller: success +4.0 points (95 % interval +1.2 to +6.8), cost per cycle -0.0017
     /// (-0.0023 to -0.0011), 200 paired starts`.
     pub fn verdict_line(&self) -> String {
         let than = match self.verdict {
@@ -184,7 +184,7 @@ impl Comparison {
         let s = self.success_diff;
         let c = self.cost_diff;
         format!(
-            "v{} is {than} the hand-coded controller: success {:+.1} points (95 % interval {:+.1} to {:+.1}), cost per cycle {:+.4} ({:+.4} to {:+.4}), {} paired starts",
+            "v{} is {than} the continuous hand-coded controller: success {:+.1} points (95 % interval {:+.1} to {:+.1}), cost per cycle {:+.4} ({:+.4} to {:+.4}), {} paired starts",
             self.version,
             100.0 * s.mean,
             100.0 * s.low,
@@ -280,15 +280,14 @@ mod tests {
         assert!((c.success_diff.mean - 0.5).abs() < 1e-12 && c.success_diff.above_zero());
         assert_eq!(c.verdict, Verdict::Better);
         let line = c.verdict_line();
-        assert!(line.starts_with("v7 is better than the hand-coded controller: success +50.0 points (95 % interval +34.3 to +65.7), cost per cycle -0.0100"), "{line}");
+        assert!(line.starts_with("v7 is better than the continuous hand-coded controller: success +50.0 points (95 % interval +34.3 to +65.7), cost per cycle -0.0100"), "{line}");
         assert!(line.ends_with("40 paired starts"), "{line}");
         assert_eq!(c.short(), "v7 100 % 0.0100/cycle");
 
         let same = Comparison::of(3, &hand, &hand);
         assert_eq!(same.verdict, Verdict::Level);
-        assert!(
-            same.verdict_line()
-                .starts_with("v3 is level with the hand-coded controller: success +0.0 points")
-        );
+        assert!(same.verdict_line().starts_with(
+            "v3 is level with the continuous hand-coded controller: success +0.0 points"
+        ));
     }
 }

@@ -27,8 +27,8 @@ pub const ROTATE_LEVEL: f64 = 0.95;
 /// A version is bad when its success is under this share of the reference's.
 pub const BAD_FRACTION: f64 = 0.9;
 
-/// The success level of `task`: rotate's fixed level, else the hand-coded controller's success
-/// on the demo's final fresh starts.
+/// The success level of `task`: rotate's fixed level, else the continuous hand-coded
+/// controller's success on the demo's final fresh starts.
 pub fn level(task: TaskName, hand_coded_success: f64) -> f64 {
     match task {
         TaskName::Rotate => ROTATE_LEVEL,

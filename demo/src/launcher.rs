@@ -264,7 +264,7 @@ impl<'a> Demo<'a> {
     }
 
     /// A run's progress line (iterations, their rate, episodes, what the robots run against
-    /// the hand-coded controller) and whether it has done `--iterations`.
+    /// the continuous hand-coded controller) and whether it has done `--iterations`.
     async fn progress_line(
         &self,
         run: &CreatedRun,
@@ -291,8 +291,8 @@ impl<'a> Demo<'a> {
         (line, done)
     }
 
-    /// The version the run's robots run and the best one, each against the hand-coded
-    /// controller on `starts` fresh starts ([`learned::Evaluator::learned`]).
+    /// The version the run's robots run and the best one, each against the continuous
+    /// hand-coded controller on `starts` fresh starts ([`learned::Evaluator::learned`]).
     async fn learned(
         &self,
         evaluator: &mut learned::Evaluator,

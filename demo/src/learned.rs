@@ -1,6 +1,6 @@
 //! What the robots learned: the version they run (the run summary's deployed version, or the
 //! newest under newest serving), and the run's best one, each evaluated
-//! in-process against the task's hand-coded controller on the same fresh starts (starts no
+//! in-process against the task's continuous hand-coded controller on the same fresh starts (starts no
 //! agent trained on). The simulations run off the async runtime (`spawn_blocking`); the
 //! hand-coded controller's episodes and every version's comparison are computed once.
 
@@ -50,7 +50,7 @@ pub fn robots(summary: &Summary, requested: Serving) -> Robots {
                 Robots::Run(v, "pinned")
             }
             Some(v) => Robots::Run(v, "champion"),
-            None => Robots::Nothing("no version deployed yet (the baseline runs)"),
+            None => Robots::Nothing("no version deployed yet (the quantised baseline runs)"),
         },
     }
 }
@@ -78,7 +78,8 @@ async fn best_policy(
     fetch_document(http, &format!("{base}/api/runs/{run_id}/policy?best=true")).await
 }
 
-/// What a run's robots run and the best version, each against the hand-coded controller.
+/// What a run's robots run and the best version, each against the continuous hand-coded
+/// controller.
 #[derive(Clone, Debug)]
 pub struct Learned {
     /// The version the robots run.
@@ -97,7 +98,8 @@ pub struct Evaluator {
 }
 
 impl Learned {
-    /// `robots run champion v5 80 % 0.0123/cycle, best v4 ..., hand-coded 95 % 0.0100/cycle
+    /// `robots run champion v5 80 % 0.0123/cycle, best v4 ..., continuous hand-coded 95 %
+    /// 0.0100/cycle
     /// (40 starts): worse`: the short form for the progress lines.
     pub fn short(&self) -> String {
         let d = &self.deployed;
@@ -107,7 +109,7 @@ impl Learned {
             .map(|b| format!(", best {}", b.short()))
             .unwrap_or_default();
         format!(
-            "robots run {} {}{best}, hand-coded {:.0} % {:.4}/cycle ({} starts): {}",
+            "robots run {} {}{best}, continuous hand-coded {:.0} % {:.4}/cycle ({} starts): {}",
             self.role,
             d.short(),
             100.0 * d.hand_coded.success_rate,
@@ -122,7 +124,7 @@ impl Learned {
         let d = &self.deployed;
         let row = |label: String, f: &crate::comparison::Figures| {
             format!(
-                "    {label:<22} success {:>5.1} %, cost per cycle {:.4}",
+                "    {label:<32} success {:>5.1} %, cost per cycle {:.4}",
                 100.0 * f.success_rate,
                 f.cost_per_cycle
             )
@@ -138,7 +140,10 @@ impl Learned {
         if let Some(b) = &self.best {
             lines.push(row(format!("best policy v{}", b.version), &b.policy));
         }
-        lines.push(row("hand-coded controller".into(), &d.hand_coded));
+        lines.push(row(
+            "continuous hand-coded controller".into(),
+            &d.hand_coded,
+        ));
         lines.push(format!("  verdict: {}", d.verdict_line()));
         if let Some(b) = &self.best {
             lines.push(format!("  best:    {}", b.verdict_line()));
@@ -288,17 +293,17 @@ mod tests {
         let report = learned.report().join("\n");
         for figure in [
             "(10 fresh starts, the same for every controller)",
-            "robots' v9 (champion)  success 100.0 %, cost per cycle 0.0100",
-            "best policy v4         success  20.0 %, cost per cycle 0.0300",
-            "hand-coded controller  success  50.0 %, cost per cycle 0.0200",
-            "verdict: v9 is better than the hand-coded controller: success +50.0 points",
-            "best:    v4 is worse than the hand-coded controller: success -30.0 points",
+            "robots' v9 (champion)            success 100.0 %, cost per cycle 0.0100",
+            "best policy v4                   success  20.0 %, cost per cycle 0.0300",
+            "continuous hand-coded controller success  50.0 %, cost per cycle 0.0200",
+            "verdict: v9 is better than the continuous hand-coded controller: success +50.0 points",
+            "best:    v4 is worse than the continuous hand-coded controller: success -30.0 points",
         ] {
             assert!(report.contains(figure), "{figure:?} in\n{report}");
         }
         assert_eq!(
             learned.short(),
-            "robots run champion v9 100 % 0.0100/cycle, best v4 20 % 0.0300/cycle, hand-coded 50 % 0.0200/cycle (10 starts): better"
+            "robots run champion v9 100 % 0.0100/cycle, best v4 20 % 0.0300/cycle, continuous hand-coded 50 % 0.0200/cycle (10 starts): better"
         );
     }
 
@@ -313,7 +318,7 @@ mod tests {
         );
         assert_eq!(
             robots(&summary(Serving::Champion, None, None), asked),
-            Robots::Nothing("no version deployed yet (the baseline runs)")
+            Robots::Nothing("no version deployed yet (the quantised baseline runs)")
         );
         let mut pinned = summary(Serving::Champion, Some(1), None);
         if let Some(d) = pinned.deployment.as_mut() {

@@ -11,9 +11,9 @@
 //! - [`launcher`]: the server, the runs and the agents, and the clean stop;
 //!   [`propagation`]: how long a published policy takes to reach every agent.
 //! - [`learned`]: the version the robots run (the deployed champion, or the newest under newest
-//!   serving) and the best one against the hand-coded controller, on fresh starts;
+//!   serving) and the best one against the continuous hand-coded controller, on fresh starts;
 //!   [`comparison`]: the paired figures, intervals and verdict; [`baseline`]: the champion
-//!   against the baseline as the server measured them on the robots' episodes.
+//!   against the quantised baseline as the server measured them on the robots' episodes.
 //! - [`deployment_report`]: after the robots' controller first reaches the task's level, the
 //!   share of greedy episodes run by clearly worse versions and the champion's stability.
 

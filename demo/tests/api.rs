@@ -1,6 +1,6 @@
 //! The demo's reading of the server's API, against the real server in-process: runs created
 //! with the serving mode and seed, every page of the episodes, and the deployment measurement,
-//! the robots' deployed version and the champion against the baseline on a promoted champion.
+//! the robots' deployed version and the champion against the quantised baseline on a promoted champion.
 
 use std::time::{Duration, Instant};
 
@@ -206,7 +206,7 @@ async fn a_promoted_champion_is_what_the_report_shows_and_measures() {
     let summary = admin::summary(&http, &base, &run.id).await.unwrap();
     assert_eq!(
         learned::robots(&summary, Serving::Champion),
-        Robots::Nothing("no version deployed yet (the baseline runs)")
+        Robots::Nothing("no version deployed yet (the quantised baseline runs)")
     );
     // A phase publishes v1 and puts it on trial; 20 baseline episodes and 20 successful,
     // cheaper evaluations of v1 get it promoted over the baseline.
@@ -269,12 +269,12 @@ async fn a_promoted_champion_is_what_the_report_shows_and_measures() {
             .await
             .unwrap()
             .unwrap_err(),
-        "no version deployed yet (the baseline runs)"
+        "no version deployed yet (the quantised baseline runs)"
     );
     assert_eq!((learned.deployed.version, learned.role), (1, "champion"));
     let lines = baseline::lines(&summary).join("\n");
     assert!(
-        lines.contains("champion v1 against the baseline"),
+        lines.contains("champion v1 against the quantised baseline"),
         "{lines}"
     );
     assert!(lines.contains("verdict: better"), "{lines}");

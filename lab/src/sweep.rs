@@ -501,7 +501,7 @@ fn plot(path: &Path, sweep: &Sweep) -> Result<(), Box<dyn std::error::Error>> {
                 ],
                 hand.stroke_width(2),
             ))?
-            .label("hand-coded controller")
+            .label("continuous hand-coded controller")
             .legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 20, y)], hand.stroke_width(2))
             });

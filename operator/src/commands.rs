@@ -149,7 +149,7 @@ fn summary(r: &RunSummary) -> String {
             ("agents", status.agents.len().to_string()),
         ]);
         if let Some(vs) = &status.champion_vs_baseline {
-            pairs.push(("vs baseline", vs.verdict.clone()));
+            pairs.push(("vs quantised baseline", vs.verdict.clone()));
         }
     }
     fields(&pairs)

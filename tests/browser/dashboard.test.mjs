@@ -186,7 +186,7 @@ test('the run page draws one point per stored iteration with the stored values',
   assert.equal(await curve.getAttribute('data-points'), String(metrics.length));
   const data = await plotted(page, 'learning-curve');
   assert.deepEqual(data.x, metrics.map((m) => m.iteration));
-  assert.deepEqual(data.series.map((s) => s.label), ['mean cost per cycle', 'champion (greedy)', 'baseline']);
+  assert.deepEqual(data.series.map((s) => s.label), ['mean cost per cycle', 'champion (greedy)', 'quantised baseline']);
   assert.deepEqual(data.series[0].values, metrics.map((m) => m.mean_cost_per_cycle));
   // The hidden table holds the same numbers for screen readers.
   assert.equal(await curve.locator('[data-table="chart-data"] tbody tr').count(), metrics.length);
@@ -230,7 +230,7 @@ test('the run page draws the baseline band, the champion curve, the trials and t
   const curve = await plotted(page, 'learning-curve');
   assert.deepEqual(curve.x, metrics.map((m) => m.iteration));
   const [, champion, band] = curve.series;
-  assert.equal(band.label, 'baseline');
+  assert.equal(band.label, 'quantised baseline');
   assert.ok(band.values.every((v) => Math.abs(v - baseline.mean_cost_per_cycle) < 1e-12), JSON.stringify(band));
   assert.ok(band.low.every((v, i) => v < band.values[i]) && band.high.every((v, i) => v > band.values[i]),
     `the baseline is a band around its mean: ${JSON.stringify(band)}`);

@@ -361,7 +361,9 @@ pub struct Interval {
     pub confidence: f64,
 }
 
-/// Whether the champion beats the baseline, on their evaluation and baseline episodes.
+/// Whether the champion beats the quantised baseline (the robot's own controller through the
+/// action set, `docs/deployment.md`, "Two references"), on their evaluation and baseline
+/// episodes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct BaselineComparison {
@@ -387,7 +389,7 @@ pub struct BaselineComparison {
 pub struct DeploymentStatus {
     /// The state and settings.
     pub deployment: Deployment,
-    /// The champion against the baseline, when both have at least 2 episodes.
+    /// The champion against the quantised baseline, when both have at least 2 episodes.
     pub champion_vs_baseline: Option<BaselineComparison>,
     /// The run's agents, by slot, with what each is running now.
     #[serde(default)]

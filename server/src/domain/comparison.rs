@@ -1,5 +1,5 @@
 //! How two measured versions compare: intervals of the cost and success advantages, and the
-//! champion against the baseline controller.
+//! champion against the quantised baseline (the robot's own controller through the action set).
 
 use statrs::distribution::{ContinuousCDF, Normal, StudentsT};
 

@@ -91,7 +91,7 @@ export function deploymentSection() {
   const agents = h('div', {});
   const log = h('div', {});
   const element = h('section', { class: 'card' }, h('h2', {}, 'Deployment'), summary,
-    h('p', {}, h('strong', {}, 'Champion against the baseline: '), versus),
+    h('p', {}, h('strong', {}, 'Champion against the quantised baseline: '), versus),
     h('h3', {}, 'Agents'), agents,
     h('details', {}, h('summary', {}, h('h2', {}, 'Deployment events')), h('div', { class: 'table-wrap' }, log)));
   const stat = (label, field, value) => h('div', { class: 'stat' }, h('dt', {}, label), h('dd', { 'data-stat': field }, value));

@@ -1,5 +1,5 @@
 // A run's page: its learning curve (mean cost per cycle per iteration, the paper's Fig. 7
-// measure) with the deployed champion's and the baseline's, the per-version curve with the
+// measure) with the deployed champion's and the quantised baseline's, the per-version curve with the
 // trials, the deployment, the further training series, its policy versions, its spec and its
 // recent episodes.
 
@@ -22,14 +22,14 @@ function stat(label, field) {
   return { element: h('div', { class: 'stat' }, h('dt', {}, label), value), value };
 }
 
-/** The deployed champion's greedy measurement, and the baseline's band, on the iteration charts. */
+/** The deployed champion's greedy measurement, and the quantised baseline's band, on the iteration charts. */
 const CHAMPION = { label: 'champion (greedy)', colour: '#1971c2', width: 2.5 };
-const BASELINE = { label: 'baseline', colour: '#868e96', dash: [3, 3], band: true };
+const BASELINE = { label: 'quantised baseline', colour: '#868e96', dash: [3, 3], band: true };
 
 function metricCharts(colour) {
   return {
     cost: lineChart({
-      name: 'learning-curve', title: 'Learning curve: mean cost per cycle of the collected episodes, the deployed champion and the baseline',
+      name: 'learning-curve', title: 'Learning curve: mean cost per cycle of the collected episodes, the deployed champion and the quantised baseline',
       xLabel: 'iteration', yLabel: 'mean cost per cycle', zero: true, height: 300,
       series: [{ label: 'mean cost per cycle', colour }, CHAMPION, BASELINE],
     }),
