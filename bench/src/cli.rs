@@ -6,7 +6,7 @@
 use clap::{Parser, Subcommand};
 use serde_json::Value;
 
-use crate::{decision, deploy_sim, fit, ingest, memory, phase, scale_out, stream, targets};
+use crate::{decision, deploy_sim, export, fit, ingest, memory, phase, scale_out, stream, targets};
 
 /// Benchmarks of the qbatch trainer and policy; every figure is one JSON line on stdout.
 #[derive(Debug, Parser)]
@@ -40,6 +40,9 @@ pub enum Command {
     /// The promotion rules on synthetic champion/challenger trials: false promotions, power
     /// and episodes to a decision, the fixed-look rule beside the sequential one.
     DeploySim(deploy_sim::DeploySimArgs),
+    /// A run of a million transitions exported by the server (NDJSON, plain and gzip) on
+    /// SQLite and PostgreSQL: throughput and the server's peak memory.
+    Export(export::ExportArgs),
 }
 
 /// Runs the chosen workload and prints its figures, one JSON object per line.
@@ -54,6 +57,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Memory(args) => memory::run(&args)?,
         Command::ScaleOut(args) => scale_out::run(&args)?,
         Command::DeploySim(args) => deploy_sim::run(&args)?,
+        Command::Export(args) => export::run(&args)?,
     };
     for figure in figures {
         println!("{figure}");

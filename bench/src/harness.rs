@@ -206,8 +206,17 @@ impl ChildServer {
     /// Starts `binary` on 127.0.0.1 port 0 with `extra` arguments and waits for its
     /// "listening on" line.
     pub fn start(binary: &Path, extra: &[&str]) -> anyhow::Result<Self> {
+        Self::start_on(binary, None, extra)
+    }
+
+    /// As [`ChildServer::start`], on the database `db` (a PostgreSQL URL, say) instead of a
+    /// temporary SQLite file.
+    pub fn start_on(binary: &Path, db: Option<&str>, extra: &[&str]) -> anyhow::Result<Self> {
         let dir = tempfile::tempdir().context("a temporary directory for the database")?;
-        let db = dir.path().join("bench.sqlite");
+        let db = db.map_or_else(
+            || dir.path().join("bench.sqlite").into(),
+            std::ffi::OsString::from,
+        );
         let mut child = Command::new(binary)
             .arg("--db")
             .arg(&db)

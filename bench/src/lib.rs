@@ -13,8 +13,8 @@
 //! - [`load`]: the open-loop load generator (HTTP uploads, WebSocket streams; loopback only),
 //!   also run on its own by the `qbatch-load` binary.
 //! - [`harness`]: the server under test, in this process or as a child process.
-//! - [`ingest`], [`stream`], [`memory`]: the server-side workloads; [`raw_sqlite`] the raw insert
-//!   that ingestion is compared with.
+//! - [`ingest`], [`stream`], [`memory`], [`export`]: the server-side workloads; [`raw_sqlite`]
+//!   the raw insert that ingestion is compared with.
 //! - [`scale_out`]: ingest, training and streaming on SQLite, PostgreSQL and two instances on
 //!   one PostgreSQL database.
 //! - [`deploy_sim`]: the promotion rules on synthetic trials ([`trial_sim`]): the server's
@@ -25,6 +25,7 @@ pub mod cli;
 pub mod data;
 pub mod decision;
 pub mod deploy_sim;
+pub mod export;
 pub mod fit;
 pub mod fixed_look;
 pub mod harness;

@@ -170,7 +170,8 @@ pub fn run(args: &MemoryArgs) -> anyhow::Result<Vec<Value>> {
     Ok(figures)
 }
 
-fn iterations(
+/// The run's recorded training iterations, from its summary.
+pub fn iterations(
     client: &tokio::runtime::Runtime,
     target: &crate::load::Target,
     run_id: &str,

@@ -23,6 +23,26 @@ struct Cli {
 enum Command {
     /// Create runs and steer their deployment on a running server, over its HTTP API.
     Runs(qbatch_operator::Runs),
+    /// Write a run's stored episodes as NDJSON, as `GET /api/runs/{id}/export` serves them,
+    /// from the database itself (no server needed).
+    Export(ExportArgs),
+}
+
+/// The flags of `export`.
+#[derive(Debug, clap::Args)]
+struct ExportArgs {
+    /// The database, as for serving.
+    #[arg(long, env = "QBATCH_DB", default_value = "./qbatch.sqlite")]
+    db: String,
+    /// The run to export.
+    #[arg(long)]
+    run: String,
+    /// Only episodes with an index above this one (to resume).
+    #[arg(long)]
+    after: Option<u64>,
+    /// Write to this file instead of standard output.
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 /// The flags of serving.
@@ -91,6 +111,7 @@ fn main() -> ExitCode {
                     Some(Command::Runs(runs)) => {
                         qbatch_operator::run(runs, &mut std::io::stdout()).await
                     }
+                    Some(Command::Export(args)) => export(args).await,
                     None => serve(cli.serve).await,
                 }
             })
@@ -99,6 +120,42 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => server::cli::fail("qbatch-server", &e),
     }
+}
+
+async fn export(args: ExportArgs) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let target = server::db::Target::parse(&args.db);
+    if let server::db::Target::Sqlite(path) = &target {
+        anyhow::ensure!(
+            path.exists(),
+            "no database at {}: pass --db with the server's database file",
+            path.display()
+        );
+    }
+    let store = server::db::open(target, None).await?;
+    let run = qbatch_core::wire::RunId::from(args.run.as_str());
+    anyhow::ensure!(
+        server::db::runs::get(&store.readers, &run).await?.is_some(),
+        "no run {run} in {}: `qbatch-server runs list` names the runs",
+        args.db
+    );
+    let written = match &args.out {
+        Some(path) => {
+            let file = std::fs::File::create(path)
+                .with_context(|| format!("cannot create {}", path.display()))?;
+            let mut out = std::io::BufWriter::new(file);
+            server::db::export::write_to(store.readers.clone(), run, args.after, &mut out).await?
+        }
+        None => {
+            let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+            server::db::export::write_to(store.readers.clone(), run, args.after, &mut out).await?
+        }
+    };
+    eprintln!(
+        "exported {} episodes ({} transitions)",
+        written.0, written.1
+    );
+    Ok(())
 }
 
 async fn serve(args: Args) -> anyhow::Result<()> {

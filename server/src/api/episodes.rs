@@ -1,11 +1,16 @@
-//! `/api/runs/{id}/episodes`: upload whole episodes (agent token), list and show them.
+//! `/api/runs/{id}/episodes`: upload whole episodes (agent token), list and show them;
+//! `/api/runs/{id}/export`: all of them, streamed as NDJSON.
 
+use axum::body::Body;
 use axum::extract::{FromRequest, Request, State};
-use axum::http::HeaderMap;
+use axum::http::{HeaderMap, header};
+use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
+use futures::TryStreamExt;
 use qbatch_core::FieldError;
 use serde::Deserialize;
+use tower_http::compression::CompressionLayer;
 use utoipa::IntoParams;
 
 use crate::db;
@@ -25,7 +30,14 @@ pub fn router() -> Router<AppState> {
     Router::new()
         .route("/runs/{id}/episodes", get(list).post(upload))
         .route("/runs/{id}/episodes/{episode_id}", get(show))
+        .route(
+            "/runs/{id}/export",
+            get(export).layer(CompressionLayer::new().gzip(true)),
+        )
 }
+
+/// The media type of an export.
+pub const NDJSON: &str = "application/x-ndjson";
 
 /// Upload episodes (the run's agent token). Answered after the commit; idempotent per episode id.
 #[utoipa::path(post, path = "/api/runs/{id}/episodes", tag = "episodes",
@@ -132,4 +144,36 @@ pub async fn show(
         .await?
         .map(Json)
         .ok_or_else(|| ApiError::NotFound(format!("no episode {episode_id} in run {id}")))
+}
+
+/// Where an export starts.
+#[derive(Debug, Deserialize, IntoParams)]
+pub struct ExportFrom {
+    /// Only episodes with an index above this one: the last index received, to resume.
+    pub after: Option<u64>,
+}
+
+/// Every stored episode of the run in storage order, one JSON object per line (as
+/// `GET .../episodes/{episode_id}` shows it), streamed from the database a page at a time;
+/// gzip when the request accepts it.
+#[utoipa::path(get, path = "/api/runs/{id}/export", tag = "episodes",
+    params(("id" = String, Path, description = "run id"), ExportFrom),
+    responses((status = 200, content_type = "application/x-ndjson", body = EpisodeDetail,
+        description = "one EpisodeDetail per line"),
+        (status = 400, body = ErrorBody), (status = 404, body = ErrorBody)))]
+pub async fn export(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    ApiPath(id): ApiPath<RunId>,
+    ApiQuery(from): ApiQuery<ExportFrom>,
+) -> Result<Response, ApiError> {
+    state.reader(&headers).await?;
+    state.spec(&id).await?;
+    let run = id.clone();
+    let lines = db::export::ndjson(state.readers.clone(), id, from.after).map_err(move |e| {
+        // The status is sent: a failure can only cut the body short, which the client sees.
+        tracing::warn!(run = %run, error = %format!("{e:#}"), "an export stopped");
+        std::io::Error::other(format!("{e:#}"))
+    });
+    Ok(([(header::CONTENT_TYPE, NDJSON)], Body::from_stream(lines)).into_response())
 }

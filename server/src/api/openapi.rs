@@ -15,6 +15,7 @@ use crate::state::AppState;
         super::health::health, super::health::ready, super::prometheus::scrape,
         super::runs::create, super::runs::list, super::runs::show, super::runs::rotate_token,
         super::episodes::upload, super::episodes::list, super::episodes::show,
+        super::episodes::export,
         super::policies::newest, super::policies::list, super::policies::version,
         super::metrics::list,
         super::versions::list,

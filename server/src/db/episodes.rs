@@ -164,32 +164,58 @@ pub async fn detail(
     run_id: &RunId,
     id: &EpisodeId,
 ) -> anyhow::Result<Option<EpisodeDetail>> {
-    let row = sqlx::query(
-        "SELECT id, idx, state_dim, states, actions, costs, terminal, policy_version, success, trace,
-                purpose
-         FROM episodes WHERE run_id = $1 AND id = $2",
-    )
+    let row = sqlx::query(&format!(
+        "SELECT {FULL_COLUMNS} FROM episodes WHERE run_id = $1 AND id = $2"
+    ))
     .bind(run_id.as_str())
     .bind(id.as_str())
     .fetch_optional(e)
     .await?;
-    let Some(r) = row else { return Ok(None) };
+    row.as_ref().map(full).transpose()
+}
+
+/// Up to `limit` full episodes of the run with an index above `after` (all, without it),
+/// in storage order: one page of an export.
+pub async fn page_after(
+    e: impl AnyExecutor<'_>,
+    run_id: &RunId,
+    after: Option<u64>,
+    limit: u32,
+) -> anyhow::Result<Vec<EpisodeDetail>> {
+    let rows = sqlx::query(&format!(
+        "SELECT {FULL_COLUMNS} FROM episodes WHERE run_id = $1 AND idx > $2 ORDER BY idx LIMIT $3"
+    ))
+    .bind(run_id.as_str())
+    .bind(after.map_or(-1, |a| a.min(i64::MAX as u64) as i64))
+    .bind(i64::from(limit))
+    .fetch_all(e)
+    .await?;
+    rows.iter().map(full).collect()
+}
+
+/// The columns [`full`] reads.
+const FULL_COLUMNS: &str = "id, idx, state_dim, states, actions, costs, terminal, \
+    policy_version, success, trace, purpose";
+
+/// A stored episode in full, from a row of [`FULL_COLUMNS`].
+fn full(r: &AnyRow) -> anyhow::Result<EpisodeDetail> {
+    let index = r.try_get::<i64, _>("idx")? as u64;
     let dim = r.try_get::<i64, _>("state_dim")? as usize;
-    let states = blob_f32(&r, "states")?;
+    let states = blob_f32(r, "states")?;
     let trace: Option<String> = r.try_get("trace")?;
-    Ok(Some(EpisodeDetail {
-        id: super::sql::id(&r, "id")?,
-        index: r.try_get::<i64, _>("idx")? as u64,
+    Ok(EpisodeDetail {
+        id: super::sql::id(r, "id")?,
+        index,
         states: states.chunks(dim.max(1)).map(<[f32]>::to_vec).collect(),
         actions: unpack_u32(&r.try_get::<Vec<u8>, _>("actions")?)
-            .ok_or_else(|| anyhow!("corrupt actions blob"))?,
-        costs: blob_f32(&r, "costs")?,
-        terminal: flag(&r, "terminal")?,
-        policy_version: version(&r, "policy_version")?,
-        success: optional_flag(&r, "success")?,
+            .ok_or_else(|| anyhow!("corrupt actions blob of stored episode {index}"))?,
+        costs: blob_f32(r, "costs")?,
+        terminal: flag(r, "terminal")?,
+        policy_version: version(r, "policy_version")?,
+        success: optional_flag(r, "success")?,
         trace: trace.map(|t| serde_json::from_str(&t)).transpose()?,
-        purpose: purpose(&r)?,
-    }))
+        purpose: purpose(r)?,
+    })
 }
 
 /// A stored episode as recorded: one step per control cycle.

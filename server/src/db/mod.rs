@@ -10,9 +10,10 @@
 //! database is ours.
 //!
 //! Layout: [`store`] opens it ([`open`] a [`Target`], on an [`Engine`]); [`runs`],
-//! [`episodes`] (stored and open ones), [`policies`], [`metrics`], [`versions`] (per-version
-//! measurements), [`deployments`] (champion, events, agent slots), [`leases`] (which instance
-//! trains a run); [`tx`] the writer's transactions and savepoints; [`codec`] packs f32/u32
+//! [`episodes`] (stored and open ones), [`export`] (a run's episodes as NDJSON), [`policies`],
+//! [`metrics`], [`versions`] (per-version measurements), [`deployments`] (champion, events,
+//! agent slots), [`leases`] (which instance trains a run); [`tx`] the writer's transactions
+//! and savepoints; [`codec`] packs f32/u32
 //! arrays into little-endian BLOBs. This file only lists and re-exports: the files import each
 //! other by their defining file, in one direction only.
 
@@ -20,6 +21,7 @@ pub mod codec;
 pub mod deployments;
 pub mod engine;
 pub mod episodes;
+pub mod export;
 pub mod leases;
 pub mod metrics;
 pub mod policies;

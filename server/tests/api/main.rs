@@ -8,6 +8,7 @@ pub const ENGINE: server::db::Engine = server::db::Engine::Sqlite;
 mod deployment;
 mod episodes;
 mod events;
+mod export;
 #[cfg(any(feature = "failpoints", debug_assertions))]
 mod faults;
 mod health;

@@ -96,6 +96,7 @@ async fn under_private_reads_a_runs_agent_token_reads_its_policies_and_nothing_e
         "/api/runs".to_string(),
         format!("{run}/metrics"),
         format!("{run}/episodes"),
+        format!("{run}/export"),
     ] {
         let r = app.request(Method::GET, &path, Some(&a.token), None).await;
         assert_error(r, 403, "forbidden").await;

@@ -12,6 +12,8 @@ mod deployment;
 mod episodes;
 #[path = "../api/events.rs"]
 mod events;
+#[path = "../api/export.rs"]
+mod export;
 #[cfg(any(feature = "failpoints", debug_assertions))]
 #[path = "../api/faults.rs"]
 mod faults;
