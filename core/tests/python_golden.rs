@@ -1,7 +1,8 @@
 //! The golden vectors of the Python client (`clients/python/tests/golden/`): policy documents as
 //! the server serves them, with their content hashes, states and the actions this library
 //! chooses for them (single networks, ensembles, held decisions), and assignments of
-//! `wire::assign`. The Python tests load them and must agree exactly on every hash and action.
+//! `wire::assign` (with its baseline episodes on a robot without one, `Assignment::for_robot`).
+//! The Python tests load them and must agree exactly on every hash and action.
 //!
 //! This test is also the program that writes them: `QBATCH_WRITE_GOLDEN=1 cargo test -p
 //! qbatch-core --test python_golden` rewrites the files. Without the variable it checks that
@@ -19,7 +20,7 @@ use std::path::{Path, PathBuf};
 use qbatch_core::activation::Activation;
 use qbatch_core::decisions::HeldDecision;
 use qbatch_core::spec::NetworkSpec;
-use qbatch_core::wire::{Deployment, DeploymentConfig, Serving, Version, assign};
+use qbatch_core::wire::{Deployment, DeploymentConfig, Purpose, Serving, Version, assign};
 use qbatch_core::{FittedQ, GreedyPolicy, PolicyDocument, TaskSpec, presets};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -310,7 +311,18 @@ fn write_assignments() -> Value {
                             json!([k, a.version, a.purpose, a.role])
                         })
                         .collect();
-                    json!({"slot": slot, "assignments": assignments})
+                    // The baseline episodes again, on a robot without a baseline.
+                    let without_baseline: Vec<Value> = episodes
+                        .iter()
+                        .map(|&k| (k, assign(&d, slot, k)))
+                        .filter(|(_, a)| a.purpose == Purpose::Baseline)
+                        .map(|(k, a)| {
+                            let a = a.for_robot(&d, false);
+                            json!([k, a.version, a.purpose, a.role])
+                        })
+                        .collect();
+                    json!({"slot": slot, "assignments": assignments,
+                        "without_baseline": without_baseline})
                 })
                 .collect();
             json!({"name": name, "deployment": d, "slots": slots})

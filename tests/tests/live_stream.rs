@@ -94,6 +94,7 @@ impl Setup {
         let hello = AgentMessage::Hello {
             protocol: WS_PROTOCOL,
             agent: "agent-1".into(),
+            baseline: Some(true),
         };
         socket
             .send(Message::Text(serde_json::to_string(&hello).unwrap().into()))

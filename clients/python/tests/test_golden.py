@@ -61,7 +61,7 @@ def test_held_decisions_repeat_the_libraries_actions(name: str) -> None:
 
 def test_every_assignment_is_the_libraries() -> None:
     golden = json.loads((GOLDEN / INDEX["assignments"]).read_text())
-    checked = 0
+    checked = fell_back = 0
     for c in golden["cases"]:
         d = Deployment.from_json(c["deployment"])
         for s in c["slots"]:
@@ -70,4 +70,10 @@ def test_every_assignment_is_the_libraries() -> None:
                 want = {"version": version, "purpose": purpose, "role": role}
                 assert got == want, (c["name"], s["slot"], episode)
                 checked += 1
+            for episode, version, purpose, role in s["without_baseline"]:
+                got = assign(d, s["slot"], episode).for_robot(d, False).to_json()
+                want = {"version": version, "purpose": purpose, "role": role}
+                assert got == want, (c["name"], s["slot"], episode, "without a baseline")
+                fell_back += 1
     assert checked > 1000
+    assert fell_back > 100

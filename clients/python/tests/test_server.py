@@ -116,6 +116,12 @@ def test_the_api_client_covers_the_operators_routes(server: Server, admin: qbatc
         assert agent.list_policies(run_id)[0]["content_hash"] == doc.content_hash
         assignment = agent.assignment(run_id, "robot-a", episode=0)
         assert assignment is not None and assignment["agent"] == "robot-a" and assignment["episode"] == 0
+        # A robot without a baseline is never assigned a baseline episode, and shows as assigned.
+        purposes = {agent.assignment(run_id, "robot-b", episode=k, baseline=False)["assignment"]["purpose"] for k in range(40)}
+        assert purposes and "baseline" not in purposes
+        robot_b = [a for a in admin.get_run(run_id)["deployment"]["agents"] if a["agent"] == "robot-b"]
+        assert robot_b and robot_b[0]["state"] == "assigned" and robot_b[0]["has_baseline"] is False
+        assert robot_b[0]["episode"] == 39
     assert admin.metrics(run_id)[0]["policy_version"] == 1
     assert admin.versions(run_id)
     pinned = admin.pin(run_id, 1)

@@ -163,6 +163,32 @@ pub enum Role {
     Pinned,
 }
 
+impl Role {
+    /// The name in the store and on the wire.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Champion => "champion",
+            Self::Challenger => "challenger",
+            Self::Explore => "explore",
+            Self::Baseline => "baseline",
+            Self::Pinned => "pinned",
+        }
+    }
+
+    /// The role of this name, if any.
+    pub fn parse(name: &str) -> Option<Self> {
+        [
+            Self::Champion,
+            Self::Challenger,
+            Self::Explore,
+            Self::Baseline,
+            Self::Pinned,
+        ]
+        .into_iter()
+        .find(|r| r.as_str() == name)
+    }
+}
+
 /// What one episode runs: the version (none for the baseline, or before any version) and why.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -188,6 +214,17 @@ impl Assignment {
             version,
             purpose,
             role,
+        }
+    }
+
+    /// This assignment on a robot with or without a baseline controller: a baseline episode
+    /// that a robot without one cannot run explores with the deployment's newest version.
+    pub fn for_robot(self, d: &Deployment, has_baseline: bool) -> Self {
+        match self.purpose {
+            Purpose::Baseline if !has_baseline => {
+                Self::new(d.newest, Purpose::Explore, Role::Explore)
+            }
+            _ => self,
         }
     }
 }
@@ -394,7 +431,21 @@ pub struct DeploymentStatus {
     pub agents: Vec<AgentActivity>,
 }
 
-/// One agent of a run and the episode it is streaming, if any.
+/// What an agent is doing, as far as the server knows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "lowercase")]
+pub enum AgentState {
+    /// Streaming an episode over the WebSocket.
+    Streaming,
+    /// It asked for an episode's assignment (`GET .../assignment?episode=K`) and streams none.
+    Assigned,
+    /// Neither: nothing is known of its current episode.
+    Idle,
+}
+
+/// One agent of a run and what it is doing: the episode it is streaming, else the last
+/// assignment it asked for.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct AgentActivity {
@@ -402,12 +453,22 @@ pub struct AgentActivity {
     pub agent: AgentName,
     /// Its slot.
     pub slot: u32,
-    /// Whether it is streaming an episode now.
-    pub running: bool,
-    /// That episode's version.
+    /// Streaming, assigned or idle.
+    pub state: AgentState,
+    /// The streamed episode's version, else the assigned one.
     pub version: Option<Version>,
-    /// That episode's purpose.
+    /// The streamed episode's purpose, else the assigned one.
     pub purpose: Option<Purpose>,
+    /// The assigned role (the last assignment it asked for).
+    pub role: Option<Role>,
+    /// The episode counter of the last assignment it asked for.
+    pub episode: Option<u64>,
+    /// Whether its robot has a baseline controller, if it said (`hello`, or `baseline=` of
+    /// the assignment query).
+    pub has_baseline: Option<bool>,
+    /// When it was last seen (its hello, an assignment query or a streamed `begin`), RFC 3339
+    /// UTC.
+    pub last_seen: Option<String>,
 }
 
 #[cfg(test)]
@@ -531,6 +592,27 @@ mod tests {
     }
 
     #[test]
+    fn a_robot_without_a_baseline_explores_the_newest_version_in_its_baseline_episodes() {
+        let d = deployment();
+        let mut fell_back = 0;
+        for k in 0..100 {
+            let a = assign(&d, 0, k);
+            assert_eq!(a.for_robot(&d, true), a, "episode {k}");
+            let without = a.for_robot(&d, false);
+            if a.purpose == Purpose::Baseline {
+                fell_back += 1;
+                assert_eq!(
+                    without,
+                    Assignment::new(v(6), Purpose::Explore, Role::Explore)
+                );
+            } else {
+                assert_eq!(without, a, "episode {k}");
+            }
+        }
+        assert!(fell_back > 0, "no baseline episode among 100");
+    }
+
+    #[test]
     fn a_pin_and_newest_serving_override_the_shares() {
         let pinned = Deployment {
             revision: 0,
@@ -555,6 +637,21 @@ mod tests {
                 Assignment::new(v(6), Purpose::Explore, Role::Explore)
             );
         }
+    }
+
+    #[test]
+    fn role_names_are_their_wire_names() {
+        for role in [
+            Role::Champion,
+            Role::Challenger,
+            Role::Explore,
+            Role::Baseline,
+            Role::Pinned,
+        ] {
+            assert_eq!(serde_json::to_value(role).unwrap(), role.as_str());
+            assert_eq!(Role::parse(role.as_str()), Some(role));
+        }
+        assert_eq!(Role::parse("referee"), None);
     }
 
     #[test]

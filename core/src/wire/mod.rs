@@ -30,9 +30,9 @@ pub mod versions;
 pub mod ws;
 
 pub use deployment::{
-    AgentActivity, Assignment, AssignmentAnswer, BaselineComparison, Deployment, DeploymentConfig,
-    DeploymentEvent, DeploymentEventList, DeploymentStatus, EventKind, Interval, PinRequest, Role,
-    Serving, assign,
+    AgentActivity, AgentState, Assignment, AssignmentAnswer, BaselineComparison, Deployment,
+    DeploymentConfig, DeploymentEvent, DeploymentEventList, DeploymentStatus, EventKind, Interval,
+    PinRequest, Role, Serving, assign,
 };
 pub use episodes::{
     EpisodeDetail, EpisodeList, EpisodeStatus, EpisodeSummary, EpisodeUpload, Purpose, StoredAs,

@@ -17,12 +17,16 @@ pub const WS_READ_BUFFER_BYTES: usize = 4096;
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
 pub enum AgentMessage {
-    /// First message: the protocol version and the agent's name (its open episodes are resumed).
+    /// First message: the protocol version, the agent's name (its open episodes are resumed)
+    /// and whether its robot has a baseline controller.
     Hello {
         /// Must be 1.
         protocol: u32,
         /// A name unique among the run's agents, 1 to 64 characters.
         agent: AgentName,
+        /// Whether the robot can run baseline episodes; absent (unknown) from older agents.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        baseline: Option<bool>,
     },
     /// An episode starts.
     Begin {

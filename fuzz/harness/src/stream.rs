@@ -118,7 +118,9 @@ impl<'a> Connection<'a> {
     /// The session's checks, in the order the session makes them, then the store.
     fn receive(&mut self, msg: AgentMessage) {
         let seq = match &msg {
-            AgentMessage::Hello { protocol, agent } => {
+            AgentMessage::Hello {
+                protocol, agent, ..
+            } => {
                 if self.agent.is_none()
                     && *protocol == WS_PROTOCOL
                     && validation::valid_agent_name(agent.as_str())

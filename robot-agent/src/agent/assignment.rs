@@ -34,8 +34,9 @@ pub struct Plan {
 
 /// The plan of episode `episode` (the agent's counter): `--version N` runs N greedily; a
 /// known deployment runs [`assign`]`(deployment, slot, episode)`, the baseline falling back to
-/// exploring the newest version on a robot without one; without a deployment the agent
-/// explores with the newest version it holds (the behaviour before deployments).
+/// exploring the newest version on a robot without one (`Assignment::for_robot`); without a
+/// deployment the agent explores with the newest version it holds (the behaviour before
+/// deployments).
 pub fn plan(
     local_pin: Option<u64>,
     known: Option<KnownDeployment>,
@@ -54,31 +55,17 @@ pub fn plan(
     let Some(known) = known else {
         return plan(Runs::Newest, Purpose::Explore, Role::Explore);
     };
-    let newest = known
-        .deployment
-        .newest
-        .map_or(Runs::Newest, |v| Runs::Version(v.get()));
-    let a = assign(&known.deployment, known.slot, episode);
-    match (a.purpose, a.version) {
-        (Purpose::Baseline, _) if has_baseline => plan(Runs::Baseline, a.purpose, a.role),
-        (Purpose::Baseline, _) => Plan {
-            baseline_unavailable: true,
-            ..plan(newest, Purpose::Explore, Role::Explore)
-        },
+    let assigned = assign(&known.deployment, known.slot, episode);
+    let a = assigned.for_robot(&known.deployment, has_baseline);
+    let p = match (a.purpose, a.version) {
+        (Purpose::Baseline, _) => plan(Runs::Baseline, a.purpose, a.role),
         (_, Some(v)) => plan(Runs::Version(v.get()), a.purpose, a.role),
         // No version published yet: explore with whatever the agent holds (random actions).
         (_, None) => plan(Runs::Newest, Purpose::Explore, a.role),
-    }
-}
-
-/// A role's name in the statistics.
-pub fn role_name(role: Role) -> &'static str {
-    match role {
-        Role::Champion => "champion",
-        Role::Challenger => "challenger",
-        Role::Explore => "explore",
-        Role::Baseline => "baseline",
-        Role::Pinned => "pinned",
+    };
+    Plan {
+        baseline_unavailable: a != assigned,
+        ..p
     }
 }
 

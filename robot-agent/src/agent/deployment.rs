@@ -36,17 +36,19 @@ pub type DeploymentWatch = watch::Receiver<Option<KnownDeployment>>;
 pub struct DeploymentSource {
     client: ServerClient,
     agent: String,
+    has_baseline: bool,
     pushes: mpsc::Receiver<KnownDeployment>,
     poll_interval: Duration,
     known: watch::Sender<Option<KnownDeployment>>,
 }
 
 impl DeploymentSource {
-    /// A source for `agent` on `client`'s run, starting from `initial` (the answer at join);
-    /// `pushes` carries the WebSocket's messages.
+    /// A source for `agent` (whose robot has a baseline controller or not) on `client`'s run,
+    /// starting from `initial` (the answer at join); `pushes` carries the WebSocket's messages.
     pub fn new(
         client: ServerClient,
         agent: String,
+        has_baseline: bool,
         initial: Option<KnownDeployment>,
         pushes: mpsc::Receiver<KnownDeployment>,
         poll_interval: Duration,
@@ -56,6 +58,7 @@ impl DeploymentSource {
             Self {
                 client,
                 agent,
+                has_baseline,
                 pushes,
                 poll_interval,
                 known,
@@ -66,8 +69,12 @@ impl DeploymentSource {
 
     /// Asks the server once (at join, so the first episode already follows the assignment);
     /// `None` when the server has no deployment or cannot answer now.
-    pub async fn ask(client: &ServerClient, agent: &str) -> Option<KnownDeployment> {
-        match client.assignment(agent).await {
+    pub async fn ask(
+        client: &ServerClient,
+        agent: &str,
+        has_baseline: bool,
+    ) -> Option<KnownDeployment> {
+        match client.assignment(agent, has_baseline).await {
             Ok(answer) => answer.map(KnownDeployment::from),
             Err(e) => {
                 tracing::debug!(error = %e, "no assignment at join; polled later");
@@ -85,7 +92,7 @@ impl DeploymentSource {
         loop {
             let heard = tokio::select! {
                 _ = cancel.cancelled() => return,
-                _ = poll.tick() => match self.client.assignment(&self.agent).await {
+                _ = poll.tick() => match self.client.assignment(&self.agent, self.has_baseline).await {
                     Ok(Some(a)) => Some(a.into()),
                     Ok(None) => {
                         if !told_unsupported {
@@ -144,6 +151,7 @@ mod tests {
         let (source, mut known) = DeploymentSource::new(
             client,
             "robot-1".into(),
+            true,
             None,
             rx,
             Duration::from_millis(50),
@@ -178,8 +186,14 @@ mod tests {
     async fn an_older_deployment_never_replaces_a_newer_one() {
         let client = client();
         let (tx, rx) = mpsc::channel(4);
-        let (source, mut known) =
-            DeploymentSource::new(client, "robot-1".into(), None, rx, Duration::from_secs(60));
+        let (source, mut known) = DeploymentSource::new(
+            client,
+            "robot-1".into(),
+            true,
+            None,
+            rx,
+            Duration::from_secs(60),
+        );
         let cancel = CancellationToken::new();
         let task = tokio::spawn(source.run(cancel.clone()));
         let at = |revision: u64, pinned: Option<u64>| KnownDeployment {

@@ -252,14 +252,20 @@ impl ServerClient {
         }
     }
 
-    /// `GET /api/runs/{id}/assignment?agent=NAME`: the agent's slot and the run's deployment;
-    /// `None` when the server has no such endpoint (`404`, a server without deployments).
-    pub async fn assignment(&self, agent: &str) -> Result<Option<AssignmentAnswer>, RequestError> {
+    /// `GET /api/runs/{id}/assignment?agent=NAME&baseline=B`: the agent's slot and the run's
+    /// deployment, telling the server whether the robot has a baseline controller; `None` when
+    /// the server has no such endpoint (`404`, a server without deployments).
+    pub async fn assignment(
+        &self,
+        agent: &str,
+        has_baseline: bool,
+    ) -> Result<Option<AssignmentAnswer>, RequestError> {
         let url = format!("{}/api/runs/{}/assignment", self.base, self.run_id);
+        let baseline = if has_baseline { "true" } else { "false" };
         let response = self
             .http
             .get(url)
-            .query(&[("agent", agent)])
+            .query(&[("agent", agent), ("baseline", baseline)])
             .header(AUTHORIZATION, self.bearer())
             .send()
             .await
@@ -339,13 +345,16 @@ mod tests {
     async fn the_assignment_names_the_agent_and_a_404_means_no_deployment() {
         let (base, seen) = stub(1).await;
         let client = client(&base);
-        assert!(matches!(client.assignment("robot 1&x").await, Ok(None)));
+        assert!(matches!(
+            client.assignment("robot 1&x", false).await,
+            Ok(None)
+        ));
         let heads = tokio::time::timeout(Duration::from_secs(10), seen)
             .await
             .expect("one request within 10 s")
             .unwrap();
         assert!(
-            heads[0].starts_with("get /api/runs/r1/assignment?agent=robot+1%26x "),
+            heads[0].starts_with("get /api/runs/r1/assignment?agent=robot+1%26x&baseline=false "),
             "{}",
             heads[0]
         );

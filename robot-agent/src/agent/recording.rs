@@ -22,7 +22,7 @@ use tokio::task::JoinHandle;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
-use super::assignment::{Plan, Runs, plan, role_name};
+use super::assignment::{Plan, Runs, plan};
 use super::control_loop::{CONTROL_PERIOD, Chooser, Decider, Pacer, run_episode};
 use super::deployment::DeploymentWatch;
 use super::live::LiveSender;
@@ -238,7 +238,7 @@ impl Recorder {
     /// Counts an episode written to the outbox and wakes the uplink.
     fn stored(&mut self, plan: &Plan, outputs: &Outputs<'_>) {
         outputs.stats.recorded();
-        outputs.stats.role_recorded(role_name(plan.role));
+        outputs.stats.role_recorded(plan.role.as_str());
         self.recorded += 1;
         self.episode_counter += 1;
         self.with_this_version += 1;
@@ -289,7 +289,7 @@ impl Announcer {
         }
         let now = (
             chosen.as_ref().map(|p| p.document.version),
-            role_name(plan.role),
+            plan.role.as_str(),
         );
         if self.last != Some(now) {
             tracing::info!(version = ?now.0, role = now.1, purpose = ?plan.purpose, "assignment in use");

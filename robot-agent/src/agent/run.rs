@@ -141,7 +141,8 @@ pub async fn run(
         .with_context(|| format!("reading recorded.log in {}", args.data_dir.display()))?;
     let seed = args.seed.unwrap_or_else(|| rand::rng().random());
 
-    let mut background = Background::start(&args, client, &local, &spec, seed).await;
+    let mut background =
+        Background::start(&args, client, &local, &spec, seed, robot.has_baseline()).await;
     let recording = record(
         robot.as_mut(),
         Episodes {
@@ -260,13 +261,16 @@ struct Background {
 
 impl Background {
     /// Starts the tasks: the deployment source (asked once first, unless pinned) and the
-    /// policy source it steers, the uplink carrying their pushes, the statistics writer.
+    /// policy source it steers, the uplink carrying their pushes, the statistics writer. Both
+    /// the deployment source and the WebSocket's `hello` tell the server whether the robot
+    /// has a baseline controller.
     async fn start(
         args: &RunArgs,
         client: ServerClient,
         local: &Local,
         spec: &TaskSpec,
         seed: u64,
+        has_baseline: bool,
     ) -> Self {
         let poll_interval = Duration::from_secs_f64(args.poll_interval);
         let (announce_tx, announce_rx) = mpsc::channel(16);
@@ -274,11 +278,12 @@ impl Background {
         // A local pin overrides the deployment: it is not asked for nor followed.
         let initial = match args.version {
             Some(_) => None,
-            None => DeploymentSource::ask(&client, &local.name).await,
+            None => DeploymentSource::ask(&client, &local.name, has_baseline).await,
         };
         let (deployments, deployment) = DeploymentSource::new(
             client.clone(),
             local.name.clone(),
+            has_baseline,
             initial,
             deployment_rx,
             poll_interval,
@@ -302,6 +307,7 @@ impl Background {
         let ctx = SessionContext {
             outbox: local.outbox.clone(),
             agent: local.name.clone(),
+            has_baseline,
             stats: local.stats.clone(),
             announcements: announce_tx,
             deployments: deployment_tx,

@@ -47,6 +47,8 @@ pub struct SessionContext {
     pub outbox: Arc<Outbox>,
     /// This agent's stable name.
     pub agent: String,
+    /// Whether its robot has a baseline controller (said in `hello`).
+    pub has_baseline: bool,
     /// Counters.
     pub stats: Arc<AgentStats>,
     /// Where announced policy versions go.
@@ -150,6 +152,7 @@ where
     sink.send(encode(&AgentMessage::Hello {
         protocol: WS_PROTOCOL,
         agent: AgentName::from(ctx.agent.as_str()),
+        baseline: Some(ctx.has_baseline),
     }))
     .await
     .map_err(|e| SessionError::Disconnected(e.to_string()))?;
@@ -598,6 +601,7 @@ mod tests {
                 begun_live: Arc::default(),
                 outbox: Arc::new(outbox),
                 agent: "robot-1".into(),
+                has_baseline: true,
                 stats: Arc::new(AgentStats::default()),
                 announcements: tx,
                 deployments: deployment_tx,

@@ -18,9 +18,9 @@ use crate::domain::Stored;
 use crate::error::{ApiError, ApiJson, ApiPath, ApiQuery, ErrorBody, ErrorCode};
 use crate::state::AppState;
 use crate::validation::valid_agent_name;
-use crate::writer::Writer;
+use crate::writer::{AgentKey, Sighting, Writer};
 use qbatch_core::wire::{
-    AgentName, AssignmentAnswer, DeploymentEvent, DeploymentEventList, PinRequest, RunId, assign,
+    AgentName, AssignmentAnswer, DeploymentEvent, DeploymentEventList, PinRequest, RunId,
 };
 
 /// The routes of this module.
@@ -41,10 +41,15 @@ pub struct AssignmentQuery {
     pub agent: AgentName,
     /// The agent's episode counter (from 0) to assign.
     pub episode: Option<u64>,
+    /// Whether the agent's robot has a baseline controller (`true` or `false`): without one,
+    /// its baseline episodes are assigned exploration, and a run none of whose agents says
+    /// `true` judges its first version alone.
+    pub baseline: Option<bool>,
 }
 
 /// The agent's slot (given on its first call), the run's deployment and, for `episode=K`, the
-/// assignment of the agent's episode K (the run's agent token).
+/// assignment of the agent's episode K (the run's agent token). Records the agent as seen,
+/// with what it asked.
 #[utoipa::path(get, path = "/api/runs/{id}/assignment", tag = "deployment",
     params(("id" = String, Path, description = "run id"), AssignmentQuery),
     security(("agent" = [])),
@@ -64,20 +69,25 @@ pub async fn assignment(
             FieldError::new("agent", "must be 1 to 64 printable characters"),
         ));
     }
-    let (slot, stored) = slot_and_deployment(
-        &state.readers,
-        &state.writer,
-        &id,
-        &query.agent,
-        state.settings.limits.retry_after,
-    )
-    .await?;
+    let sighting = Sighting {
+        key: AgentKey {
+            run: id,
+            agent: query.agent.clone(),
+        },
+        has_baseline: query.baseline,
+        episode: query.episode,
+    };
+    let seen = state
+        .writer
+        .agent_seen(sighting)
+        .await
+        .map_err(|e| e.into_api(state.settings.limits.retry_after))?;
     Ok(Json(AssignmentAnswer {
         agent: query.agent,
-        slot,
-        deployment: stored.deployment,
+        slot: seen.slot,
+        deployment: seen.stored.deployment,
         episode: query.episode,
-        assignment: query.episode.map(|k| assign(&stored.deployment, slot, k)),
+        assignment: seen.assignment,
     }))
 }
 

@@ -39,7 +39,7 @@ use crate::state::AppState;
         qbatch_core::wire::Deployment, qbatch_core::wire::DeploymentConfig, qbatch_core::wire::Serving,
         qbatch_core::wire::DeploymentEvent, qbatch_core::wire::DeploymentEventList, qbatch_core::wire::EventKind,
         qbatch_core::wire::PinRequest, qbatch_core::wire::DeploymentStatus, qbatch_core::wire::BaselineComparison,
-        qbatch_core::wire::Interval, qbatch_core::wire::AgentActivity,
+        qbatch_core::wire::Interval, qbatch_core::wire::AgentActivity, qbatch_core::wire::AgentState,
     )),
     modifiers(&BearerTokens),
 )]

@@ -1,14 +1,15 @@
 //! Deployments: each run's champion, challenger and pin, its deployment events, its agents'
-//! slots, and the measurements the promotion rule reads.
+//! slots and what each agent said and asked for last, and the measurements the promotion rule
+//! reads.
 
 use sqlx::{AnyConnection, AnyExecutor, Row};
 
-use super::sql::{id, now, stored, version};
+use super::sql::{id, now, optional_flag, stored, version};
 use super::versions::MEASURED_COLUMNS;
 use crate::domain::{EventDraft, Measured, Stored};
 use qbatch_core::wire::{
-    AgentActivity, AgentName, Deployment, DeploymentConfig, DeploymentEvent, EventKind, Purpose,
-    RunId, Version,
+    AgentActivity, AgentName, AgentState, Assignment, Deployment, DeploymentConfig,
+    DeploymentEvent, EventKind, Purpose, Role, RunId, Version,
 };
 
 /// Adds a new run's deployment row (no champion yet).
@@ -209,6 +210,83 @@ async fn give_slot(
     Ok(())
 }
 
+/// Notes that the agent (which has a slot) was seen now, with whether its robot has a
+/// baseline controller when it says (an unsaid value keeps the one said before); answers
+/// what is known of its baseline after that.
+pub async fn note_seen(
+    e: impl AnyExecutor<'_>,
+    run_id: &RunId,
+    agent: &AgentName,
+    has_baseline: Option<bool>,
+) -> anyhow::Result<Option<bool>> {
+    let row = sqlx::query(
+        "UPDATE agent_slots SET has_baseline = COALESCE($3, has_baseline), last_seen = $4
+         WHERE run_id = $1 AND agent = $2
+         RETURNING has_baseline",
+    )
+    .bind(run_id.as_str())
+    .bind(agent.as_str())
+    .bind(has_baseline.map(i64::from))
+    .bind(now())
+    .fetch_optional(e)
+    .await?;
+    let Some(row) = row else {
+        anyhow::bail!("agent {agent} of run {run_id} has no slot")
+    };
+    Ok(optional_flag(&row, "has_baseline")?)
+}
+
+/// Records the assignment the agent asked for, of its episode `episode`.
+pub async fn note_assigned(
+    e: impl AnyExecutor<'_>,
+    run_id: &RunId,
+    agent: &AgentName,
+    episode: u64,
+    assignment: &Assignment,
+) -> anyhow::Result<()> {
+    sqlx::query(
+        "UPDATE agent_slots SET assigned_episode = $3, assigned_version = $4,
+                assigned_purpose = $5, assigned_role = $6
+         WHERE run_id = $1 AND agent = $2",
+    )
+    .bind(run_id.as_str())
+    .bind(agent.as_str())
+    // The counter bit for bit: a u64 past i64::MAX reads back as itself.
+    .bind(episode as i64)
+    .bind(stored(assignment.version))
+    .bind(assignment.purpose.as_str())
+    .bind(assignment.role.as_str())
+    .execute(e)
+    .await?;
+    Ok(())
+}
+
+/// Notes that the agent, if it has a slot, was seen now (a streamed `begin`).
+pub async fn touch(
+    e: impl AnyExecutor<'_>,
+    run_id: &RunId,
+    agent: &AgentName,
+) -> anyhow::Result<()> {
+    sqlx::query("UPDATE agent_slots SET last_seen = $3 WHERE run_id = $1 AND agent = $2")
+        .bind(run_id.as_str())
+        .bind(agent.as_str())
+        .bind(now())
+        .execute(e)
+        .await?;
+    Ok(())
+}
+
+/// Whether some agent of the run said that its robot has a baseline controller.
+pub async fn baseline_declared(e: impl AnyExecutor<'_>, run_id: &RunId) -> anyhow::Result<bool> {
+    let declared: Option<i64> = sqlx::query_scalar(
+        "SELECT 1 FROM agent_slots WHERE run_id = $1 AND has_baseline = 1 LIMIT 1",
+    )
+    .bind(run_id.as_str())
+    .fetch_optional(e)
+    .await?;
+    Ok(declared.is_some())
+}
+
 /// What the run's episodes of `purpose` measured (of `version` only, when given).
 pub async fn measured(
     e: impl AnyExecutor<'_>,
@@ -228,10 +306,13 @@ pub async fn measured(
     super::versions::measured(&row)
 }
 
-/// The run's agents (by slot) with the version and purpose of the episode each is streaming.
+/// The run's agents (by slot) with what each is doing: the episode it is streaming, else the
+/// last assignment it asked for.
 pub async fn agents(e: impl AnyExecutor<'_>, run_id: &RunId) -> anyhow::Result<Vec<AgentActivity>> {
     let rows = sqlx::query(
-        "SELECT s.agent, s.slot, o.policy_version, o.purpose
+        "SELECT s.agent, s.slot, s.has_baseline, s.assigned_episode, s.assigned_version,
+                s.assigned_purpose, s.assigned_role, s.last_seen,
+                o.policy_version, o.purpose
          FROM agent_slots s
          LEFT JOIN open_episodes o ON o.id = (
              SELECT id FROM open_episodes
@@ -243,16 +324,36 @@ pub async fn agents(e: impl AnyExecutor<'_>, run_id: &RunId) -> anyhow::Result<V
     .bind(run_id.as_str())
     .fetch_all(e)
     .await?;
-    rows.iter()
-        .map(|r| {
-            let purpose: Option<String> = r.try_get("purpose")?;
-            Ok(AgentActivity {
-                agent: id(r, "agent")?,
-                slot: r.try_get::<i64, _>("slot")? as u32,
-                running: purpose.is_some(),
-                version: version(r, "policy_version")?,
-                purpose: purpose.as_deref().and_then(Purpose::parse),
-            })
-        })
-        .collect()
+    rows.iter().map(activity).collect()
+}
+
+fn activity(r: &sqlx::any::AnyRow) -> anyhow::Result<AgentActivity> {
+    let streamed: Option<String> = r.try_get("purpose")?;
+    let assigned: Option<String> = r.try_get("assigned_purpose")?;
+    let role: Option<String> = r.try_get("assigned_role")?;
+    let episode: Option<i64> = r.try_get("assigned_episode")?;
+    let (state, version, purpose) = match (&streamed, &assigned) {
+        (Some(p), _) => (
+            AgentState::Streaming,
+            version(r, "policy_version")?,
+            Some(p),
+        ),
+        (None, Some(p)) => (
+            AgentState::Assigned,
+            version(r, "assigned_version")?,
+            Some(p),
+        ),
+        (None, None) => (AgentState::Idle, None, None),
+    };
+    Ok(AgentActivity {
+        agent: id(r, "agent")?,
+        slot: r.try_get::<i64, _>("slot")? as u32,
+        state,
+        version,
+        purpose: purpose.and_then(|p| Purpose::parse(p)),
+        role: role.as_deref().and_then(Role::parse),
+        episode: episode.map(|k| k as u64),
+        has_baseline: optional_flag(r, "has_baseline")?,
+        last_seen: r.try_get("last_seen")?,
+    })
 }

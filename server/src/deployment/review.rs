@@ -16,15 +16,19 @@ pub struct Measurements {
     pub champion: Option<Measured>,
     /// The run's baseline episodes.
     pub baseline: Measured,
+    /// Whether the run has a baseline: some agent said its robot has one, or baseline
+    /// episodes are stored.
+    pub baseline_runs: bool,
 }
 
 /// The referee's next action for the run, if any.
 ///
 /// With a trial open: against the champion when there is one; for a first version against
 /// the baseline once it has `min_episodes` episodes, or alone when the run has no baseline
-/// share (promoted after `min_episodes`) or the baseline never got its minimum by the time the
-/// challenger has `max_episodes`. Without a trial: the newest version, when it is newer than
-/// every version trialled so far. Nothing while pinned, or under newest serving.
+/// share or no baseline runs (promoted after `min_episodes`) or the baseline never got its
+/// minimum by the time the challenger has `max_episodes`. Without a trial: the newest
+/// version, when it is newer than every version trialled so far. Nothing while pinned, or
+/// under newest serving.
 pub fn review(stored: &Stored, m: &Measurements) -> Option<Action> {
     let d = &stored.deployment;
     if d.config.serving == Serving::Newest || d.pinned.is_some() {
@@ -32,12 +36,13 @@ pub fn review(stored: &Stored, m: &Measurements) -> Option<Action> {
     }
     let rule = &d.config;
     if d.challenger.is_some() {
+        let baseline = d.config.baseline_share > 0.0 && m.baseline_runs;
         let decision = match m.champion {
             Some(champion) => judge(&m.challenger, &champion, Against::Champion, rule),
-            None if d.config.baseline_share > 0.0 && m.baseline.episodes >= rule.min_episodes => {
+            None if baseline && m.baseline.episodes >= rule.min_episodes => {
                 judge(&m.challenger, &m.baseline, Against::Baseline, rule)
             }
-            None if d.config.baseline_share > 0.0 && m.challenger.episodes < rule.max_episodes => {
+            None if baseline && m.challenger.episodes < rule.max_episodes => {
                 return None;
             }
             None => judge_alone(&m.challenger, rule),
@@ -91,6 +96,7 @@ mod tests {
             challenger: episodes(30, 0.010, 0.9),
             champion: None,
             baseline: episodes(5, 0.020, 0.5),
+            baseline_runs: true,
         };
         assert_eq!(review(&s, &thin), None, "the baseline has 5 episodes");
         let enough = Measurements {
@@ -119,12 +125,38 @@ mod tests {
     }
 
     #[test]
+    fn without_a_baseline_a_first_version_is_judged_alone_whatever_the_share() {
+        let s = synthetic(None, v(1), v(1));
+        assert!(s.deployment.config.baseline_share > 0.0);
+        let few = Measurements {
+            challenger: episodes(19, 0.010, 0.9),
+            ..Measurements::default()
+        };
+        assert_eq!(review(&s, &few), None, "19 of the 20 episodes");
+        let enough = Measurements {
+            challenger: episodes(20, 0.010, 0.9),
+            ..few
+        };
+        let Some(Action::Judge(d)) = review(&s, &enough) else {
+            panic!("no verdict")
+        };
+        assert_eq!((d.verdict, d.incumbent), (Verdict::Promote, None));
+        // Where a baseline runs, the same version waits for its episodes.
+        let waiting = Measurements {
+            baseline_runs: true,
+            ..enough
+        };
+        assert_eq!(review(&s, &waiting), None, "no baseline episodes yet");
+    }
+
+    #[test]
     fn a_worse_challenger_is_retired_and_a_pin_pauses_the_referee() {
         let s = synthetic(v(1), v(2), v(2));
         let m = Measurements {
             challenger: episodes(25, 0.030, 0.3),
             champion: Some(episodes(40, 0.010, 0.95)),
             baseline: Measured::default(),
+            baseline_runs: false,
         };
         let Some(Action::Judge(d)) = review(&s, &m) else {
             panic!("no verdict")

@@ -30,6 +30,7 @@ pub async fn measure(
     let d = &stored.deployment;
     let evaluated =
         |v: Version| db::deployments::measured(readers, run_id, Some(v), Purpose::Evaluate);
+    let baseline = db::deployments::measured(readers, run_id, None, Purpose::Baseline).await?;
     Ok(Measurements {
         challenger: match d.challenger {
             Some(v) => evaluated(v).await?,
@@ -39,7 +40,9 @@ pub async fn measure(
             Some(v) => Some(evaluated(v).await?),
             None => None,
         },
-        baseline: db::deployments::measured(readers, run_id, None, Purpose::Baseline).await?,
+        baseline_runs: baseline.episodes > 0
+            || db::deployments::baseline_declared(readers, run_id).await?,
+        baseline,
     })
 }
 

@@ -3,6 +3,7 @@
 
 use sqlx::AnyConnection;
 
+use super::agents::seen;
 use super::answers::{Answers, Effect, Outcome, upload_effects};
 use super::command::Command;
 use super::deploy::deploy;
@@ -169,6 +170,13 @@ async fn run(
             let res = deployments::slot(conn, &key.run, &key.agent)
                 .await
                 .map_err(db_err);
+            answer(answers, r, res)
+        }
+        Command::AgentSeen(sighting, r) => {
+            let res = seen(conn, &sighting).await;
+            if res.is_ok() {
+                fx.push(Effect::RunChanged(sighting.key.run));
+            }
             answer(answers, r, res)
         }
         Command::ClaimLease {

@@ -13,7 +13,9 @@ use crate::db::episodes::Begun;
 use crate::db::runs::{NewRun, TrainerState};
 use crate::deployment::transition::Action;
 use crate::domain::{NewEpisode, Stored};
-use qbatch_core::wire::{AgentName, DeploymentEvent, EpisodeId, EpisodeStatus, MetricEntry, RunId};
+use qbatch_core::wire::{
+    AgentName, Assignment, DeploymentEvent, EpisodeId, EpisodeStatus, MetricEntry, RunId,
+};
 
 /// Where the writer sends a command's answer.
 pub(super) type Reply<T> = oneshot::Sender<Result<T, WriteError>>;
@@ -136,6 +138,30 @@ pub struct AgentKey {
     pub agent: AgentName,
 }
 
+/// An agent seen: at its `hello`, or asking for an assignment.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Sighting {
+    /// The run and the agent.
+    pub key: AgentKey,
+    /// Whether its robot has a baseline controller, if it said.
+    pub has_baseline: Option<bool>,
+    /// The episode counter it asks the assignment of, if any.
+    pub episode: Option<u64>,
+}
+
+/// What a [`Sighting`] answers: the agent's slot (given on its first sighting), the run's
+/// deployment, and the assignment asked for, read and computed in the same transaction.
+#[derive(Debug, Clone)]
+pub struct Seen {
+    /// The agent's slot.
+    pub slot: u32,
+    /// The run's stored deployment.
+    pub stored: Stored,
+    /// The assignment of the episode asked for, on the agent's robot: a baseline episode
+    /// of a robot that said it has no baseline explores instead (`Assignment::for_robot`).
+    pub assignment: Option<Assignment>,
+}
+
 /// A run's trainer lease and the instance that holds it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LeaseKey {
@@ -190,6 +216,8 @@ pub(super) enum Command {
     },
     /// Give an agent name its slot in the run (once; later calls answer the same slot).
     AgentSlot(AgentKey, Reply<u32>),
+    /// Record an agent's sighting (its slot given if it has none); answers what it asked.
+    AgentSeen(Sighting, Reply<Seen>),
     /// Claim or renew a run's trainer lease; answers whether it is held.
     ClaimLease {
         run_id: RunId,
@@ -217,6 +245,7 @@ impl Command {
             Self::SetToken { reply, .. } => refuse(reply, e),
             Self::Deploy { reply, .. } => refuse(reply, e),
             Self::AgentSlot(_, r) => refuse(r, e),
+            Self::AgentSeen(_, r) => refuse(r, e),
             Self::ClaimLease { reply, .. } => refuse(reply, e),
             Self::ReleaseLease(_, r) => refuse(r, e),
             Self::Forget(_, r) => refuse(r, e),

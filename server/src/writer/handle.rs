@@ -7,8 +7,8 @@ use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
 use super::command::{
-    AgentKey, Command, EndWrite, EpisodeKey, Lease, LeaseKey, Pending, Publication, Reply,
-    StepOutcome, StepWrite, UploadWrite,
+    AgentKey, Command, EndWrite, EpisodeKey, Lease, LeaseKey, Pending, Publication, Reply, Seen,
+    Sighting, StepOutcome, StepWrite, UploadWrite,
 };
 use super::error::WriteError;
 use super::faults::WriterFaults;
@@ -249,6 +249,12 @@ impl Writer {
     pub async fn agent_slot(&self, run_id: RunId, agent: AgentName) -> Result<u32, WriteError> {
         let key = AgentKey { run: run_id, agent };
         self.try_request(|r| Command::AgentSlot(key, r)).await
+    }
+
+    /// Records that an agent was seen (its hello, an assignment query), giving it a slot if it
+    /// has none; answers its slot, the run's deployment and the assignment asked for.
+    pub async fn agent_seen(&self, sighting: Sighting) -> Result<Seen, WriteError> {
+        self.try_request(|r| Command::AgentSeen(sighting, r)).await
     }
 
     /// Replaces a run's agent-token digest; false if the run does not exist.

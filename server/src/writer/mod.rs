@@ -10,11 +10,12 @@
 //! Layout: [`Writer`] (`handle`) is what handlers call, one method per command (`command`);
 //! `task` is the loop; `group` is one transaction, split into parts: `bulk` (streamed steps
 //! and uploads with shared statements) and `apply` (any other command, in its own savepoint),
-//! each leaving its `answers` (what to send and publish after the commit); `store`, `stream`
-//! and `deploy` are the writes themselves; `stats` counts the groups, `faults` holds the
+//! each leaving its `answers` (what to send and publish after the commit); `store`, `stream`,
+//! `deploy` and `agents` are the writes themselves; `stats` counts the groups, `faults` holds the
 //! injected faults ([`WriterFaults`]) and `error` the [`WriteError`]. The files import each
 //! other by the file that defines a thing, never through this one, and in one direction only.
 
+mod agents;
 mod answers;
 mod apply;
 mod bulk;
@@ -31,7 +32,9 @@ mod task;
 #[cfg(test)]
 mod test_support;
 
-pub use command::{EndWrite, Lease, Pending, Publication, StepOutcome, StepWrite};
+pub use command::{
+    AgentKey, EndWrite, Lease, Pending, Publication, Seen, Sighting, StepOutcome, StepWrite,
+};
 pub use error::WriteError;
 pub use faults::WriterFaults;
 pub use handle::Writer;

@@ -18,7 +18,7 @@ use super::command::{EndWrite, Reply, StepOutcome, StepWrite};
 use super::error::{WriteError, db_err};
 use super::store::{check_version, episode_count};
 use crate::db::episodes::{self, Begun};
-use crate::db::runs;
+use crate::db::{deployments, runs};
 use crate::validation;
 use qbatch_core::FieldError;
 use qbatch_core::wire::{AgentName, EpisodeId, EpisodeStatus, ErrorCode, RunId, StoredAs};
@@ -171,6 +171,7 @@ async fn committed_steps(
 }
 
 /// Opens a streamed episode, or finds it open or stored; answers its committed step count.
+/// The agent counts as seen now.
 pub(super) async fn begin(
     conn: &mut AnyConnection,
     open: &mut OpenEpisodes,
@@ -180,6 +181,9 @@ pub(super) async fn begin(
     begun: Begun,
 ) -> Result<u32, WriteError> {
     episode_count(conn, run_id).await?;
+    deployments::touch(&mut *conn, run_id, agent)
+        .await
+        .map_err(db_err)?;
     if let Some(known) = episodes::find(&mut *conn, episode_id)
         .await
         .map_err(db_err)?

@@ -19,11 +19,11 @@ fn run_body() -> Value {
         "deployment": {"min_episodes": 5, "retire_episodes": 5, "max_episodes": 30}})
 }
 
-async fn upload(app: &TestApp, run: &Run, episodes: Vec<Value>) {
+pub async fn upload(app: &TestApp, run: &Run, episodes: Vec<Value>) {
     json_of(app.upload(&run.id, &run.token, &episodes).await, 200).await;
 }
 
-async fn events(app: &TestApp, run: &RunId) -> Vec<Value> {
+pub async fn events(app: &TestApp, run: &RunId) -> Vec<Value> {
     let r = app
         .request(
             Method::GET,
@@ -36,7 +36,7 @@ async fn events(app: &TestApp, run: &RunId) -> Vec<Value> {
 }
 
 /// Waits until the run has `n` deployment events and returns them.
-async fn wait_events(app: &TestApp, run: &RunId, n: usize) -> Vec<Value> {
+pub async fn wait_events(app: &TestApp, run: &RunId, n: usize) -> Vec<Value> {
     let start = Instant::now();
     loop {
         let e = events(app, run).await;

@@ -5,6 +5,7 @@
 /// The engine of this binary's databases.
 pub const ENGINE: server::db::Engine = server::db::Engine::Sqlite;
 
+mod agents;
 mod deployment;
 mod episodes;
 mod events;

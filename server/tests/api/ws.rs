@@ -40,7 +40,7 @@ pub async fn send(s: &mut Socket, v: Value) {
 }
 
 /// The next JSON message from the server other than a `deployment` push (failing after 30 s).
-async fn recv(s: &mut Socket) -> Value {
+pub async fn recv(s: &mut Socket) -> Value {
     loop {
         let m = recv_any(s).await;
         if m["type"] != "deployment" {

@@ -5,6 +5,8 @@
 /// The engine of this binary's databases.
 pub const ENGINE: server::db::Engine = server::db::Engine::Postgres;
 
+#[path = "../api/agents.rs"]
+mod agents;
 mod database_restart;
 #[path = "../api/deployment.rs"]
 mod deployment;

@@ -2,10 +2,18 @@
 // the champion's and the baseline's series for the learning curves, and the deployment events.
 
 import { h, replace } from '../dom.js';
-import { int, num, percent, time } from '../format.js';
+import { ago, int, num, percent, time } from '../format.js';
 
 /** The 95 % normal quantile of the baseline band. */
 const Z95 = 1.959964;
+
+/** What an agent runs: its streamed or assigned version (the baseline has none), with its
+ * assigned role when it asked for one. */
+function agentRuns(a) {
+  if (a.state === 'idle') return '–';
+  const runs = a.purpose === 'baseline' ? 'baseline' : versionTag(a.version);
+  return a.state === 'assigned' && a.role ? `${runs} (${a.role})` : runs;
+}
 
 /** The version deployed after each event: the pin, else the champion. */
 function deployedAfter(events) {
@@ -106,13 +114,16 @@ export function deploymentSection() {
       stat('Pinned', 'pinned', versionTag(d?.pinned)));
     replace(versus, comparisonText(status?.champion_vs_baseline));
     const list = status?.agents ?? [];
-    replace(agents, list.length === 0 ? h('p', { class: 'muted' }, 'No agent has asked for an assignment yet.')
+    replace(agents, list.length === 0 ? h('p', { class: 'muted' }, 'No agent has said hello or asked for an assignment yet.')
       : h('table', { class: 'data', 'data-table': 'agents' },
-        h('thead', {}, h('tr', {}, ['Agent', 'Slot', 'Running', 'Purpose'].map((t) => h('th', {}, t)))),
-        h('tbody', {}, list.map((a) => h('tr', { 'data-agent': a.agent },
+        h('thead', {}, h('tr', {}, ['Agent', 'Slot', 'State', 'Runs', 'Purpose', 'Baseline', 'Last seen'].map((t) => h('th', {}, t)))),
+        h('tbody', {}, list.map((a) => h('tr', { 'data-agent': a.agent, 'data-state': a.state },
           h('td', { class: 'mono' }, a.agent), h('td', { class: 'num' }, String(a.slot)),
-          h('td', { class: 'mono' }, a.running ? (a.purpose === 'baseline' ? 'baseline' : versionTag(a.version)) : 'idle'),
-          h('td', {}, a.running ? a.purpose : '–'))))));
+          h('td', {}, a.state),
+          h('td', { class: 'mono' }, agentRuns(a)),
+          h('td', {}, a.purpose ?? '–'),
+          h('td', {}, a.has_baseline == null ? '–' : (a.has_baseline ? 'yes' : 'no')),
+          h('td', { title: a.last_seen ?? '' }, a.last_seen ? ago(a.last_seen) : '–'))))));
     replace(log, events.length === 0 ? h('p', { class: 'muted' }, 'No deployment events yet.')
       : h('table', { class: 'data', 'data-table': 'deployment-events' },
         h('thead', {}, h('tr', {}, ['#', 'Event', 'Version', 'Champion', 'By', 'Episodes', 'Time'].map((t) => h('th', {}, t)))),

@@ -338,14 +338,21 @@ class Client:
     # -- deployment --------------------------------------------------------------------
 
     def assignment(
-        self, run_id: str, agent: str, episode: Optional[int] = None
+        self,
+        run_id: str,
+        agent: str,
+        episode: Optional[int] = None,
+        baseline: Optional[bool] = None,
     ) -> Optional[JSON]:
-        """``GET /api/runs/{id}/assignment?agent=NAME[&episode=K]`` (the run's agent token):
-        ``{"agent", "slot", "deployment", "episode", "assignment"}``; ``None`` on ``404`` (a
-        server without deployments)."""
+        """``GET /api/runs/{id}/assignment?agent=NAME[&episode=K][&baseline=B]`` (the run's
+        agent token): ``{"agent", "slot", "deployment", "episode", "assignment"}``; ``None``
+        on ``404`` (a server without deployments). ``baseline`` says whether the robot has a
+        baseline controller: without one, its baseline episodes are assigned exploration."""
         params: Dict[str, Any] = {"agent": agent}
         if episode is not None:
             params["episode"] = episode
+        if baseline is not None:
+            params["baseline"] = "true" if baseline else "false"
         response = self.request(
             "GET", f"/api/runs/{_segment(run_id)}/assignment", params=params, ok=(404,)
         )

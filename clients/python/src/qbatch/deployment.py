@@ -107,6 +107,13 @@ class Assignment:
     def to_json(self) -> dict:
         return {"version": self.version, "purpose": self.purpose, "role": self.role}
 
+    def for_robot(self, d: "Deployment", has_baseline: bool) -> "Assignment":
+        """This assignment on a robot with or without a baseline controller: a baseline
+        episode that a robot without one cannot run explores with the newest version."""
+        if self.purpose == BASELINE and not has_baseline:
+            return Assignment(d.newest, EXPLORE, "explore")
+        return self
+
 
 def draw(slot: int, episode: int) -> float:
     """The point of [0, 1) of the agent's ``episode``: the golden-ratio sequence from an
@@ -188,20 +195,18 @@ def plan(
 ) -> Plan:
     """The plan of episode ``episode`` (the agent's counter): a local pin runs it greedily; a
     known deployment runs :func:`assign`, a baseline episode of a robot without one exploring
-    the newest version instead; without a deployment the agent explores the newest version."""
+    the newest version instead (:meth:`Assignment.for_robot`); without a deployment the agent
+    explores the newest version."""
     if local_pin is not None:
         return Plan(VERSION, local_pin, EVALUATE, "pinned")
     if known is None:
         return Plan(NEWEST, None, EXPLORE, "explore")
-    newest = known.deployment.newest
-    a = assign(known.deployment, known.slot, episode)
+    assigned = assign(known.deployment, known.slot, episode)
+    a = assigned.for_robot(known.deployment, has_baseline)
+    unavailable = a != assigned
     if a.purpose == BASELINE:
-        if has_baseline:
-            return Plan(BASELINE_RUNS, None, BASELINE, a.role)
-        if newest is None:
-            return Plan(NEWEST, None, EXPLORE, "explore", baseline_unavailable=True)
-        return Plan(VERSION, newest, EXPLORE, "explore", baseline_unavailable=True)
+        return Plan(BASELINE_RUNS, None, BASELINE, a.role)
     if a.version is not None:
-        return Plan(VERSION, a.version, a.purpose, a.role)
+        return Plan(VERSION, a.version, a.purpose, a.role, baseline_unavailable=unavailable)
     # No version published yet: explore with whatever the agent holds (random actions).
-    return Plan(NEWEST, None, EXPLORE, a.role)
+    return Plan(NEWEST, None, EXPLORE, a.role, baseline_unavailable=unavailable)

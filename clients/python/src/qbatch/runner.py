@@ -63,8 +63,9 @@ class Robot(Protocol):
     - ``success() -> bool | None``: whether the episode reached its goal, after it ended.
     - ``baseline_action() -> int | None``: the robot's own controller's action for the decision
       starting now (called after ``observe``, on the first cycle of each decision); having this
-      method offers the run a baseline. ``None`` or an index outside the set is replaced by a
-      random action with a warning.
+      method offers the run a baseline (the runner tells the server so; without it the run
+      judges its first version alone and the robot's baseline episodes explore instead).
+      ``None`` or an index outside the set is replaced by a random action with a warning.
     - ``trace_row() -> Sequence[float] | None``: a display row for the dashboard (1 to 16
       numbers, the same width every time).
     """
@@ -195,6 +196,9 @@ class Runner:
             if not callable(getattr(robot, method, None)):
                 raise TypeError(f"the robot has no {method}() method (see qbatch.runner.Robot)")
         self.robot = robot
+        #: Whether the robot offers a baseline (a ``baseline_action`` method): told to the
+        #: server in ``hello`` and with every assignment poll.
+        self.has_baseline = callable(getattr(robot, "baseline_action", None))
         self.config = config
         self.data_dir = Path(config.data_dir)
         self.stats = Stats()
@@ -233,7 +237,7 @@ class Runner:
         changed = Signal()
         recorded = Signal()
         background = threading.Event()
-        deployments = DeploymentSource(client(), c.run_id, self.agent, c.poll_interval, changed)
+        deployments = DeploymentSource(client(), c.run_id, self.agent, c.poll_interval, changed, self.has_baseline)
         policies = PolicySource(
             client(), c.run_id, spec, deployments, c.poll_interval, self.stats, changed, c.version
         )
@@ -244,6 +248,7 @@ class Runner:
         ctx = UplinkContext(
             run_id=c.run_id,
             agent=self.agent,
+            has_baseline=self.has_baseline,
             outbox=outbox,
             stats=self.stats,
             recorded=recorded,
@@ -315,7 +320,7 @@ class Runner:
         c = self.config
         rng = np.random.default_rng(c.seed)
         pacer = Pacer(c.period)
-        has_baseline = callable(getattr(self.robot, "baseline_action", None))
+        has_baseline = self.has_baseline
         deadline = started + c.duration if c.duration is not None else None
         newest_seen: Optional[int] = None
         with_this_version = 0

@@ -59,10 +59,13 @@ class DeploymentSource:
         agent: str,
         poll_interval: float,
         changed: Signal,
+        has_baseline: bool,
     ) -> None:
         self.client = client
         self.run_id = run_id
         self.agent = agent
+        #: Told to the server with every poll.
+        self.has_baseline = has_baseline
         self.poll_interval = poll_interval
         self.changed = changed
         self._lock = threading.Lock()
@@ -91,7 +94,7 @@ class DeploymentSource:
     def ask(self) -> None:
         """Asks the server once; failures are left to the next poll."""
         try:
-            answer = self.client.assignment(self.run_id, self.agent)
+            answer = self.client.assignment(self.run_id, self.agent, baseline=self.has_baseline)
         except ApiError as e:
             if e.denied:
                 log.warning("the assignment was refused: %s", e)

@@ -92,6 +92,8 @@ class UplinkContext:
 
     run_id: str
     agent: str
+    #: Whether the robot has a baseline controller (said in ``hello``).
+    has_baseline: bool
     outbox: Outbox
     stats: Stats
     recorded: Signal
@@ -345,7 +347,7 @@ class Session:
         return False
 
     def greet(self) -> None:
-        self.socket.send(json.dumps({"type": "hello", "protocol": 1, "agent": self.ctx.agent}))
+        self.socket.send(json.dumps({"type": "hello", "protocol": 1, "agent": self.ctx.agent, "baseline": self.ctx.has_baseline}))
         try:
             welcome = self.decode(self.socket.recv(timeout=WELCOME_TIMEOUT))
         except TimeoutError:

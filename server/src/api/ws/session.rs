@@ -26,7 +26,7 @@ use crate::db::episodes::Begun;
 use crate::hub::ServerEvent;
 use crate::telemetry::{Route, Telemetry};
 use crate::validation::{check_state, check_step, valid_agent_name};
-use crate::writer::{EndWrite, StepOutcome, StepWrite, WriteError, Writer};
+use crate::writer::{AgentKey, EndWrite, Sighting, StepOutcome, StepWrite, WriteError, Writer};
 use qbatch_core::wire::{
     AgentMessage, AgentName, EpisodeStatus, ErrorCode, PolicyRef, RunId, ServerMessage, StoredAs,
     WS_PROTOCOL,
@@ -190,8 +190,12 @@ impl Session {
             Err(e) => return Some(undecodable(text, &e, conn)),
         };
         let queued = match msg {
-            AgentMessage::Hello { protocol, agent } => {
-                return Some(self.hello(protocol, agent, &mut conn.agent).await);
+            AgentMessage::Hello {
+                protocol,
+                agent,
+                baseline,
+            } => {
+                return Some(self.hello(protocol, agent, baseline, &mut conn.agent).await);
             }
             _ if conn.agent.is_none() => {
                 return Some(error_message(
@@ -413,6 +417,7 @@ impl Session {
         &self,
         protocol: u32,
         name: AgentName,
+        has_baseline: Option<bool>,
         agent: &mut Option<AgentName>,
     ) -> ServerMessage {
         if agent.is_some() {
@@ -437,6 +442,7 @@ impl Session {
                 FieldError::new("agent", "must be 1 to 64 printable characters"),
             );
         }
+        self.seen(&name, has_baseline).await;
         let open = match db::episodes::open_for_agent(&self.readers, &self.run_id, &name).await {
             // Another instance may have added steps while the agent streamed there: read them
             // again, and the resume point after that.
@@ -469,6 +475,22 @@ impl Session {
                 tracing::error!(error = ?e, "reading the resume point");
                 error_message(None, ErrorCode::Internal, "internal server error", None)
             }
+        }
+    }
+
+    /// Records the agent as seen, with what it said of its baseline. A failure is logged and
+    /// skipped: the agent's assignment polls say the same.
+    async fn seen(&self, agent: &AgentName, has_baseline: Option<bool>) {
+        let sighting = Sighting {
+            key: AgentKey {
+                run: self.run_id.clone(),
+                agent: agent.clone(),
+            },
+            has_baseline,
+            episode: None,
+        };
+        if let Err(e) = self.writer.agent_seen(sighting).await {
+            tracing::warn!(error = %e, run = %self.run_id, "recording an agent's hello");
         }
     }
 }
