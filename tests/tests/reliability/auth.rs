@@ -32,7 +32,12 @@ fn expected(method: &str, path: &str) -> Option<[u16; 6]> {
         // Open like every read; under --private-reads it needs the admin token.
         ("get", "/metrics") => OPEN,
         ("get", "/api/runs" | "/api/runs/{id}") => OPEN,
-        ("get", "/api/runs/{id}/episodes" | "/api/runs/{id}/episodes/{episode_id}") => OPEN,
+        (
+            "get",
+            "/api/runs/{id}/episodes"
+            | "/api/runs/{id}/episodes/{episode_id}"
+            | "/api/runs/{id}/export",
+        ) => OPEN,
         (
             "get",
             "/api/runs/{id}/policy"
