@@ -117,6 +117,27 @@ pub struct Measurement {
     pub champions: Vec<VersionSuccess>,
     /// Their lowest `S` over their highest (champion serving, once reached).
     pub stability: Option<f64>,
+    /// What the robots ran as their deployed controller, the quantised baseline counted
+    /// (champion serving).
+    pub with_baseline: Option<WithBaseline>,
+}
+
+/// The deployment measured with the quantised baseline as the deployed controller until the
+/// first champion: it is what the robots run greedily then, and it may be at the level itself.
+/// The deployed controller at an episode is the version of the last deploying event before
+/// it, or the baseline before any; a greedy episode (`evaluate` or `baseline`) is bad when its
+/// controller's success is under [`BAD_FRACTION`] of the deployed one's. Trials are counted.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct WithBaseline {
+    /// The baseline's success on its own episodes (`null` without any).
+    pub baseline_success: Option<f64>,
+    /// The first stored-episode index from which the deployed controller is at the level:
+    /// 0 when the baseline is, else the reach point of a champion (`null`: never).
+    pub reached_episode: Option<u64>,
+    /// Training iterations whose phase used at most that many episodes.
+    pub reached_iterations: Option<u64>,
+    /// Every greedy episode from there on, trials included.
+    pub bad: Share,
 }
 
 /// The demo's deployment measurement (`--report-json`).
@@ -257,6 +278,45 @@ pub fn measure(task: &str, serving: Serving, level: f64, run: RunRecord<'_>) -> 
     let min = measured.iter().copied().fold(f64::NAN, f64::min);
     let stability = (max > 0.0).then(|| min / max);
 
+    let with_baseline = (serving == Serving::Champion).then(|| {
+        let baseline_success = baseline_success(run.versions);
+        let start = match baseline_success {
+            Some(b) if b >= level => Some(0),
+            _ => reach.map(|(t0, _)| t0),
+        };
+        let mut bad = Share::default();
+        for e in episodes
+            .iter()
+            .filter(|e| start.is_some_and(|t| e.index >= t))
+        {
+            let ran = match e.purpose {
+                Purpose::Evaluate => e.policy_version.and_then(|v| s.get(&v).copied()),
+                Purpose::Baseline => baseline_success,
+                Purpose::Explore => continue,
+            };
+            let deployed = events
+                .iter()
+                .filter(|x| x.episodes <= e.index)
+                .filter_map(|x| deploys(x))
+                .next_back()
+                .flatten();
+            let reference = match deployed {
+                Some(v) => s.get(&v).copied(),
+                None => baseline_success,
+            };
+            if let (Some(ran), Some(reference)) = (ran, reference) {
+                bad.count(ran < BAD_FRACTION * reference);
+            }
+        }
+        WithBaseline {
+            baseline_success,
+            reached_episode: start,
+            reached_iterations: start
+                .map(|t| run.metrics.iter().filter(|m| m.episodes <= t).count() as u64),
+            bad,
+        }
+    });
+
     Measurement {
         task: task.into(),
         serving,
@@ -268,7 +328,18 @@ pub fn measure(task: &str, serving: Serving, level: f64, run: RunRecord<'_>) -> 
         bad_without_trials,
         champions,
         stability,
+        with_baseline,
     }
+}
+
+/// The success rate of the run's baseline episodes, over every version row.
+fn baseline_success(versions: &[VersionStats]) -> Option<f64> {
+    let reported: u64 = versions.iter().map(|v| v.baseline.reported).sum();
+    let succeeded: f64 = versions
+        .iter()
+        .map(|v| v.baseline.success_rate.unwrap_or(0.0) * v.baseline.reported as f64)
+        .sum();
+    (reported > 0).then(|| succeeded / reported as f64)
 }
 
 fn percent(share: &Share) -> String {
@@ -290,13 +361,15 @@ impl Measurement {
             100.0 * self.level
         );
         let Some(r) = &self.reached else {
-            return vec![
+            let mut lines = vec![
                 head,
                 format!(
-                    "    the level was not reached ({} episodes, {} iterations)",
+                    "    the level was not reached by a learned version ({} episodes, {} iterations)",
                     self.episodes, self.iterations
                 ),
             ];
+            lines.extend(self.with_baseline_line());
+            return lines;
         };
         let mut lines = vec![
             head,
@@ -333,7 +406,30 @@ impl Measurement {
                 self.stability.map_or("-".into(), |x| format!("{x:.3}"))
             ));
         }
+        lines.extend(self.with_baseline_line());
         lines
+    }
+
+    /// The line of [`WithBaseline`], under champion serving.
+    fn with_baseline_line(&self) -> Option<String> {
+        let w = self.with_baseline.as_ref()?;
+        let baseline = w
+            .baseline_success
+            .map_or("not measured".into(), |b| format!("{:.1} %", 100.0 * b));
+        Some(match w.reached_episode {
+            Some(t) => format!(
+                "    the quantised baseline counted ({baseline}): at the level from episode {t}, \
+                 after {} iterations; greedy episodes since, trials included, by a controller \
+                 under {:.0} % of the deployed one's success: {}",
+                w.reached_iterations.unwrap_or(0),
+                100.0 * BAD_FRACTION,
+                percent(&w.bad)
+            ),
+            None => format!(
+                "    the quantised baseline counted ({baseline}): the deployed controller never \
+                 reached the level"
+            ),
+        })
     }
 }
 
@@ -426,6 +522,61 @@ mod tests {
             metrics,
             events,
         }
+    }
+
+    #[test]
+    fn with_the_baseline_counted_the_robots_are_at_the_level_from_the_start_and_trials_count() {
+        let baseline = |success| VersionStats {
+            version: None,
+            iteration: None,
+            explore: purpose(0.0, 0),
+            evaluate: purpose(0.0, 0),
+            baseline: purpose(success, 10),
+        };
+        // v1 (50 %) is tried and retired while the baseline is deployed; v2 (100 %) takes over.
+        let events = [
+            event(1, EventKind::Trial, 1, 0, 0),
+            event(2, EventKind::Retire, 1, 0, 20),
+            event(3, EventKind::Trial, 2, 0, 20),
+            event(4, EventKind::Promote, 2, 2, 40),
+        ];
+        let episodes: Vec<EpisodeSummary> = (0..60)
+            .map(|i| match i {
+                _ if i % 3 == 0 => ep(i, Purpose::Explore, Some(2)),
+                0..20 if i % 2 == 0 => ep(i, Purpose::Baseline, None),
+                0..20 => ep(i, Purpose::Evaluate, Some(1)),
+                _ => ep(i, Purpose::Evaluate, Some(2)),
+            })
+            .collect();
+        let m = metrics(5);
+        let measured = |baseline_success| {
+            let versions = [
+                baseline(baseline_success),
+                version(1, 0.5, 0.5),
+                version(2, 1.0, 1.0),
+            ];
+            measure(
+                "rotate",
+                Serving::Champion,
+                ROTATE_LEVEL,
+                run(&episodes, &versions, &m, &events),
+            )
+            .with_baseline
+            .expect("champion serving")
+        };
+        let at_level = measured(1.0);
+        assert_eq!(at_level.reached_episode, Some(0));
+        assert_eq!(at_level.reached_iterations, Some(0));
+        // Greedy: 13 of 0..20 (7 of v1's trial, all bad; 6 baseline) and 27 of 20..60 (v2).
+        assert_eq!((at_level.bad.episodes, at_level.bad.bad), (40, 7));
+        // A baseline under the level: counted from v2's promotion at 40, as the learned reach.
+        let below = measured(0.5);
+        assert_eq!(below.baseline_success, Some(0.5));
+        assert_eq!(
+            (below.reached_episode, below.reached_iterations),
+            (Some(40), Some(3))
+        );
+        assert_eq!((below.bad.episodes, below.bad.bad), (14, 0));
     }
 
     #[test]
@@ -631,7 +782,12 @@ mod tests {
         assert_eq!(got.bad, Share::default());
         assert_eq!(
             got.lines()[1],
-            "    the level was not reached (30 episodes, 2 iterations)"
+            "    the level was not reached by a learned version (30 episodes, 2 iterations)"
+        );
+        assert_eq!(
+            got.lines()[2],
+            "    the quantised baseline counted (not measured): the deployed controller never \
+             reached the level"
         );
         // A rollback to a good champion reaches it.
         let events = [

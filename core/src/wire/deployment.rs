@@ -236,9 +236,10 @@ impl Assignment {
 /// Otherwise the episode draws its role from a low-discrepancy sequence over the agent's
 /// episodes, offset per slot so that agents at the same count take different roles, with the
 /// configured shares: the challenger (the champion when no trial is open), exploration, the
-/// baseline, or the champion. Before the first champion, the champion's share evaluates the
-/// challenger on trial, so that a first version is decided sooner; with no trial open it runs
-/// the baseline (exploration when the run has no baseline share).
+/// baseline, or the champion. Before the first champion, the champion's share runs the
+/// baseline, the deployed controller until then; in a run without a baseline share it
+/// evaluates the challenger on trial (so a first version is decided sooner), or explores
+/// when no trial is open.
 pub fn assign(d: &Deployment, slot: u32, episode: u64) -> Assignment {
     let c = &d.config;
     if c.serving == Serving::Newest {
@@ -250,10 +251,10 @@ pub fn assign(d: &Deployment, slot: u32, episode: u64) -> Assignment {
     let u = draw(slot, episode);
     let champion = || match (d.champion, d.challenger) {
         (Some(v), _) => Assignment::new(Some(v), Purpose::Evaluate, Role::Champion),
-        (None, Some(v)) => Assignment::new(Some(v), Purpose::Evaluate, Role::Challenger),
-        (None, None) if c.baseline_share > 0.0 => {
+        (None, _) if c.baseline_share > 0.0 => {
             Assignment::new(None, Purpose::Baseline, Role::Baseline)
         }
+        (None, Some(v)) => Assignment::new(Some(v), Purpose::Evaluate, Role::Challenger),
         (None, None) => Assignment::new(d.newest, Purpose::Explore, Role::Explore),
     };
     if u < c.challenger_share {
@@ -598,16 +599,26 @@ mod tests {
     }
 
     #[test]
-    fn before_a_champion_a_trial_takes_the_champions_share_too() {
+    fn before_a_champion_a_trial_takes_the_champions_share_only_without_a_baseline_share() {
         let d = Deployment {
             revision: 0,
             champion: None,
             ..deployment()
         };
         let s = shares(&d, 1, 0..300);
-        assert!((s[0] - (1.0 - 1.0 / 3.0 - 0.1)).abs() < 0.02, "{s:?}");
-        assert!((s[2] - 0.1).abs() < 0.02, "{s:?}");
-        assert_eq!(s[3], 0.0);
+        assert!((s[0] - 1.0 / 3.0).abs() < 0.02, "{s:?}");
+        assert!((s[2] - (1.0 - 1.0 / 3.0 - 1.0 / 3.0)).abs() < 0.02, "{s:?}");
+        let no_baseline = Deployment {
+            revision: 0,
+            config: DeploymentConfig {
+                baseline_share: 0.0,
+                ..DeploymentConfig::default()
+            },
+            ..d
+        };
+        let s = shares(&no_baseline, 1, 0..300);
+        assert!((s[0] - (1.0 - 1.0 / 3.0)).abs() < 0.02, "{s:?}");
+        assert_eq!((s[2], s[3]), (0.0, 0.0));
     }
 
     #[test]

@@ -4,9 +4,9 @@
 //! the whole trial however often the rule looks (`docs/deployment.md`, "The promotion rule").
 //!
 //! Two confidence sequences of a difference, challenger minus incumbent ([`super::sequences`]),
-//! each at `alpha / 2` with `alpha = 1 − confidence`: of the mean cost per cycle, with mixing
-//! scale `COST_MARGIN × incumbent's mean`, and of the success rate, with mixing scale
-//! `SUCCESS_MARGIN`. By Bonferroni both hold at every look at once with probability at least
+//! each at `alpha / 2` with `alpha = 1 − confidence`: of the mean cost per cycle and of the
+//! success rate, each with its mixing scale tuned to be narrowest at the trial's budget
+//! (`max_episodes`). By Bonferroni both hold at every look at once with probability at least
 //! `1 − alpha` (asymptotically), and every claim below is read off them, with the cost margin
 //! `m = COST_MARGIN × incumbent's mean cost per cycle`:
 //!
@@ -31,12 +31,10 @@ use super::sequences::{Bounds, cost_sequence, success_sequence};
 use crate::domain::Measured;
 use qbatch_core::wire::DeploymentConfig;
 
-/// The indifference margin of the cost per cycle, as a share of the incumbent's mean; also the
-/// cost sequence's mixing scale in that share.
+/// The indifference margin of the cost per cycle, as a share of the incumbent's mean.
 pub const COST_MARGIN: f64 = 0.05;
 
-/// The indifference margin of the success rate, in probability; also the success sequence's
-/// mixing scale.
+/// The indifference margin of the success rate, in probability.
 pub const SUCCESS_MARGIN: f64 = 0.05;
 
 /// The rule's verdict on a trial.
@@ -129,7 +127,8 @@ pub fn judge(
     config: &DeploymentConfig,
 ) -> Decision {
     let alpha = (1.0 - config.confidence) / 2.0;
-    let (cost, success) = sequences(challenger, incumbent, alpha);
+    let budget = config.max_episodes;
+    let (cost, success) = sequences(challenger, incumbent, alpha, budget);
     let (verdict, reason) = match cost {
         Some(cost)
             if incumbent.episodes >= config.min_episodes
@@ -140,7 +139,7 @@ pub fn judge(
             let promotes = |c: &Claims| c.better || (against == Against::Champion && c.not_worse);
             let within_reach = promotes(&now)
                 || at_the_end(challenger, incumbent, config.max_episodes).is_some_and(|(c, i)| {
-                    match sequences(&c, &i, alpha) {
+                    match sequences(&c, &i, alpha, budget) {
                         (Some(cost), success) => promotes(&claims(cost, success, margin)),
                         (None, _) => true,
                     }
@@ -210,15 +209,42 @@ fn cost_margin(incumbent: &Measured) -> f64 {
     COST_MARGIN * incumbent.mean_cost_per_cycle.abs()
 }
 
-/// The two sequences at `alpha` each, with their mixing scales.
-fn sequences(c: &Measured, i: &Measured, alpha: f64) -> (Option<Bounds>, Option<Bounds>) {
-    // A zero incumbent cost leaves no scale to mix over: a tiny one keeps the boundary finite
-    // (and wide) rather than dividing by zero.
-    let cost_tau = cost_margin(i).max(1e-12);
+/// The two sequences at `alpha` each, their mixing scales tuned to the trial's budget
+/// ([`tuned_scale`]).
+fn sequences(
+    c: &Measured,
+    i: &Measured,
+    alpha: f64,
+    budget: u64,
+) -> (Option<Bounds>, Option<Bounds>) {
+    let n = budget.max(c.episodes) as f64;
+    let cost_at_budget = c.cost_variance / n + i.cost_variance / i.episodes.max(1) as f64;
+    let spread = |m: &Measured| {
+        let p = (m.succeeded as f64 + 1.0) / (m.reported as f64 + 2.0);
+        p * (1.0 - p)
+    };
+    let success_at_budget = spread(c) / n + spread(i) / i.reported.max(1) as f64;
     (
-        cost_sequence(c, i, alpha, cost_tau),
-        success_sequence(c, i, alpha, SUCCESS_MARGIN),
+        // A zero spread leaves no scale to mix over: a tiny one keeps the boundary finite.
+        cost_sequence(c, i, alpha, tuned_scale(cost_at_budget, alpha).max(1e-12)),
+        success_sequence(
+            c,
+            i,
+            alpha,
+            tuned_scale(success_at_budget, alpha).max(1e-12),
+        ),
     )
+}
+
+/// The mixing scale `τ` at which the normal-mixture boundary is narrowest when the estimate's
+/// variance is `variance`: the radius² is `V (1 + 1/x) (L + ln(1 + x))` with `x = τ²/V` and
+/// `L = 2 ln(1/α)`, smallest where `x = L + ln(1 + x)` (three fixed-point steps, from `L`).
+/// Tuned to the variance the difference would have at the trial's budget, the sequences are
+/// narrowest where the trial must decide.
+fn tuned_scale(variance: f64, alpha: f64) -> f64 {
+    let l = 2.0 * (1.0 / alpha).ln();
+    let x = (0..3).fold(l, |x, _| l + (1.0 + x).ln());
+    (x * variance.max(0.0)).sqrt()
 }
 
 /// The claims the sequences support, with the cost margin `margin` in cost per cycle; without

@@ -127,8 +127,8 @@ def assign(d: Deployment, slot: int, episode: int) -> Assignment:
     """The assignment of episode ``episode`` (the agent's counter from 0) of the agent in
     ``slot``: newest serving explores with the newest version; a pin runs it greedily;
     otherwise the role whose share holds :func:`draw`: challenger (the champion without a
-    trial), exploration, baseline, or champion (before the first champion: the challenger on
-    trial, else the baseline, or exploration when the run has no baseline share)."""
+    trial), exploration, baseline, or champion (before the first champion: the baseline, or
+    without a baseline share the challenger on trial, else exploration)."""
     c = d.config
     if c.serving == "newest":
         return Assignment(d.newest, EXPLORE, "explore")
@@ -139,10 +139,10 @@ def assign(d: Deployment, slot: int, episode: int) -> Assignment:
     def champion() -> Assignment:
         if d.champion is not None:
             return Assignment(d.champion, EVALUATE, "champion")
-        if d.challenger is not None:
-            return Assignment(d.challenger, EVALUATE, "challenger")
         if c.baseline_share > 0.0:
             return Assignment(None, BASELINE, "baseline")
+        if d.challenger is not None:
+            return Assignment(d.challenger, EVALUATE, "challenger")
         return Assignment(d.newest, EXPLORE, "explore")
 
     if u < c.challenger_share:
