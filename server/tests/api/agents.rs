@@ -4,11 +4,10 @@
 
 use std::time::Duration;
 
-use reqwest::Method;
 use serde_json::{Value, json};
 
-use crate::deployment::{events, upload, wait_events};
-use crate::helpers::{Run, TestApp, json_of, measured};
+use crate::deployment::{assignment_with, events, upload, wait_events};
+use crate::helpers::{Run, TestApp, measured};
 use crate::ws::{connect, recv, send};
 
 const LIMIT: Duration = Duration::from_secs(30);
@@ -21,16 +20,7 @@ fn default_run() -> Value {
 
 /// `GET .../assignment?agent=NAME&episode=K&baseline=B`.
 async fn assignment(app: &TestApp, run: &Run, agent: &str, episode: u64, baseline: bool) -> Value {
-    let path = format!(
-        "/api/runs/{}/assignment?agent={agent}&episode={episode}&baseline={baseline}",
-        run.id
-    );
-    json_of(
-        app.request(Method::GET, &path, Some(&run.token), None)
-            .await,
-        200,
-    )
-    .await
+    assignment_with(app, run, agent, episode, &format!("&baseline={baseline}")).await
 }
 
 /// A run with v1 published and on trial (from 10 exploration episodes).

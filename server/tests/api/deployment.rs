@@ -69,8 +69,19 @@ async fn admin(app: &TestApp, run: &RunId, what: &str, body: Option<&Value>) -> 
 }
 
 async fn assignment(app: &TestApp, run: &Run, agent: &str, episode: u64) -> Value {
+    assignment_with(app, run, agent, episode, "").await
+}
+
+/// `GET .../assignment?agent=NAME&episode=K` with the further query `more` (`&baseline=false`).
+pub async fn assignment_with(
+    app: &TestApp,
+    run: &Run,
+    agent: &str,
+    episode: u64,
+    more: &str,
+) -> Value {
     let path = format!(
-        "/api/runs/{}/assignment?agent={agent}&episode={episode}",
+        "/api/runs/{}/assignment?agent={agent}&episode={episode}{more}",
         run.id
     );
     json_of(
