@@ -16,8 +16,14 @@ pytestmark = [pytest.mark.server, pytest.mark.gym]
 
 #: What "learns" means here: a version whose mean greedy return over the 10 evaluation starts
 #: reaches this (random actions average about 22 on CartPole-v1, whose limit is 500; 195 was
-#: CartPole-v0's "solved" level). Seeds 1 to 4 reach it within 2 to 4 phases, under 10 s.
+#: CartPole-v0's "solved" level). Seed 1 reaches it at phase 3, under 5 s.
 THRESHOLD = 195.0
+
+#: Each phase's episodes run the newest version, so the collected batch is the same from run to
+#: run. Under champion serving it depends on when each trial decides, and on a loaded machine
+#: seed 1 sometimes kept a 150-step version as champion for all 12 phases; champion serving's pace
+#: is measured by scripts/deployment-sweep, not here.
+SERVING = "newest"
 
 
 def test_qbatch_gym_learns_cartpole_through_the_server(server: Server) -> None:
@@ -28,7 +34,7 @@ def test_qbatch_gym_learns_cartpole_through_the_server(server: Server) -> None:
             "--server", server.base, "--admin-token", ADMIN,
             "--phases", "12", "--timeout", "90", "--target-return", str(THRESHOLD),
             "--episodes-per-phase", "10", "--loops", "4", "--epochs", "80",
-            "--hidden", "16,16", "--ensemble", "4", "--seed", "1",
+            "--hidden", "16,16", "--ensemble", "4", "--seed", "1", "--serving", SERVING,
         ],
         capture_output=True,
         text=True,
