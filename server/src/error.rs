@@ -84,6 +84,23 @@ impl ApiError {
         }
     }
 
+    /// This error, of the input `name` (`line 7`) inside a larger body: a field it blames
+    /// is placed inside `name`, and its detail starts with `name`.
+    pub fn on_line(self, name: &str) -> Self {
+        match self {
+            Self::Invalid {
+                code,
+                field,
+                detail,
+            } => Self::Invalid {
+                code,
+                field: Some(field.map_or(name.to_string(), |f| format!("{name}.{f}"))),
+                detail: format!("{name}: {detail}"),
+            },
+            other => other,
+        }
+    }
+
     /// A `400 invalid_request` with no single field to blame.
     pub fn bad_request(detail: impl Into<String>) -> Self {
         Self::Invalid {

@@ -67,7 +67,7 @@ const UPKEEP_PERIOD: Duration = Duration::from_secs(5);
 /// Where an episode came in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Route {
-    /// `POST /api/runs/{id}/episodes`.
+    /// `POST /api/runs/{id}/episodes` and `POST /api/runs/{id}/import`.
     Http,
     /// The WebSocket stream.
     WebSocket,

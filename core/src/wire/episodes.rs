@@ -1,4 +1,5 @@
-//! Episodes: whole-episode uploads (`POST /api/runs/{id}/episodes`) and the listings.
+//! Episodes: whole-episode uploads (`POST /api/runs/{id}/episodes`), imports
+//! (`POST /api/runs/{id}/import`) and the listings.
 
 use serde::{Deserialize, Serialize};
 use uuid::Uuid;
@@ -127,6 +128,18 @@ pub struct UploadResult {
     pub duplicates: u64,
     /// Per episode, in request order.
     pub episodes: Vec<EpisodeStatus>,
+}
+
+/// The answer of `POST /api/runs/{id}/import`, sent after the last commit.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ImportResult {
+    /// Episodes newly stored by this import.
+    pub imported: u64,
+    /// Episodes that were already stored in the run with the same content.
+    pub already_stored: u64,
+    /// Transitions of the newly stored episodes.
+    pub transitions: u64,
 }
 
 /// An episode in a listing.

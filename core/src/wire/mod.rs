@@ -35,8 +35,8 @@ pub use deployment::{
     PinRequest, Role, Serving, assign,
 };
 pub use episodes::{
-    EpisodeDetail, EpisodeList, EpisodeStatus, EpisodeSummary, EpisodeUpload, Purpose, StoredAs,
-    UploadRequest, UploadResult,
+    EpisodeDetail, EpisodeList, EpisodeStatus, EpisodeSummary, EpisodeUpload, ImportResult,
+    Purpose, StoredAs, UploadRequest, UploadResult,
 };
 pub use errors::{ErrorBody, ErrorCode, is_transient};
 pub use events::{MetricEvent, PolicyEvent};

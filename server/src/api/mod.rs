@@ -6,6 +6,7 @@
 //! | `GET /metrics` | [`prometheus`] | open reads |
 //! | `POST /api/runs`, `GET /api/runs`, `GET /api/runs/{id}`, `POST /api/runs/{id}/token` | [`runs`] | admin to write, open reads |
 //! | `POST /api/runs/{id}/episodes`, `GET .../episodes`, `GET .../episodes/{episode_id}` | [`episodes`] | run's agent to write |
+//! | `POST /api/runs/{id}/import` | [`import`]: episodes as the export writes them | admin |
 //! | `GET /api/runs/{id}/ws` | [`ws`] | run's agent |
 //! | `GET /api/runs/{id}/policy`, `GET .../policies`, `GET .../policies/{version}` | [`policies`] | open reads |
 //! | `GET /api/runs/{id}/metrics` | [`metrics`] | open reads |
@@ -21,6 +22,7 @@ pub mod deployment;
 pub mod episodes;
 pub mod events;
 pub mod health;
+pub mod import;
 pub mod metrics;
 pub mod openapi;
 pub mod policies;
@@ -42,6 +44,7 @@ pub fn router(state: AppState) -> Router {
     let api = Router::new()
         .merge(runs::router())
         .merge(episodes::router())
+        .merge(import::router())
         .merge(policies::router())
         .merge(metrics::router())
         .merge(versions::router())

@@ -118,6 +118,30 @@ pub struct UploadWrite {
     pub run_id: RunId,
     /// The validated episodes, in request order.
     pub episodes: Vec<NewEpisode>,
+    /// How a refusal names an episode.
+    pub origin: Origin,
+}
+
+/// Where stored episodes come from, which says how a refusal names one of them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Origin {
+    /// An upload's `episodes` array: `episodes[i]`.
+    Upload,
+    /// The lines of an import from line `first` on (1-based): `line N`.
+    Import {
+        /// The line of the first episode.
+        first: u64,
+    },
+}
+
+impl Origin {
+    /// The name of the `i`-th episode in errors.
+    pub fn name(self, i: usize) -> String {
+        match self {
+            Self::Upload => format!("episodes[{i}]"),
+            Self::Import { first } => format!("line {}", first + i as u64),
+        }
+    }
 }
 
 /// A streamed episode of a run.

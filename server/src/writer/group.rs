@@ -191,7 +191,7 @@ mod tests {
     use crate::db::episodes::{self, Begun};
     use crate::db::runs;
     use crate::writer::StepWrite;
-    use crate::writer::command::{AgentKey, UploadWrite};
+    use crate::writer::command::{AgentKey, Origin, UploadWrite};
     use crate::writer::test_support::{episode, run};
 
     /// An upload of one episode to `run`.
@@ -199,6 +199,7 @@ mod tests {
         UploadWrite {
             run_id: run.into(),
             episodes: vec![episode(7, 0.01)],
+            origin: Origin::Upload,
         }
     }
 

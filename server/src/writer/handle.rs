@@ -7,8 +7,8 @@ use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
 use super::command::{
-    AgentKey, Command, EndWrite, EpisodeKey, Lease, LeaseKey, Pending, Publication, Reply, Seen,
-    Sighting, StepOutcome, StepWrite, UploadWrite,
+    AgentKey, Command, EndWrite, EpisodeKey, Lease, LeaseKey, Origin, Pending, Publication, Reply,
+    Seen, Sighting, StepOutcome, StepWrite, UploadWrite,
 };
 use super::error::WriteError;
 use super::faults::WriterFaults;
@@ -135,9 +135,30 @@ impl Writer {
         run_id: RunId,
         episodes: Vec<NewEpisode>,
     ) -> Result<Vec<EpisodeStatus>, WriteError> {
-        let upload = UploadWrite { run_id, episodes };
+        let upload = UploadWrite {
+            run_id,
+            episodes,
+            origin: Origin::Upload,
+        };
         self.try_request(|r| Command::StoreEpisodes(upload, r))
             .await
+    }
+
+    /// Stores imported episodes (all or none), the first from line `first_line`, which names
+    /// them in a refusal. Unlike an upload it waits for room in the queue: an import is one
+    /// long request that should slow down, not fail, when the writer is busy.
+    pub async fn import_episodes(
+        &self,
+        run_id: RunId,
+        episodes: Vec<NewEpisode>,
+        first_line: u64,
+    ) -> Result<Vec<EpisodeStatus>, WriteError> {
+        let upload = UploadWrite {
+            run_id,
+            episodes,
+            origin: Origin::Import { first: first_line },
+        };
+        self.request(|r| Command::StoreEpisodes(upload, r)).await
     }
 
     /// Queues the opening of a streamed episode; its answer is the committed step count.

@@ -5,7 +5,7 @@ use std::collections::{HashMap, HashSet};
 
 use sqlx::AnyConnection;
 
-use super::command::{Publication, UploadWrite};
+use super::command::{Origin, Publication, UploadWrite};
 use super::error::{WriteError, db_err};
 use crate::db::{deployments, episodes, leases, metrics, policies, runs, tx};
 use crate::domain::NewEpisode;
@@ -100,7 +100,7 @@ pub(super) async fn store_uploads(
     let mut rows: Vec<(&RunId, u64, &NewEpisode)> = Vec::new();
     for upload in uploads {
         let run_id = &upload.run_id;
-        match seen.plan(run_id, &upload.episodes) {
+        match seen.plan(run_id, &upload.episodes, upload.origin) {
             Ok((statuses, new)) => {
                 rows.extend(new.into_iter().map(|(index, ep)| (run_id, index, ep)));
                 answers.push(Ok(statuses));
@@ -183,6 +183,7 @@ impl Seen {
         &mut self,
         run_id: &RunId,
         eps: &'e [NewEpisode],
+        origin: Origin,
     ) -> Result<Accepted<'e>, WriteError> {
         let first = *self.next.get(run_id).ok_or(WriteError::UnknownRun)?;
         let mut statuses = Vec::with_capacity(eps.len());
@@ -190,7 +191,7 @@ impl Seen {
         // Ids accepted earlier in this upload: a repeat is a duplicate of the first.
         let mut accepted: HashMap<&str, (u64, &[u8; 32])> = HashMap::new();
         for (i, ep) in eps.iter().enumerate() {
-            let field = format!("episodes[{i}].id");
+            let field = format!("{}.id", origin.name(i));
             let earlier = accepted
                 .get(ep.id.as_str())
                 .map(|&(index, digest)| (run_id, index, &digest[..]));
@@ -232,7 +233,8 @@ impl Seen {
             }
             if let Some(v) = ep.policy_version {
                 let latest = self.latest.get(run_id).copied().flatten();
-                version_check(v, latest, &format!("episodes[{i}].policy_version"))?;
+                let field = format!("{}.policy_version", origin.name(i));
+                version_check(v, latest, &field)?;
             }
             let index = first + new.len() as u64;
             accepted.insert(ep.id.as_str(), (index, &ep.digest));

@@ -41,6 +41,8 @@ async fn the_openapi_document_lists_every_route() {
         "/api/runs/{id}/token",
         "/api/runs/{id}/episodes",
         "/api/runs/{id}/episodes/{episode_id}",
+        "/api/runs/{id}/export",
+        "/api/runs/{id}/import",
         "/api/runs/{id}/ws",
         "/api/runs/{id}/policy",
         "/api/runs/{id}/policies",

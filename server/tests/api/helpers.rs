@@ -279,6 +279,28 @@ impl TestApp {
         .await
     }
 
+    /// `POST /api/runs/{id}/import` of an NDJSON body.
+    pub async fn import(&self, run: &RunId, token: &str, body: Vec<u8>) -> Response {
+        let path = format!("/api/runs/{run}/import");
+        self.raw(&path, Some(token), "application/x-ndjson", body)
+            .await
+    }
+
+    /// The run's export, read whole, one JSON value per line.
+    pub async fn export(&self, run: &RunId) -> Vec<Value> {
+        let r = self
+            .client
+            .get(format!("{}/api/runs/{run}/export", self.base))
+            .send()
+            .await
+            .expect("the server answers");
+        assert_eq!(r.status(), StatusCode::OK, "the export answers");
+        let text = r.text().await.expect("a body");
+        text.lines()
+            .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("a JSON line ({e}): {l}")))
+            .collect()
+    }
+
     pub async fn episodes(&self, run: &RunId, query: &str) -> Response {
         self.request(
             Method::GET,

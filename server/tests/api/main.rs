@@ -14,6 +14,7 @@ mod export;
 mod faults;
 mod health;
 mod helpers;
+mod import;
 mod latency;
 mod malformed;
 mod operations;

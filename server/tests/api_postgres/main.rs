@@ -23,6 +23,8 @@ mod faults;
 mod health;
 #[path = "../api/helpers.rs"]
 mod helpers;
+#[path = "../api/import.rs"]
+mod import;
 mod instances;
 #[path = "../api/malformed.rs"]
 mod malformed;

@@ -53,6 +53,7 @@ fn expected(method: &str, path: &str) -> Option<[u16; 6]> {
         ("post", "/api/runs") => ADMIN_ONLY_CREATE,
         ("post", "/api/runs/{id}/token") => ADMIN_ONLY,
         ("post", "/api/runs/{id}/episodes") => AGENT_ONLY,
+        ("post", "/api/runs/{id}/import") => ADMIN_ONLY,
         ("get", "/api/runs/{id}/ws") => AGENT_WS,
         _ => return None,
     })
@@ -150,32 +151,17 @@ impl Fixture {
             return req.send().await.expect("GET /api/events").status().as_u16();
         }
         let body = match (method, template) {
-            ("post", "/api/runs") => Some(json!({"task": "rotate", "episodes_per_phase": 10_000})),
-            ("post", "/api/runs/{id}/episodes") => {
-                Some(json!({"episodes": [support::episode(rng, 3)]}))
-            }
-            ("post", "/api/runs/{id}/deployment/pin") => Some(json!({"version": 1})),
-            ("post", _) => Some(json!({})),
-            _ => None,
+            // An empty import: nothing to store, so every identity meets the same run.
+            ("post", "/api/runs/{id}/import") => Some((Vec::new(), "application/x-ndjson")),
+            (_, _) => Self::json_body(method, template, rng)
+                .map(|b| (b.to_string().into_bytes(), "application/json")),
         };
         let a = self
             .api
-            .send(
-                &method.to_uppercase(),
-                &path,
-                token.as_deref(),
-                body.map(|b| (b.to_string().into_bytes(), "application/json")),
-            )
+            .send(&method.to_uppercase(), &path, token.as_deref(), body)
             .await
             .unwrap_or_else(|e| panic!("{method} {path}: {e}"));
-        for key in ["agent_token"] {
-            if let Some(t) = a.body[key].as_str() {
-                self.tokens.push(t.to_string());
-                if template == "/api/runs/{id}/token" {
-                    self.agent = t.to_string();
-                }
-            }
-        }
+        self.seen(template, &a.body);
         if a.status >= 400 {
             a.assert_envelope(
                 &format!("{method} {template} as {}", IDENTITIES[identity]),
@@ -183,6 +169,31 @@ impl Fixture {
             );
         }
         a.status
+    }
+
+    /// The JSON body a route is sent, if any.
+    fn json_body(method: &str, template: &str, rng: &mut impl Rng) -> Option<serde_json::Value> {
+        match (method, template) {
+            ("post", "/api/runs") => Some(json!({"task": "rotate", "episodes_per_phase": 10_000})),
+            ("post", "/api/runs/{id}/episodes") => {
+                Some(json!({"episodes": [support::episode(rng, 3)]}))
+            }
+            ("post", "/api/runs/{id}/deployment/pin") => Some(json!({"version": 1})),
+            ("post", _) => Some(json!({})),
+            _ => None,
+        }
+    }
+
+    /// Keeps the tokens an answer issues.
+    fn seen(&mut self, template: &str, body: &serde_json::Value) {
+        for key in ["agent_token"] {
+            if let Some(t) = body[key].as_str() {
+                self.tokens.push(t.to_string());
+                if template == "/api/runs/{id}/token" {
+                    self.agent = t.to_string();
+                }
+            }
+        }
     }
 }
 
