@@ -53,7 +53,7 @@ pub enum ApiError {
     /// `413`: the body is over the size limit, or too many items.
     #[error("{0}")]
     TooLarge(String),
-    /// `415`: not `application/json`.
+    /// `415`: not `application/json` (an import: not `application/x-ndjson`).
     #[error("{0}")]
     UnsupportedMediaType(String),
     /// `429`: the token sent too many requests.

@@ -32,7 +32,7 @@ pub enum ErrorCode {
     Conflict,
     /// `413`: a body or a list over its limit.
     PayloadTooLarge,
-    /// `415`: not `application/json`.
+    /// `415`: not `application/json` (an import: not `application/x-ndjson`).
     UnsupportedMediaType,
     /// `429`: too many requests for this token.
     RateLimited,

@@ -4,6 +4,16 @@
     qbatch runs create --spec spec.json [--name N] [--seed S] [--deployment JSON]
     qbatch runs list | show RUN | token RUN | pin RUN VERSION | unpin RUN | rollback RUN
     qbatch runs metrics RUN | versions RUN | events RUN | policies RUN
+    qbatch export --server URL --run ID [--after I] (--out FILE.ndjson | --minari DATASET_ID)
+    qbatch import --server URL --run ID (FILE.ndjson | --minari DATASET_ID) [--purpose baseline] [--new-ids]
+
+``export`` writes a run's episodes as the server's NDJSON export, or as a Minari dataset (the
+``minari`` extra) with the run's spec in its metadata. ``import`` loads such a file or dataset
+into a run (admin; idempotent by episode id, so a failed import is simply run again):
+``--purpose`` gives every episode that purpose (a robot's logs of its own controller as
+``baseline``), ``--new-ids`` gives each episode an id derived from the run and its own id
+(needed to copy episodes between runs of one server, where ids are unique; the same at every
+retry).
 
 ``--server``, ``--admin-token`` and ``--ca-cert`` (CA certificates trusted for an ``https://``
 server) fall back to ``$QBATCH_SERVER``, ``$QBATCH_ADMIN_TOKEN`` and ``$QBATCH_CA_CERT`` (prefer
@@ -18,8 +28,9 @@ import argparse
 import json
 import os
 import sys
+import uuid
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, Iterator, List, Optional, Sequence
 
 from .client import Client
 from .errors import ApiError, QbatchError
@@ -104,7 +115,29 @@ def parser() -> argparse.ArgumentParser:
     pin = runs.add_parser("pin", help="deploy one version to every agent (admin)")
     pin.add_argument("run")
     pin.add_argument("version", type=int)
+    export = sub.add_parser("export", help="a run's episodes to an NDJSON file or a Minari dataset")
+    _connection(export)
+    export.add_argument("--run", required=True)
+    export.add_argument("--after", type=int, help="only the episodes with an index above this one")
+    out = export.add_mutually_exclusive_group(required=True)
+    out.add_argument("--out", type=Path, metavar="FILE", help="the NDJSON file to write")
+    out.add_argument("--minari", metavar="DATASET_ID", help="the Minari dataset to create (under $MINARI_DATASETS_PATH)")
+    load = sub.add_parser("import", help="episodes from an NDJSON file or a Minari dataset into a run (admin)")
+    _connection(load)
+    load.add_argument("--run", required=True)
+    source = load.add_mutually_exclusive_group(required=True)
+    source.add_argument("file", nargs="?", type=Path, help="an NDJSON file, one episode per line, as an export writes it")
+    source.add_argument("--minari", metavar="DATASET_ID", help="a local Minari dataset")
+    load.add_argument("--purpose", choices=["explore", "baseline"], help="give every episode this purpose")
+    load.add_argument("--new-ids", action="store_true", help="derive new episode ids from the run and the old ids")
     return p
+
+
+def _connection(command: argparse.ArgumentParser) -> None:
+    """The connection options, also accepted after the command (``qbatch export --server URL``)."""
+    command.add_argument("--server", default=argparse.SUPPRESS)
+    command.add_argument("--admin-token", default=argparse.SUPPRESS)
+    command.add_argument("--ca-cert", default=argparse.SUPPRESS, metavar="FILE")
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -131,6 +164,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 def _dispatch(client: Client, args: argparse.Namespace) -> "tuple[Any, str]":
+    if args.group == "export":
+        return _export(client, args)
+    if args.group == "import":
+        return _import(client, args)
     c = args.command
     if c == "create":
         deployment = _json_value(args.deployment, "--deployment") if args.deployment else None
@@ -190,6 +227,74 @@ def _dispatch(client: Client, args: argparse.Namespace) -> "tuple[Any, str]":
             f"v{p.get('version')} {p.get('content_hash')} iteration {p.get('iteration')}" for p in rows
         ) or "no policies yet"
     raise ValueError(f"unknown command {c}")
+
+
+def _export(client: Client, args: argparse.Namespace) -> "tuple[Any, str]":
+    episodes = client.export_episodes(args.run, after=args.after)
+    if args.minari is not None:
+        from .minari_io import to_minari
+
+        spec = client.get_run(args.run)["spec"]
+        dataset = to_minari(episodes, spec, args.minari, run_id=args.run)
+        answer = {"episodes": dataset.total_episodes, "transitions": dataset.total_steps, "minari": args.minari}
+        return answer, f"exported {answer['episodes']} episodes ({answer['transitions']} transitions) to Minari dataset {args.minari}"
+    part = args.out.with_name(args.out.name + ".part")
+    count = transitions = 0
+    try:
+        with open(part, "w") as out:
+            for episode in episodes:
+                out.write(json.dumps(episode, separators=(",", ":")) + "\n")
+                count += 1
+                transitions += len(episode["actions"])
+        part.replace(args.out)
+    except OSError as e:
+        raise ValueError(f"cannot write {args.out}: {e}") from None
+    answer = {"episodes": count, "transitions": transitions, "out": str(args.out)}
+    return answer, f"exported {count} episodes ({transitions} transitions) to {args.out}"
+
+
+def _import(client: Client, args: argparse.Namespace) -> "tuple[Any, str]":
+    if args.minari is not None:
+        from .minari_io import from_minari
+
+        episodes = from_minari(args.minari)
+        source = f"Minari dataset {args.minari}"
+    else:
+        episodes = _read_ndjson(args.file)
+        source = str(args.file)
+
+    def relabelled() -> Iterator[Dict[str, Any]]:
+        for episode in episodes:
+            if args.purpose is not None:
+                episode["purpose"] = args.purpose
+            if args.new_ids:
+                episode["id"] = str(uuid.uuid5(_COPY_NAMESPACE, f"{args.run}/{episode['id']}"))
+            yield episode
+
+    answer = client.import_episodes(args.run, relabelled())
+    return answer, (
+        f"imported {answer.get('imported')} episodes ({answer.get('transitions')} transitions) from {source}; "
+        f"{answer.get('already_stored')} were already stored"
+    )
+
+
+#: The namespace of the ids ``import --new-ids`` derives.
+_COPY_NAMESPACE = uuid.UUID("0d5c3f2e-7a41-4b8e-b6f3-91c2e8a4d017")
+
+
+def _read_ndjson(path: Path) -> Iterator[Dict[str, Any]]:
+    """The episodes of an NDJSON file, read a line at a time."""
+    try:
+        lines = open(path)
+    except OSError as e:
+        raise ValueError(f"cannot read {path}: {e}") from None
+    with lines:
+        for number, line in enumerate(lines, start=1):
+            if line.strip():
+                try:
+                    yield json.loads(line)
+                except ValueError as e:
+                    raise ValueError(f"{path} line {number} is not JSON: {e}") from None
 
 
 if __name__ == "__main__":

@@ -24,7 +24,20 @@ import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Union
+import tempfile
+from typing import (
+    IO,
+    Any,
+    Callable,
+    Dict,
+    Iterable,
+    Iterator,
+    List,
+    Mapping,
+    Optional,
+    Sequence,
+    Union,
+)
 
 import httpx
 
@@ -135,11 +148,15 @@ class Client:
         headers: Optional[Mapping[str, str]] = None,
         idempotent: bool = True,
         ok: Sequence[int] = (),
+        stream_body: Optional[Callable[[], Iterator[bytes]]] = None,
+        timeout: Optional[httpx.Timeout] = None,
     ) -> httpx.Response:
         """Sends one request with the retry rules above; returns a ``2xx`` response (or one
         whose status is in ``ok``), raises :class:`ApiError` for any other answer and
-        :class:`Unreachable` when the server cannot be reached within the retries."""
-        content = None
+        :class:`Unreachable` when the server cannot be reached within the retries.
+        ``stream_body`` gives the body's chunks afresh for every attempt (give the
+        ``Content-Type`` in ``headers``); ``timeout`` replaces the client's for this request."""
+        content: Any = None
         all_headers = dict(headers or {})
         if json_body is not None:
             content = json.dumps(json_body, allow_nan=False, separators=(",", ":")).encode()
@@ -149,9 +166,16 @@ class Client:
         while True:
             attempt += 1
             last = self.retry.attempts is not None and attempt >= self.retry.attempts
+            if stream_body is not None:
+                content = stream_body()
             try:
                 response = self._http.request(
-                    method, path, content=content, params=params, headers=all_headers
+                    method,
+                    path,
+                    content=content,
+                    params=params,
+                    headers=all_headers,
+                    timeout=timeout if timeout is not None else httpx.USE_CLIENT_DEFAULT,
                 )
             except (httpx.ConnectError, httpx.ConnectTimeout) as e:
                 refused = untrusted(self.base_url, e)
@@ -283,6 +307,71 @@ class Client:
     def get_episode(self, run_id: str, episode_id: str) -> JSON:
         """``GET /api/runs/{id}/episodes/{episode_id}``: the stored episode."""
         return self.get(f"/api/runs/{_segment(run_id)}/episodes/{_segment(episode_id)}")
+
+    def export_episodes(self, run_id: str, after: Optional[int] = None) -> Iterator[JSON]:
+        """``GET /api/runs/{id}/export``: every stored episode (as :meth:`get_episode` shows
+        it) from index ``after`` on, in storage order, read as it arrives (gzip). A stream
+        that fails is resumed after the last whole line received, with the retry rules of a
+        read; the episodes come out once each."""
+        path = f"/api/runs/{_segment(run_id)}/export"
+        backoff = self.retry.delays(self._rng)
+        attempt = 0
+        while True:
+            attempt += 1
+            last = self.retry.attempts is not None and attempt >= self.retry.attempts
+            params = {"after": after} if after is not None else None
+            try:
+                with self._http.stream(
+                    "GET", path, params=params, headers={"Accept-Encoding": "gzip"}
+                ) as response:
+                    if response.status_code != 200:
+                        response.read()
+                        error = ApiError.from_response(
+                            response.status_code,
+                            response.content,
+                            parse_retry_after(response.headers.get("retry-after")),
+                            "GET",
+                            path,
+                        )
+                        if last or not error.transient:
+                            raise error
+                        wait = backoff.wait(error.retry_after)
+                    else:
+                        for line in response.iter_lines():
+                            if line.strip():
+                                episode = json.loads(line)
+                                yield episode
+                                after = int(episode["index"])
+                        return
+            except httpx.TransportError as e:
+                refused = untrusted(self.base_url, e)
+                if refused is not None:
+                    raise refused from None
+                if last:
+                    raise Unreachable(f"the export failed: {e}", "GET", path) from e
+                wait = backoff.wait()
+            time.sleep(wait)
+
+    def import_episodes(self, run_id: str, episodes: Iterable[Any]) -> JSON:
+        """``POST /api/runs/{id}/import`` (admin): stores ``episodes`` (dicts as the export or
+        an upload has them, or :class:`~qbatch.episode.Episode`), streamed as NDJSON; answered
+        after the last commit, ``{"imported", "already_stored", "transitions"}``. The lines
+        are written to a temporary file first (in memory up to 8 MiB), so that a retry sends
+        the same body again: the import is idempotent by episode id, and retried like an
+        upload. A refused line raises :class:`ApiError` naming it (``line N``); the lines
+        before it are stored."""
+        with tempfile.SpooledTemporaryFile(max_size=_SPOOL_BYTES) as body:
+            for episode in episodes:
+                line = json.dumps(_episode_json(episode), allow_nan=False, separators=(",", ":"))
+                body.write(line.encode() + b"\n")
+            response = self.request(
+                "POST",
+                f"/api/runs/{_segment(run_id)}/import",
+                headers={"Content-Type": "application/x-ndjson"},
+                stream_body=lambda: _chunks(body),
+                timeout=httpx.Timeout(None, connect=5.0),
+            )
+            return self._json(response)
 
     # -- policies ----------------------------------------------------------------------
 
@@ -444,6 +533,20 @@ def _server_sent_events(lines: Iterator[str]) -> Iterator[JSON]:
                 event = value_text
             elif key == "data":
                 data.append(value_text)
+
+
+#: Bytes of an import's body kept in memory before it goes to a temporary file.
+_SPOOL_BYTES = 8 * 1024 * 1024
+
+
+def _chunks(body: IO[bytes], size: int = 64 * 1024) -> Iterator[bytes]:
+    """The file's bytes from its start, a chunk at a time."""
+    body.seek(0)
+    while True:
+        chunk = body.read(size)
+        if not chunk:
+            return
+        yield chunk
 
 
 def _segment(value: Union[str, int]) -> str:
