@@ -142,3 +142,53 @@ def test_bad_arguments_are_refused_before_any_request() -> None:
         client(Script([])).get_run("../runs")
     with pytest.raises(ValueError, match="either"):
         client(Script([])).create_run()
+
+
+class Broken(httpx.SyncByteStream):
+    """A body that breaks after its first chunks, as a connection lost mid-export."""
+
+    def __init__(self, chunks: List[bytes]) -> None:
+        self.chunks = chunks
+
+    def __iter__(self):  # type: ignore[no-untyped-def]
+        yield from self.chunks
+        raise httpx.ReadError("connection reset")
+
+
+def line(index: int) -> bytes:
+    return b'{"id": "e%d", "index": %d, "actions": []}\n' % (index, index)
+
+
+def test_an_export_that_breaks_resumes_after_its_last_whole_line() -> None:
+    script = Script(
+        [
+            httpx.Response(200, stream=Broken([line(0), line(1), b'{"id": "e2", "ind'])),
+            busy(503),
+            httpx.Response(200, content=line(2) + line(3)),
+        ]
+    )
+    got = [e["index"] for e in client(script).export_episodes("r", after=None)]
+    assert got == [0, 1, 2, 3], "every episode once, in order"
+    assert "after" not in script.requests[0].url.params
+    assert [r.url.params["after"] for r in script.requests[1:]] == ["1", "1"]
+
+
+def test_an_import_is_resent_whole_after_a_dropped_answer_and_a_busy_server() -> None:
+    bodies: List[bytes] = []
+    script = Script([httpx.ReadError("reset"), busy(503), httpx.Response(200, json={"imported": 2, "already_stored": 0, "transitions": 2})])
+
+    def record(request: httpx.Request) -> httpx.Response:
+        bodies.append(request.read())
+        return script(request)
+
+    c = qbatch.Client(
+        "http://127.0.0.1:1",
+        "qbatch_admin_x",
+        transport=httpx.MockTransport(record),
+        retry=RetryPolicy(first=0.001, longest=0.002, attempts=5),
+    )
+    episodes = [qbatch.Episode(states=[[0.0], [1.0]], actions=[0], costs=[0.5]) for _ in range(2)]
+    assert c.import_episodes("r", iter(episodes))["imported"] == 2
+    assert len(bodies) == 3 and len(set(bodies)) == 1, "every attempt sends the same lines"
+    assert bodies[0].count(b"\n") == 2
+    assert script.requests[0].headers["content-type"] == "application/x-ndjson"
