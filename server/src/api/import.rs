@@ -61,7 +61,16 @@ pub async fn import(
     let mut lines = Lines::new(body.into_data_stream(), max_line);
     let mut batch = Batch::default();
     let mut totals = ImportResult::default();
-    while let Some((number, line)) = lines.next().await? {
+    loop {
+        let (number, line) = match lines.next().await {
+            Ok(Some(line)) => line,
+            Ok(None) => break,
+            // A line over the limit, or a body that broke: what came before it is stored.
+            Err(e) => {
+                store(&state, &id, &mut batch, &mut totals).await?;
+                return Err(e);
+            }
+        };
         if line.iter().all(u8::is_ascii_whitespace) {
             continue;
         }
@@ -209,8 +218,11 @@ fn count(
 /// `\n` or `\r\n`); the last needs no `\n`.
 struct Lines {
     body: BodyDataStream,
+    /// Received bytes; those before `start` are taken.
     buffer: Vec<u8>,
-    /// How much of `buffer` is known to hold no `\n`.
+    /// Where the next line starts in `buffer`.
+    start: usize,
+    /// How much of the next line is known to hold no `\n`.
     scanned: usize,
     /// Lines taken so far.
     number: u64,
@@ -225,6 +237,7 @@ impl Lines {
         Self {
             body,
             buffer: Vec::new(),
+            start: 0,
             scanned: 0,
             number: 0,
             max,
@@ -234,23 +247,29 @@ impl Lines {
 
     async fn next(&mut self) -> Result<Option<(u64, Vec<u8>)>, ApiError> {
         loop {
-            if let Some(at) = self.buffer[self.scanned..].iter().position(|&b| b == b'\n') {
-                let end = self.scanned + at;
-                let mut line: Vec<u8> = self.buffer.drain(..=end).collect();
-                line.pop();
+            let unscanned = self.start + self.scanned;
+            if let Some(at) = self.buffer[unscanned..].iter().position(|&b| b == b'\n') {
+                let end = unscanned + at;
+                let line = self.buffer[self.start..end].to_vec();
+                self.start = end + 1;
                 return self.take(line).map(Some);
             }
-            self.scanned = self.buffer.len();
-            if self.buffer.len() > self.max {
+            self.scanned = self.buffer.len() - self.start;
+            if self.scanned > self.max {
                 return Err(self.too_long());
             }
             if self.ended {
-                if self.buffer.is_empty() {
+                if self.scanned == 0 {
                     return Ok(None);
                 }
-                let line = std::mem::take(&mut self.buffer);
+                let line = self.buffer.split_off(self.start);
+                self.start = self.buffer.len();
                 return self.take(line).map(Some);
             }
+            // The taken lines are dropped before more bytes come, so the buffer holds at most
+            // one line and a chunk.
+            self.buffer.drain(..self.start);
+            self.start = 0;
             match self.body.next().await {
                 Some(Ok(chunk)) => self.buffer.extend_from_slice(&chunk),
                 Some(Err(e)) => {
@@ -282,5 +301,45 @@ impl Lines {
             self.number + 1,
             self.max
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The lines of a body that arrives in `chunks`, or the error that stopped them.
+    async fn lines_of(chunks: &[&str], max: usize) -> Result<Vec<(u64, String)>, ApiError> {
+        let chunks: Vec<Result<String, std::io::Error>> =
+            chunks.iter().map(|c| Ok(c.to_string())).collect();
+        let body = Body::from_stream(futures::stream::iter(chunks));
+        let mut lines = Lines::new(body.into_data_stream(), max);
+        let mut got = Vec::new();
+        while let Some((n, line)) = lines.next().await? {
+            got.push((n, String::from_utf8(line).unwrap()));
+        }
+        Ok(got)
+    }
+
+    #[tokio::test]
+    async fn lines_split_across_chunks_come_out_whole_and_numbered() {
+        let got = lines_of(&["ab", "c\nde\r\n\nf", "g\nlast"], 8)
+            .await
+            .unwrap();
+        let expected = [(1, "abc"), (2, "de"), (3, ""), (4, "fg"), (5, "last")];
+        let expected: Vec<(u64, String)> = expected.iter().map(|&(n, l)| (n, l.into())).collect();
+        assert_eq!(got, expected);
+        assert!(lines_of(&[], 8).await.unwrap().is_empty());
+    }
+
+    #[tokio::test]
+    async fn a_line_over_the_limit_is_named_whether_or_not_it_ended() {
+        for chunks in [
+            &["12345678\n", "123456789\n"][..],
+            &["12345678\n1234", "56789"],
+        ] {
+            let e = lines_of(chunks, 8).await.unwrap_err();
+            assert_eq!(e.to_string(), "line 2: longer than 8 bytes", "{chunks:?}");
+        }
     }
 }

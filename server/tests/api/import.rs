@@ -270,3 +270,45 @@ async fn imported_baseline_episodes_are_what_a_first_version_is_judged_against()
     assert_eq!(figures["incumbent"]["episodes"], 5, "the imported baseline");
     assert_eq!(figures["challenger"]["episodes"], 5);
 }
+
+#[tokio::test]
+async fn a_sender_killed_mid_body_leaves_every_whole_line_it_sent_stored() {
+    use tokio::io::AsyncWriteExt;
+
+    let app = TestApp::spawn_with(no_trainer).await;
+    let run = app.new_run(&tiny_run()).await;
+    let lines: Vec<Value> = (0..100).map(|i| episode(4, i)).collect();
+    let mut body = ndjson(&lines);
+    body.extend_from_slice(br#"{"id": "cut"#);
+    // By hand: a chunked body whose last chunk never comes, then the connection closes.
+    let addr = app.base.trim_start_matches("http://").to_string();
+    let mut socket = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let head = format!(
+        "POST /api/runs/{}/import HTTP/1.1\r\nhost: {addr}\r\nauthorization: Bearer {ADMIN}\r\n\
+         content-type: application/x-ndjson\r\ntransfer-encoding: chunked\r\n\r\n{:x}\r\n",
+        run.id,
+        body.len()
+    );
+    socket.write_all(head.as_bytes()).await.unwrap();
+    socket.write_all(&body).await.unwrap();
+    socket.write_all(b"\r\n").await.unwrap();
+    socket.flush().await.unwrap();
+    drop(socket);
+
+    let began = std::time::Instant::now();
+    let stored = loop {
+        let stored = app.export(&run.id).await;
+        if stored.len() == lines.len() || began.elapsed() > Duration::from_secs(10) {
+            break stored;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    // The lines after the first batch too: the import stores what it holds when the body breaks.
+    assert_eq!(
+        ids(&stored),
+        ids(&lines),
+        "every whole line, once, in order"
+    );
+    let again = json_of(app.import(&run.id, ADMIN, ndjson(&lines)).await, 200).await;
+    assert_eq!(again["already_stored"], lines.len());
+}
