@@ -8,9 +8,9 @@ drops them). A refusal raises :class:`~qbatch.errors.ApiError` with the envelope
 
 Retries follow the Rust robot agent's rules: a connection failure, ``408``, ``429``, ``5xx`` and
 ``507`` are retried with exponential backoff and jitter (:mod:`qbatch.retry`), waiting at least
-the server's ``Retry-After``, for at most ``RetryPolicy.attempts`` attempts. Reads and episode
-uploads are idempotent (an upload's episodes carry the ids chosen when they were recorded, so a
-retry never stores one twice) and are retried on every such failure. The writes that are not
+the server's ``Retry-After``, for at most ``RetryPolicy.attempts`` attempts. Reads, episode
+uploads and imports are idempotent (their episodes carry the ids chosen when they were recorded,
+so a retry never stores one twice) and are retried on every such failure. The writes that are not
 idempotent (creating a run, a new agent token, pin, unpin, rollback) are retried only when the
 server certainly did nothing: the connection was never made, or the server answered ``429``
 or ``503`` (refused before doing anything). A certificate the client cannot verify raises
@@ -358,8 +358,8 @@ class Client:
         after the last commit, ``{"imported", "already_stored", "transitions"}``. The lines
         are written to a temporary file first (in memory up to 8 MiB), so that a retry sends
         the same body again: the import is idempotent by episode id, and retried like an
-        upload. A refused line raises :class:`ApiError` naming it (``line N``); the lines
-        before it are stored."""
+        upload; each attempt waits up to 10 minutes for the answer. A refused line raises
+        :class:`ApiError` naming it (``line N``); the lines before it are stored."""
         with tempfile.SpooledTemporaryFile(max_size=_SPOOL_BYTES) as body:
             for episode in episodes:
                 line = json.dumps(_episode_json(episode), allow_nan=False, separators=(",", ":"))
@@ -369,7 +369,7 @@ class Client:
                 f"/api/runs/{_segment(run_id)}/import",
                 headers={"Content-Type": "application/x-ndjson"},
                 stream_body=lambda: _chunks(body),
-                timeout=httpx.Timeout(None, connect=5.0),
+                timeout=httpx.Timeout(_IMPORT_WAIT, connect=5.0),
             )
             return self._json(response)
 
@@ -537,6 +537,10 @@ def _server_sent_events(lines: Iterator[str]) -> Iterator[JSON]:
 
 #: Bytes of an import's body kept in memory before it goes to a temporary file.
 _SPOOL_BYTES = 8 * 1024 * 1024
+
+#: Seconds an import waits for each read, the answer included: the server answers only after
+#: storing every line.
+_IMPORT_WAIT = 600.0
 
 
 def _chunks(body: IO[bytes], size: int = 64 * 1024) -> Iterator[bytes]:
