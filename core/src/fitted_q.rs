@@ -13,7 +13,7 @@ use rand::Rng;
 
 use crate::episode::Episode;
 use crate::fit::fit;
-use crate::kernel::{PackedPatterns, TrainKernel};
+use crate::kernel::{Isa, PackedPatterns, TrainKernel};
 use crate::mlp::Mlp;
 use crate::q_function::QFunction;
 use crate::scaling::InputScaling;
@@ -79,6 +79,23 @@ impl FittedQ {
             scaling: spec.input_scaling(),
             kernel: TrainKernel::new(&sizes, &activations, options.threads),
         }
+    }
+
+    /// The same learner on another instruction set (a replay pins the one a phase ran on);
+    /// `None` when this CPU lacks it.
+    pub fn with_isa(mut self, isa: Isa) -> Option<Self> {
+        self.kernel = self.kernel.with_isa(isa)?;
+        Some(self)
+    }
+
+    /// The instruction set the learner's passes run on.
+    pub fn isa(&self) -> Isa {
+        self.kernel.isa()
+    }
+
+    /// The threads the learner's passes are split over.
+    pub fn threads(&self) -> usize {
+        self.kernel.threads()
     }
 
     /// The spec this learner was built for.
@@ -394,6 +411,26 @@ mod tests {
             };
             assert_eq!(phase(3), phase(3), "{threads} threads");
             assert_ne!(phase(3), phase(4), "{threads} threads");
+        }
+    }
+
+    #[test]
+    fn a_learner_pinned_to_an_instruction_set_runs_on_it_or_is_refused_when_the_cpu_lacks_it() {
+        let mut spec = presets::rotate();
+        spec.loops = 1;
+        spec.epochs = 5;
+        let episodes = short_episodes(&spec);
+        for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
+            let pinned = FittedQ::new(&spec, FitOptions { threads: 2 }).with_isa(isa);
+            let Some(mut learner) = pinned else {
+                assert!(!isa.is_supported(), "{isa:?} is supported but refused");
+                continue;
+            };
+            assert_eq!((learner.isa(), learner.threads()), (isa, 2));
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+            let start = learner.fresh_network(&mut rng);
+            let outcome = learner.run_phase(&episodes, &start, &mut rng, &|| false);
+            assert!(!outcome.diverged && outcome.network.is_finite(), "{isa:?}");
         }
     }
 

@@ -290,7 +290,8 @@ fn draw_paths(
     })
 }
 
-fn draw(
+/// Draws one 900 × 700 SVG figure at `path` on a white background with `body`.
+pub fn draw(
     path: &Path,
     body: impl FnOnce(
         &DrawingArea<SVGBackend<'_>, plotters::coord::Shift>,

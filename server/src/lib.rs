@@ -24,6 +24,8 @@
 //!   episodes; [`settings`]: the configuration.
 //! - [`writer`]: the single writer task with group commit.
 //! - [`handles`]: what the server's parts share; [`trainer`]: one background training job per run.
+//! - [`replay`]: a run's training re-run offline from its record (`qbatch-server replay`),
+//!   its hashes checked, or under another rule or regime.
 //! - [`tasks`]: the long-running loops (the deployment referee, the relay listener, the
 //!   run-summary ticker, the readiness watch).
 //! - [`state`]: the handlers' shared state and access checks; [`api`]: the routes, one module
@@ -42,6 +44,7 @@ pub mod handles;
 pub mod hub;
 pub mod readiness;
 pub mod relay;
+pub mod replay;
 pub mod settings;
 pub mod startup;
 pub mod state;

@@ -26,6 +26,52 @@ enum Command {
     /// Write a run's stored episodes as NDJSON, as `GET /api/runs/{id}/export` serves them,
     /// from the database itself (no server needed).
     Export(ExportArgs),
+    /// Re-run a run's training offline from its record and check that every version it
+    /// publishes has the stored content hash; with --rule, --preset or --spec-patch, replay the
+    /// same episodes under that alternative and compare the learning curves.
+    Replay(ReplayArgs),
+}
+
+/// The flags of `replay`.
+#[derive(Debug, clap::Args)]
+struct ReplayArgs {
+    /// The database, as for serving.
+    #[arg(long, env = "QBATCH_DB", default_value = "./qbatch.sqlite")]
+    db: String,
+    /// The run to replay.
+    #[arg(long)]
+    run: String,
+    /// What-if: the update rule (`q-learning`, `q-batch`).
+    #[arg(long, value_parser = parse_rule)]
+    rule: Option<qbatch_core::UpdateRule>,
+    /// What-if: a built-in regime's learner settings (`paper`, `ensemble`).
+    #[arg(long, value_parser = parse_regime)]
+    preset: Option<qbatch_core::presets::Regime>,
+    /// What-if: a spec patch, as JSON or a file holding it (`{"loops": 5}`).
+    #[arg(long, value_name = "FILE|JSON")]
+    spec_patch: Option<String>,
+    /// Write both learning curves here (`original.csv`, `alternative.csv`, `curves.svg`).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Greedy evaluation episodes per version on the simulator (simulated tasks).
+    #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    eval_episodes: u32,
+    /// The seed of the evaluation's fresh starts.
+    #[arg(long, default_value_t = 1)]
+    eval_seed: u64,
+    /// Kernel threads for iterations recorded without their kernel.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=256))]
+    fit_threads: u16,
+}
+
+fn parse_rule(name: &str) -> Result<qbatch_core::UpdateRule, String> {
+    qbatch_core::UpdateRule::parse(name)
+        .ok_or_else(|| format!("unknown rule {name:?}: q-learning or q-batch"))
+}
+
+fn parse_regime(name: &str) -> Result<qbatch_core::presets::Regime, String> {
+    qbatch_core::presets::Regime::from_name(name)
+        .ok_or_else(|| format!("unknown preset {name:?}: paper or ensemble"))
 }
 
 /// The flags of `export`.
@@ -112,6 +158,7 @@ fn main() -> ExitCode {
                         qbatch_operator::run(runs, &mut std::io::stdout()).await
                     }
                     Some(Command::Export(args)) => export(args).await,
+                    Some(Command::Replay(args)) => replay(args).await,
                     None => serve(cli.serve).await,
                 }
             })
@@ -122,9 +169,12 @@ fn main() -> ExitCode {
     }
 }
 
-async fn export(args: ExportArgs) -> anyhow::Result<()> {
-    use anyhow::Context;
-    let target = server::db::Target::parse(&args.db);
+/// Opens the database `db` names (an SQLite file must exist) and checks that it holds `run`.
+async fn open_run(
+    db: &str,
+    run: &str,
+) -> anyhow::Result<(server::db::Store, qbatch_core::wire::RunId)> {
+    let target = server::db::Target::parse(db);
     if let server::db::Target::Sqlite(path) = &target {
         anyhow::ensure!(
             path.exists(),
@@ -133,12 +183,17 @@ async fn export(args: ExportArgs) -> anyhow::Result<()> {
         );
     }
     let store = server::db::open(target, None).await?;
-    let run = qbatch_core::wire::RunId::from(args.run.as_str());
+    let run = qbatch_core::wire::RunId::from(run);
     anyhow::ensure!(
         server::db::runs::get(&store.readers, &run).await?.is_some(),
-        "no run {run} in {}: `qbatch-server runs list` names the runs",
-        args.db
+        "no run {run} in {db}: `qbatch-server runs list` names the runs"
     );
+    Ok((store, run))
+}
+
+async fn export(args: ExportArgs) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let (store, run) = open_run(&args.db, &args.run).await?;
     let written = match &args.out {
         Some(path) => {
             let file = std::fs::File::create(path)
@@ -156,6 +211,51 @@ async fn export(args: ExportArgs) -> anyhow::Result<()> {
         written.0, written.1
     );
     Ok(())
+}
+
+async fn replay(args: ReplayArgs) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let patch = args
+        .spec_patch
+        .as_deref()
+        .map(|p| {
+            let text = if p.trim_start().starts_with('{') {
+                p.to_string()
+            } else {
+                std::fs::read_to_string(p).with_context(|| format!("reading --spec-patch {p}"))?
+            };
+            serde_json::from_str::<serde_json::Value>(&text).context("--spec-patch is not JSON")
+        })
+        .transpose()?;
+    let alternative = server::replay::Alternative {
+        preset: args.preset,
+        patch,
+        rule: args.rule,
+    };
+    anyhow::ensure!(
+        args.out.is_none() || !alternative.is_empty(),
+        "--out writes a what-if's curves: add --rule, --preset or --spec-patch"
+    );
+    let (store, run) = open_run(&args.db, &args.run).await?;
+    let record = server::replay::RunRecord::load(&store.readers, &run).await?;
+    let threads = args.fit_threads.into();
+    let set = server::replay::EvalSet {
+        episodes: args.eval_episodes as usize,
+        seed: args.eval_seed,
+    };
+    // The phases are blocking work, and the store is no longer needed.
+    drop(store);
+    tokio::task::spawn_blocking(move || {
+        let mut out = std::io::stdout().lock();
+        if alternative.is_empty() {
+            server::replay::verify(&record, threads, &mut out)
+        } else {
+            let dir = args.out.as_deref();
+            server::replay::what_if(&record, &alternative, threads, set, dir, &mut out)
+        }
+    })
+    .await
+    .context("the replay panicked")?
 }
 
 async fn serve(args: Args) -> anyhow::Result<()> {

@@ -24,6 +24,7 @@ const LAYERS: &[(&str, &[&str])] = &[
     ("checks", &["error", "auth", "validation", "settings"]),
     ("writer", &["writer"]),
     ("training", &["handles", "trainer"]),
+    ("offline", &["replay"]),
     ("tasks", &["tasks"]),
     ("serving", &["state", "api"]),
     ("application", &["startup", "crate"]),

@@ -1,8 +1,8 @@
 //! The last stage of a phase: what the writer commits in one transaction, the iteration's
 //! metrics and, unless anything is non-finite, the next policy version.
 
-use qbatch_core::PolicyDocument;
 use qbatch_core::wire::{MetricEntry, Version};
+use qbatch_core::{PhaseOutcome, PolicyDocument, TaskSpec};
 
 use super::batch::Iteration;
 use super::fit::Fitted;
@@ -15,9 +15,7 @@ use crate::writer::Publication;
 pub fn publication(it: &Iteration, fitted: &Fitted) -> anyhow::Result<Publication> {
     let outcome = &fitted.outcome;
     let version = it.previous_version.map_or(0, Version::get) + 1;
-    let document = (!outcome.diverged && outcome.network.is_finite())
-        .then(|| PolicyDocument::from_network(&it.spec, &outcome.network, version))
-        .filter(|d| d.check().is_ok());
+    let document = document(&it.spec, outcome, version);
     let diverged = document.is_none();
     let metric = MetricEntry {
         iteration: it.number,
@@ -47,6 +45,7 @@ pub fn publication(it: &Iteration, fitted: &Fitted) -> anyhow::Result<Publicatio
         run_id: it.run_id.clone(),
         metric,
         policy,
+        kernel: Some(fitted.kernel),
         trained_episodes: it.upto,
         trainer_state: if diverged {
             TrainerState::Error
@@ -65,10 +64,19 @@ pub fn publication(it: &Iteration, fitted: &Fitted) -> anyhow::Result<Publicatio
     })
 }
 
+/// The policy document a phase publishes as `version`: none when the phase diverged or its
+/// network (or document) is not finite.
+pub fn document(spec: &TaskSpec, outcome: &PhaseOutcome, version: u64) -> Option<PolicyDocument> {
+    (!outcome.diverged && outcome.network.is_finite())
+        .then(|| PolicyDocument::from_network(spec, &outcome.network, version))
+        .filter(|d| d.check().is_ok())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::db::episodes::Collected;
+    use crate::db::metrics::FitKernel;
     use qbatch_core::{FitOptions, FittedQ, PhaseOutcome, presets};
     use rand::SeedableRng;
 
@@ -105,6 +113,10 @@ mod tests {
             iteration,
             Fitted {
                 outcome,
+                kernel: FitKernel {
+                    threads: 1,
+                    isa: qbatch_core::kernel::Isa::Portable,
+                },
                 seconds: 0.5,
             },
         )
@@ -121,6 +133,7 @@ mod tests {
         assert_eq!(p.metric.success_rate, Some(0.5));
         assert!(!p.metric.diverged);
         assert_eq!(p.trainer_state, TrainerState::Idle);
+        assert_eq!(p.kernel, Some(f.kernel), "the kernel is recorded");
         let (hash, text) = p.policy.expect("a document");
         let doc = PolicyDocument::decode(text.as_bytes()).unwrap();
         assert_eq!((doc.version, doc.content_hash), (4, hash));

@@ -10,6 +10,7 @@ use tokio::sync::oneshot;
 
 use super::error::WriteError;
 use crate::db::episodes::Begun;
+use crate::db::metrics::FitKernel;
 use crate::db::runs::{NewRun, TrainerState};
 use crate::deployment::transition::Action;
 use crate::domain::{NewEpisode, Stored};
@@ -43,6 +44,8 @@ pub struct Publication {
     pub metric: MetricEntry,
     /// The new version's hash and document JSON; its version is `metric.policy_version`.
     pub policy: Option<(String, String)>,
+    /// The kernel the phase's fit ran on (recorded for replays).
+    pub kernel: Option<FitKernel>,
     /// Episodes the phase used (the next phase waits for `episodes_per_phase` more).
     pub trained_episodes: u64,
     /// The trainer state to leave: `idle`, or `error` with a detail.

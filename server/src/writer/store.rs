@@ -301,7 +301,7 @@ pub(super) async fn publish(
         .await
         .map_err(db_err)?;
     }
-    let time = metrics::insert(&mut *conn, &p.run_id, &p.metric)
+    let time = metrics::insert(&mut *conn, &p.run_id, &p.metric, p.kernel)
         .await
         .map_err(db_err)?;
     runs::set_trained_episodes(&mut *conn, &p.run_id, p.trained_episodes)

@@ -18,6 +18,7 @@ mod latency;
 mod malformed;
 mod operations;
 mod policies;
+mod replay;
 mod restart;
 mod runs;
 mod storage;

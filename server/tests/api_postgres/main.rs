@@ -28,6 +28,8 @@ mod instances;
 mod malformed;
 #[path = "../api/policies.rs"]
 mod policies;
+#[path = "../api/replay.rs"]
+mod replay;
 #[path = "../api/restart.rs"]
 mod restart;
 #[path = "../api/runs.rs"]
