@@ -6,6 +6,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use qbatch_core::presets::TaskName;
 use qbatch_core::{GreedyPolicy, PolicyDocument};
@@ -122,26 +123,41 @@ fn rotation(dir: &Path, policy: Option<&Path>, seed: u64) -> anyhow::Result<Vec<
                 .map(|(k, e)| (k as f64 / CYCLES_PER_SECOND, *e))
                 .collect()
         };
-        chart
-            .draw_series(LineSeries::new(series(&hand), HAND.stroke_width(2)))?
-            .label("hand-coded PD")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], HAND.stroke_width(2)));
+        labelled_line(&mut chart, series(&hand), HAND, "hand-coded PD")?;
         if policy.is_some() {
-            chart
-                .draw_series(LineSeries::new(series(&learned), LEARNED.stroke_width(2)))?
-                .label("learned (Q-Batch)")
-                .legend(|(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], LEARNED.stroke_width(2))
-                });
+            labelled_line(&mut chart, series(&learned), LEARNED, "learned (Q-Batch)")?;
         }
-        chart
-            .configure_series_labels()
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.8))
-            .draw()?;
-        Ok(())
+        legend(&mut chart)
     })?;
     Ok(vec![svg_path, csv_path])
+}
+
+/// A chart of two f64 axes on an SVG figure.
+pub type Chart<'a, 'b> =
+    ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// Draws a line of `points` in `colour`, with its `label` in the legend.
+pub fn labelled_line(
+    chart: &mut Chart<'_, '_>,
+    points: Vec<(f64, f64)>,
+    colour: RGBColor,
+    label: impl Into<String>,
+) -> Result<(), Box<dyn std::error::Error>> {
+    chart
+        .draw_series(LineSeries::new(points, colour.stroke_width(2)))?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+    Ok(())
+}
+
+/// Draws the legend of the chart's labelled lines in a framed box.
+pub fn legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>) -> Result<(), Box<dyn std::error::Error>> {
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()?;
+    Ok(())
 }
 
 /// Fig. 9: the robot's path during a 180° turn, a square every second.
@@ -281,12 +297,7 @@ fn draw_paths(
                 }))?;
             }
         }
-        chart
-            .configure_series_labels()
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.8))
-            .draw()?;
-        Ok(())
+        legend(&mut chart)
     })
 }
 

@@ -237,7 +237,7 @@ async fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         "--out writes a what-if's curves: add --rule, --preset or --spec-patch"
     );
     let (store, run) = open_run(&args.db, &args.run).await?;
-    let record = server::replay::RunRecord::load(&store.readers, &run).await?;
+    let record = server::replay::TrainingRecord::load(&store.readers, &run).await?;
     let threads = args.fit_threads.into();
     let set = server::replay::EvalSet {
         episodes: args.eval_episodes as usize,

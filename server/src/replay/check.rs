@@ -6,7 +6,7 @@ use std::io::Write;
 use anyhow::bail;
 
 use super::phases::{PhaseReplay, ReplayPlan, replay};
-use super::record::RunRecord;
+use super::record::TrainingRecord;
 
 /// How a replayed phase compares with its stored iteration.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -25,7 +25,7 @@ pub enum Verdict {
 }
 
 /// Compares a replayed phase with what its iteration stored.
-pub fn verdict(record: &RunRecord, phase: &PhaseReplay) -> anyhow::Result<Verdict> {
+pub fn verdict(record: &TrainingRecord, phase: &PhaseReplay) -> anyhow::Result<Verdict> {
     let Some(stored) = record
         .iterations
         .iter()
@@ -58,7 +58,7 @@ pub fn verdict(record: &RunRecord, phase: &PhaseReplay) -> anyhow::Result<Verdic
 /// the first version that does not match, naming it and the episodes new to its phase (the
 /// previous phase matched, so a changed episode is among them).
 pub fn verify(
-    record: &RunRecord,
+    record: &TrainingRecord,
     fallback_threads: usize,
     out: &mut impl Write,
 ) -> anyhow::Result<()> {

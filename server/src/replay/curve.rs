@@ -9,7 +9,7 @@ use anyhow::Context;
 use plotters::prelude::*;
 use qbatch_core::{GreedyPolicy, PolicyDocument};
 use qbatch_lab::evaluation::{Evaluation, evaluate_policy, start_seeds};
-use qbatch_lab::figures::draw;
+use qbatch_lab::figures::{draw, labelled_line, legend};
 
 /// One phase of a curve.
 #[derive(Debug, Clone, PartialEq)]
@@ -169,18 +169,10 @@ fn figure(path: &Path, title: &str, curves: &[Curve; 2]) -> anyhow::Result<()> {
                 .y_desc(*name)
                 .draw()?;
             for ((curve, points), colour) in curves.iter().zip(series).zip(COLOURS) {
-                chart
-                    .draw_series(LineSeries::new(points, colour.stroke_width(2)))?
-                    .label(format!("{}: {}", curve.name, curve.label))
-                    .legend(move |(x, y)| {
-                        PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
-                    });
+                let label = format!("{}: {}", curve.name, curve.label);
+                labelled_line(&mut chart, points, colour, label)?;
             }
-            chart
-                .configure_series_labels()
-                .border_style(BLACK)
-                .background_style(WHITE.mix(0.8))
-                .draw()?;
+            legend(&mut chart)?;
         }
         Ok(())
     })

@@ -16,5 +16,5 @@ pub mod what_if;
 
 pub use check::verify;
 pub use curve::EvalSet;
-pub use record::RunRecord;
+pub use record::TrainingRecord;
 pub use what_if::{Alternative, what_if};

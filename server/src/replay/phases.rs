@@ -6,12 +6,12 @@ use std::ops::Range;
 use anyhow::Context;
 use qbatch_core::{Episode, PolicyDocument, TaskSpec};
 
-use super::record::RunRecord;
+use super::record::TrainingRecord;
 use crate::db::metrics::FitKernel;
 use crate::trainer::batch::{fold, iteration_seed};
 use crate::trainer::faults::FitFault;
 use crate::trainer::fit::{KernelChoice, run_phase};
-use crate::trainer::publish::document;
+use crate::trainer::publish::{document, fit_loss};
 
 /// One replayed phase.
 #[derive(Debug, Clone)]
@@ -47,7 +47,7 @@ pub struct ReplayPlan {
 /// Replays the record's iterations in order under `plan`, handing each phase to `each` as it
 /// finishes; stops early when `each` answers `false`.
 pub fn replay(
-    record: &RunRecord,
+    record: &TrainingRecord,
     plan: &ReplayPlan,
     mut each: impl FnMut(&PhaseReplay) -> anyhow::Result<bool>,
 ) -> anyhow::Result<()> {
@@ -88,11 +88,7 @@ pub fn replay(
             new_episodes: read.min(upto)..upto,
             kernel: ran_on,
             kernel_recorded: it.kernel.is_some(),
-            fit_loss: outcome
-                .loops
-                .last()
-                .map(|l| f64::from(l.fit_mse))
-                .filter(|l| l.is_finite()),
+            fit_loss: fit_loss(&outcome),
             published,
             version: previous.as_ref().map(|d| d.version),
         };

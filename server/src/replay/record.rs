@@ -9,7 +9,8 @@ use sqlx::AnyPool;
 
 use crate::db::episodes::{self, Recorded};
 use crate::db::metrics::{self, IterationRecord};
-use crate::db::{policies, runs};
+use crate::db::policies;
+use crate::trainer::batch::run_snapshot;
 
 /// A stored policy version.
 #[derive(Debug, Clone)]
@@ -22,7 +23,7 @@ pub struct StoredVersion {
 
 /// A run's training as recorded.
 #[derive(Debug)]
-pub struct RunRecord {
+pub struct TrainingRecord {
     /// The run.
     pub run_id: RunId,
     /// Its spec (fixed when the run is created).
@@ -37,14 +38,10 @@ pub struct RunRecord {
     pub recorded: Vec<Recorded>,
 }
 
-impl RunRecord {
+impl TrainingRecord {
     /// Reads the run's record from one snapshot of the store.
     pub async fn load(readers: &AnyPool, run_id: &RunId) -> anyhow::Result<Self> {
-        let mut tx = readers.begin().await?;
-        crate::db::tx::snapshot(&mut tx).await?;
-        let run = runs::get(&mut *tx, run_id)
-            .await?
-            .ok_or_else(|| anyhow!("no run {run_id}"))?;
+        let (mut tx, run) = run_snapshot(readers, run_id).await?;
         let iterations = metrics::records(&mut *tx, run_id).await?;
         let mut versions = BTreeMap::new();
         for v in iterations.iter().filter_map(|i| i.entry.policy_version) {

@@ -12,7 +12,7 @@ use qbatch_core::{PolicyDocument, TaskSpec, UpdateRule};
 use super::check::describe;
 use super::curve::{self, Curve, CurvePoint, EvalSet};
 use super::phases::{ReplayPlan, replay};
-use super::record::RunRecord;
+use super::record::TrainingRecord;
 
 /// What the alternative changes in the run's spec, applied in this order.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -65,7 +65,7 @@ impl Alternative {
 /// versions of both curves on the simulator when the task is simulated, writes both curves to
 /// `dir` when given, and ends with a summary of both curves' last phase.
 pub fn what_if(
-    record: &RunRecord,
+    record: &TrainingRecord,
     alternative: &Alternative,
     fallback_threads: usize,
     set: EvalSet,

@@ -4,10 +4,11 @@ use anyhow::{Context, anyhow};
 use qbatch_core::decisions::fold_cycles;
 use qbatch_core::wire::{RunId, Version};
 use qbatch_core::{Episode, PolicyDocument, TaskSpec};
-use sqlx::AnyPool;
+use sqlx::{Any, AnyPool, Transaction};
 
 use crate::db::episodes::{self, Collected, Recorded};
-use crate::db::{metrics, policies, runs};
+use crate::db::runs::{self, RunRecord};
+use crate::db::{metrics, policies};
 
 /// What a phase learns from.
 #[derive(Debug)]
@@ -54,15 +55,24 @@ pub fn iteration_seed(run_seed: u64, iteration: u64) -> u64 {
     run_seed ^ iteration.wrapping_mul(0x9E37_79B9_7F4A_7C15)
 }
 
+/// A read transaction over one snapshot of the store, and the run as it sees it.
+pub async fn run_snapshot<'c>(
+    readers: &'c AnyPool,
+    run_id: &RunId,
+) -> anyhow::Result<(Transaction<'c, Any>, RunRecord)> {
+    let mut tx = readers.begin().await?;
+    crate::db::tx::snapshot(&mut tx).await?;
+    let run = runs::get(&mut *tx, run_id)
+        .await?
+        .ok_or_else(|| anyhow!("no run {run_id}"))?;
+    Ok((tx, run))
+}
+
 impl Batch {
     /// Reads the run's batch from one snapshot of the store, so the episodes, the start policy
     /// and the iteration count agree with each other.
     pub async fn load(readers: &AnyPool, run_id: &RunId) -> anyhow::Result<Self> {
-        let mut tx = readers.begin().await?;
-        crate::db::tx::snapshot(&mut tx).await?;
-        let run = runs::get(&mut *tx, run_id)
-            .await?
-            .ok_or_else(|| anyhow!("no run {run_id}"))?;
+        let (mut tx, run) = run_snapshot(readers, run_id).await?;
         let upto = run.episode_count;
         let recorded = episodes::load_recorded(&mut *tx, run_id, upto).await?;
         let latest = policies::get(&mut *tx, run_id, None).await?;

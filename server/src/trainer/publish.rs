@@ -28,11 +28,7 @@ pub fn publication(it: &Iteration, fitted: &Fitted) -> anyhow::Result<Publicatio
         transitions: outcome.transitions as u64,
         mean_cost_per_cycle: it.measured.mean_cost_per_cycle(),
         success_rate: it.measured.success_rate(),
-        fit_loss: outcome
-            .loops
-            .last()
-            .map(|l| f64::from(l.fit_mse))
-            .filter(|l| l.is_finite()),
+        fit_loss: fit_loss(outcome),
         fit_seconds: fitted.seconds,
         diverged,
         time: String::new(),
@@ -62,6 +58,15 @@ pub fn publication(it: &Iteration, fitted: &Fitted) -> anyhow::Result<Publicatio
         }),
         lease: None,
     })
+}
+
+/// A phase's fit loss: its last loop's fit error, if finite.
+pub fn fit_loss(outcome: &PhaseOutcome) -> Option<f64> {
+    outcome
+        .loops
+        .last()
+        .map(|l| f64::from(l.fit_mse))
+        .filter(|l| l.is_finite())
 }
 
 /// The policy document a phase publishes as `version`: none when the phase diverged or its
