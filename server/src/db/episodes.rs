@@ -193,6 +193,22 @@ pub async fn page_after(
     rows.iter().map(full).collect()
 }
 
+/// The content digests of the run's first `count` episodes, as stored at ingestion, in
+/// storage order.
+pub async fn stored_digests(
+    e: impl AnyExecutor<'_>,
+    run_id: &RunId,
+    count: u64,
+) -> anyhow::Result<Vec<Vec<u8>>> {
+    let rows =
+        sqlx::query("SELECT digest FROM episodes WHERE run_id = $1 AND idx < $2 ORDER BY idx")
+            .bind(run_id.as_str())
+            .bind(count as i64)
+            .fetch_all(e)
+            .await?;
+    rows.iter().map(|r| Ok(r.try_get("digest")?)).collect()
+}
+
 /// The columns [`full`] reads.
 const FULL_COLUMNS: &str = "id, idx, state_dim, states, actions, costs, terminal, \
     policy_version, success, trace, purpose";

@@ -55,8 +55,9 @@ pub fn verdict(record: &TrainingRecord, phase: &PhaseReplay) -> anyhow::Result<V
 }
 
 /// Replays the run under its own spec, one line per phase on `out`, then a summary; fails on
-/// the first version that does not match, naming it and the episodes new to its phase (the
-/// previous phase matched, so a changed episode is among them).
+/// the first version that does not match, naming it and the first episode it read that no
+/// longer has its stored digest, or else the episodes new to its phase (the previous phase
+/// matched, so what changed is among them).
 pub fn verify(
     record: &TrainingRecord,
     fallback_threads: usize,
@@ -121,13 +122,19 @@ pub fn verify(
         return Ok(());
     };
     let hash = |h: Option<String>| h.unwrap_or_else(|| "none (diverged)".into());
+    let read = &phase.new_episodes;
+    let cause = match record.changed.iter().find(|&&i| i < phase.upto) {
+        Some(i) => format!("stored episode {i}, which it read, changed since it was stored"),
+        None => format!(
+            "the episodes new to its phase are {}..{}",
+            read.start, read.end
+        ),
+    };
     let message = format!(
-        "version {version} (iteration {}) does not match: stored {}, replayed {}; the episodes new to its phase are {}..{}",
+        "version {version} (iteration {}) does not match: stored {}, replayed {}; {cause}",
         phase.iteration,
         hash(stored),
         hash(replayed),
-        phase.new_episodes.start,
-        phase.new_episodes.end
     );
     writeln!(out, "{matched} iterations match, then {message}")?;
     bail!(message)

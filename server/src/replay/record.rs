@@ -5,12 +5,13 @@ use std::collections::BTreeMap;
 use anyhow::{Context, anyhow};
 use qbatch_core::wire::{RunId, Version};
 use qbatch_core::{PolicyDocument, TaskSpec};
-use sqlx::AnyPool;
+use sqlx::{Any, AnyPool, Transaction};
 
 use crate::db::episodes::{self, Recorded};
 use crate::db::metrics::{self, IterationRecord};
 use crate::db::policies;
 use crate::trainer::batch::run_snapshot;
+use crate::validation::{Draft, States, validate};
 
 /// A stored policy version.
 #[derive(Debug, Clone)]
@@ -36,6 +37,9 @@ pub struct TrainingRecord {
     pub versions: BTreeMap<u64, StoredVersion>,
     /// The stored episodes the last iteration read, in storage order.
     pub recorded: Vec<Recorded>,
+    /// The indices of those whose stored content no longer has the digest stored at ingestion
+    /// (or no longer passes the checks of an incoming episode): changed since, in order.
+    pub changed: Vec<u64>,
 }
 
 impl TrainingRecord {
@@ -68,6 +72,7 @@ impl TrainingRecord {
             .max()
             .unwrap_or(0);
         let recorded = episodes::load_recorded(&mut *tx, run_id, read).await?;
+        let changed = changed(&mut tx, &run.spec, run_id, read).await?;
         tx.commit().await?;
         anyhow::ensure!(
             recorded.len() as u64 == read,
@@ -81,6 +86,7 @@ impl TrainingRecord {
             iterations,
             versions,
             recorded,
+            changed,
         })
     }
 
@@ -90,4 +96,46 @@ impl TrainingRecord {
             .get(&v.get())
             .ok_or_else(|| anyhow!("version {v} was not loaded"))
     }
+}
+
+/// Episodes read per query while the digests are checked.
+const PAGE: u32 = 500;
+
+/// The indices among the run's first `count` episodes whose content, validated and digested
+/// as an incoming episode is, no longer gives the digest stored with it.
+async fn changed(
+    tx: &mut Transaction<'_, Any>,
+    spec: &TaskSpec,
+    run_id: &RunId,
+    count: u64,
+) -> anyhow::Result<Vec<u64>> {
+    let stored = episodes::stored_digests(&mut **tx, run_id, count).await?;
+    let mut changed = Vec::new();
+    let mut after = None;
+    while after.is_none_or(|a: u64| a + 1 < count) {
+        let page = episodes::page_after(&mut **tx, run_id, after, PAGE).await?;
+        let Some(last) = page.last() else { break };
+        after = Some(last.index);
+        for e in page.into_iter().filter(|e| e.index < count) {
+            let index = e.index;
+            let draft = Draft {
+                id: e.id,
+                states: States::Flat(e.states.concat()),
+                actions: e.actions,
+                costs: e.costs,
+                terminal: e.terminal,
+                policy_version: e.policy_version,
+                success: e.success,
+                trace: e.trace,
+                purpose: e.purpose,
+            };
+            let now = validate(spec, draft, "episode").map(|n| n.digest);
+            let kept =
+                now.is_ok_and(|d| stored.get(index as usize).map(Vec::as_slice) == Some(&d[..]));
+            if !kept {
+                changed.push(index);
+            }
+        }
+    }
+    Ok(changed)
 }

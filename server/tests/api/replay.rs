@@ -175,7 +175,7 @@ async fn a_changed_stored_episode_makes_the_replay_name_the_first_version_that_n
     assert_eq!(err.lines().count(), 1, "{err}");
     assert!(
         err.contains("version 2 (iteration 2) does not match")
-            && err.contains("the episodes new to its phase are 2..4"),
+            && err.contains("stored episode 3, which it read, changed since it was stored"),
         "{err}"
     );
 }
