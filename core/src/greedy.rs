@@ -1,4 +1,5 @@
-//! The greedy policy: the action of least Q̂, with optional ε-greedy exploration.
+//! The greedy policy: the action of least Q̂, with optional ε-greedy exploration, which may
+//! follow one ensemble member or an optimism bonus from the members' spread instead of the mean.
 
 use rand::Rng;
 
@@ -6,7 +7,7 @@ use crate::action_values::ActionValues;
 use crate::policy::{PolicyDocument, PolicyError};
 use crate::q_function::QFunction;
 use crate::scaling::InputScaling;
-use crate::spec::{Exploration, TaskSpec};
+use crate::spec::{EnsembleExploration, Exploration, TaskSpec};
 
 /// A Q-function ready to decide: scaled action inputs prepared once, every action evaluated in
 /// one vector pass per network ([`ActionValues`]) with owned buffers, so a decision allocates
@@ -21,9 +22,11 @@ pub struct GreedyPolicy {
     input: Vec<f32>,
     /// One evaluator per member.
     values: Vec<ActionValues>,
-    /// An ensemble's mean Q̂ per action and one member's Q̂ (unused for a single network).
+    /// An ensemble's mean Q̂ per action, one member's Q̂ and the members' summed squares
+    /// (unused for a single network).
     mean: Vec<f32>,
     member: Vec<f32>,
+    squares: Vec<f32>,
     version: u64,
     decision_cycles: u32,
 }
@@ -97,6 +100,7 @@ impl GreedyPolicy {
             values,
             mean: vec![0.0; count],
             member: vec![0.0; count],
+            squares: vec![0.0; count],
             version,
             decision_cycles: decision_cycles.max(1),
         }
@@ -122,6 +126,11 @@ impl GreedyPolicy {
     /// The number of actions.
     pub fn action_count(&self) -> usize {
         self.actions.len()
+    }
+
+    /// The number of networks whose mean is Q̂ (1 for a single network).
+    pub fn member_count(&self) -> usize {
+        self.values.len()
     }
 
     /// Q̂(state, a) for every action (an ensemble's mean), written to `out`.
@@ -169,14 +178,54 @@ impl GreedyPolicy {
             return single.argmin(&self.input);
         }
         self.ensemble_mean();
-        let mut best = (0, f32::INFINITY);
-        for (a, &q) in self.mean.iter().enumerate() {
-            if q < best.1 {
-                best = (a, q);
+        least(&self.mean)
+    }
+
+    /// The greedy action of member `member` alone (`member < member_count()`; the first on
+    /// ties, never a NaN).
+    pub fn decide_member(&mut self, state: &[f32], member: usize) -> usize {
+        self.scale(state);
+        self.values[member].argmin(&self.input)
+    }
+
+    /// The action of least `mean − kappa · spread`, with `spread` the members' (population)
+    /// standard deviation of Q̂ for that action: the greedy action with an optimism bonus where
+    /// the members disagree. With one network the spread is 0 and this is [`Self::decide`].
+    pub fn decide_optimistic(&mut self, state: &[f32], kappa: f32) -> usize {
+        self.scale(state);
+        self.mean.fill(0.0);
+        self.squares.fill(0.0);
+        for values in &mut self.values {
+            values.evaluate(&self.input, &mut self.member);
+            for ((m, s), q) in self
+                .mean
+                .iter_mut()
+                .zip(&mut self.squares)
+                .zip(&self.member)
+            {
+                *m += q;
+                *s += q * q;
             }
         }
-        best.0
+        let count = self.values.len() as f32;
+        for (m, s) in self.mean.iter_mut().zip(&self.squares) {
+            *m /= count;
+            let spread = (s / count - *m * *m).max(0.0).sqrt();
+            *m -= kappa * spread;
+        }
+        least(&self.mean)
     }
+}
+
+/// The index of the least value (the first on ties; a NaN is never chosen).
+fn least(values: &[f32]) -> usize {
+    let mut best = (0, f32::INFINITY);
+    for (a, &q) in values.iter().enumerate() {
+        if q < best.1 {
+            best = (a, q);
+        }
+    }
+    best.0
 }
 
 /// ε-greedy exploration whose random actions are held: when no random action is running,
@@ -186,12 +235,21 @@ impl GreedyPolicy {
 /// With `hold_cycles = 1` this is plain ε-greedy: one draw per cycle, and a second for the
 /// random action. Under held decisions ([`TaskSpec::decision_cycles`] > 1) it is asked once
 /// per decision, so ε is a probability per decision and `hold_cycles` counts decisions.
-/// Create one per episode (or call [`Explorer::restart`]) so no hold crosses episodes.
+///
+/// With [`Exploration::ensemble`] set, the action taken when no random one is running is the
+/// followed member's greedy action ([`EnsembleExploration::FollowMember`]: the member is drawn
+/// uniformly at the episode's first decision, before its ε draw, and kept to the episode's
+/// end) or the optimistic one ([`GreedyPolicy::decide_optimistic`]). Without it the draws are
+/// plain ε-greedy's, in the same order.
+/// Create one per episode (or call [`Explorer::restart`]) so no hold or followed member
+/// crosses episodes.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Explorer {
     exploration: Exploration,
     action: usize,
     left: u32,
+    /// The member this episode follows, once drawn.
+    member: Option<usize>,
 }
 
 impl Explorer {
@@ -201,15 +259,23 @@ impl Explorer {
             exploration,
             action: 0,
             left: 0,
+            member: None,
         }
     }
 
-    /// Drops a held action (call at the start of an episode).
+    /// Drops a held action and the followed member (call at the start of an episode).
     pub fn restart(&mut self) {
         self.left = 0;
+        self.member = None;
     }
 
-    /// The action for `state`: the held random one, a new random one, or the greedy one.
+    /// The member this episode follows, once drawn (follow-member exploration only).
+    pub fn member(&self) -> Option<usize> {
+        self.member
+    }
+
+    /// The action for `state`: the held random one, a new random one, or the greedy one (of
+    /// the mean, the followed member or the optimistic values).
     pub fn decide(
         &mut self,
         policy: &mut GreedyPolicy,
@@ -220,13 +286,27 @@ impl Explorer {
             self.left -= 1;
             return self.action;
         }
+        if self.exploration.ensemble == Some(EnsembleExploration::FollowMember)
+            && self.member.is_none()
+        {
+            self.member = Some(rng.random_range(0..policy.member_count()));
+        }
         let epsilon = self.exploration.epsilon;
         if epsilon > 0.0 && rng.random::<f32>() < epsilon {
             self.action = rng.random_range(0..policy.action_count());
             self.left = self.exploration.hold_cycles.saturating_sub(1);
-            self.action
-        } else {
-            policy.decide(state)
+            return self.action;
+        }
+        match (self.exploration.ensemble, self.member) {
+            (Some(EnsembleExploration::FollowMember), Some(member)) => {
+                // A policy with fewer members than the one the member was drawn for (a new
+                // version within the episode) follows its last member.
+                policy.decide_member(state, member.min(policy.member_count() - 1))
+            }
+            (Some(EnsembleExploration::Optimism { kappa }), _) => {
+                policy.decide_optimistic(state, kappa)
+            }
+            _ => policy.decide(state),
         }
     }
 }
@@ -325,6 +405,7 @@ mod tests {
         let mut explorer = Explorer::new(Exploration {
             epsilon: 1.0,
             hold_cycles: 4,
+            ensemble: None,
         });
         let actions: Vec<usize> = (0..40)
             .map(|_| explorer.decide(&mut policy, &[1.0, 0.0], &mut rng))
@@ -336,7 +417,179 @@ mod tests {
         let mut never = Explorer::new(Exploration {
             epsilon: 0.0,
             hold_cycles: 4,
+            ensemble: None,
         });
         assert_eq!(never.decide(&mut policy, &[1.0, 0.0], &mut rng), 0);
+    }
+
+    /// A random three-member ensemble for the cart-pole, wide enough that members disagree.
+    fn disagreeing_ensemble() -> (TaskSpec, GreedyPolicy) {
+        use rand::SeedableRng;
+        let mut spec = presets::cartpole();
+        spec.network.ensemble = 3;
+        spec.network.init_scale = 3.0;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let network = crate::FittedQ::new(&spec, Default::default()).fresh_network(&mut rng);
+        let policy = GreedyPolicy::new(&spec, network, 1);
+        (spec, policy)
+    }
+
+    /// A state anywhere within the cart-pole's bounds.
+    fn cartpole_state(rng: &mut impl Rng) -> Vec<f32> {
+        presets::cartpole()
+            .state_bounds
+            .iter()
+            .map(|b| rng.random_range(b.low..b.high))
+            .collect()
+    }
+
+    #[test]
+    fn member_exploration_follows_one_member_for_a_whole_episode_and_others_in_others() {
+        use rand::SeedableRng;
+        let (_, mut policy) = disagreeing_ensemble();
+        let exploration = Exploration {
+            ensemble: Some(EnsembleExploration::FollowMember),
+            ..Exploration::epsilon_greedy(0.0)
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let mut states = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut explorer = Explorer::new(exploration);
+        let (mut followed, mut off_the_mean) = (Vec::new(), 0);
+        for _ in 0..12 {
+            explorer.restart();
+            assert_eq!(explorer.member(), None);
+            for step in 0..50 {
+                let s = cartpole_state(&mut states);
+                let action = explorer.decide(&mut policy, &s, &mut rng);
+                let member = explorer.member().expect("drawn at the first decision");
+                if step > 0 {
+                    assert_eq!(Some(&member), followed.last(), "one member per episode");
+                } else {
+                    followed.push(member);
+                }
+                assert_eq!(action, policy.decide_member(&s, member));
+                off_the_mean += usize::from(action != policy.decide(&s));
+            }
+        }
+        let mut distinct = followed.clone();
+        distinct.sort_unstable();
+        distinct.dedup();
+        assert_eq!(
+            distinct,
+            vec![0, 1, 2],
+            "members over episodes: {followed:?}"
+        );
+        assert!(
+            off_the_mean > 0,
+            "the members never disagreed with the mean"
+        );
+
+        // Seeded: the same draws follow the same members.
+        let mut again = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let mut states = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut replay = Explorer::new(exploration);
+        for &member in &followed {
+            replay.restart();
+            for _ in 0..50 {
+                replay.decide(&mut policy, &cartpole_state(&mut states), &mut again);
+            }
+            assert_eq!(replay.member(), Some(member));
+        }
+    }
+
+    #[test]
+    fn member_exploration_keeps_epsilons_random_actions_on_top() {
+        use rand::SeedableRng;
+        let (_, mut policy) = disagreeing_ensemble();
+        let mut explorer = Explorer::new(Exploration {
+            ensemble: Some(EnsembleExploration::FollowMember),
+            ..Exploration::epsilon_greedy(0.5)
+        });
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+        let mut states = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut random = 0;
+        for _ in 0..200 {
+            let s = cartpole_state(&mut states);
+            let action = explorer.decide(&mut policy, &s, &mut rng);
+            let member = explorer.member().expect("drawn");
+            random += usize::from(action != policy.decide_member(&s, member));
+        }
+        // Half the decisions are random, half of those pick the other of two actions.
+        assert!(
+            (20..80).contains(&random),
+            "{random} off the member's greedy action"
+        );
+    }
+
+    #[test]
+    fn optimistic_decisions_take_the_least_mean_minus_kappa_spread() {
+        use rand::SeedableRng;
+        let (spec, mut policy) = disagreeing_ensemble();
+        let mut members: Vec<GreedyPolicy> = policy
+            .network()
+            .members()
+            .iter()
+            .map(|m| GreedyPolicy::new(&spec, m.clone().into(), 1))
+            .collect();
+        let mut states = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let kappa = 1.5;
+        let mut changed = 0;
+        for _ in 0..300 {
+            let s = cartpole_state(&mut states);
+            let q: Vec<[f32; 2]> = members
+                .iter_mut()
+                .map(|m| {
+                    let mut q = [0.0; 2];
+                    m.q_values(&s, &mut q);
+                    q
+                })
+                .collect();
+            // Brute force: mean and population standard deviation per action.
+            let score = |a: usize| {
+                let n = q.len() as f64;
+                let mean = q.iter().map(|v| f64::from(v[a])).sum::<f64>() / n;
+                let var = q
+                    .iter()
+                    .map(|v| (f64::from(v[a]) - mean).powi(2))
+                    .sum::<f64>()
+                    / n;
+                mean - f64::from(kappa) * var.sqrt()
+            };
+            let (s0, s1) = (score(0), score(1));
+            if (s0 - s1).abs() < 1e-4 {
+                continue;
+            }
+            let want = usize::from(s1 < s0);
+            assert_eq!(policy.decide_optimistic(&s, kappa), want, "{s:?}");
+            changed += usize::from(want != policy.decide(&s));
+        }
+        assert!(changed > 0, "the bonus never changed a decision");
+        assert_eq!(
+            (0..50)
+                .map(|_| cartpole_state(&mut states))
+                .filter(|s| policy.decide_optimistic(s, 0.0) != policy.decide(s))
+                .count(),
+            0,
+            "κ = 0 is the greedy policy"
+        );
+    }
+
+    #[test]
+    fn plain_epsilon_greedy_draws_nothing_more_than_before() {
+        use rand::SeedableRng;
+        // One draw per decision and one per random action, as stated directly above: the
+        // member mode's draw is only made when the mode is set.
+        let (_, mut policy) = disagreeing_ensemble();
+        let mut a = rand_chacha::ChaCha8Rng::seed_from_u64(10);
+        let mut b = a.clone();
+        let mut explorer = Explorer::new(Exploration::epsilon_greedy(0.2));
+        for _ in 0..100 {
+            explorer.decide(&mut policy, &[0.0; 4], &mut a);
+            if b.random::<f32>() < 0.2 {
+                b.random_range(0..2usize);
+            }
+        }
+        assert_eq!(a.random::<u64>(), b.random::<u64>());
+        assert_eq!(explorer.member(), None);
     }
 }

@@ -37,6 +37,8 @@ pub mod limits {
     pub const MAX_EPISODE_STEPS: usize = 10_000;
     /// Most cycles an exploratory action is held.
     pub const MAX_HOLD_CYCLES: u32 = 1_000;
+    /// Largest optimism bonus per unit of the members' spread.
+    pub const MAX_OPTIMISM_KAPPA: f32 = 100.0;
     /// Most control cycles one decision of the learned controller is held.
     pub const MAX_DECISION_CYCLES: u32 = 100;
     /// Most networks in a Q-function's ensemble.
@@ -150,6 +152,11 @@ pub struct Exploration {
     /// held random actions are what shows the learner the return of *doing* an action.
     #[serde(default = "default_hold_cycles")]
     pub hold_cycles: u32,
+    /// Which action an exploring episode takes when it does not take a random one
+    /// ([`EnsembleExploration`]); absent (the default, and not written): the greedy action of
+    /// the members' mean, plain ε-greedy. Needs `network.ensemble` ≥ 2.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ensemble: Option<EnsembleExploration>,
 }
 
 impl Exploration {
@@ -158,8 +165,27 @@ impl Exploration {
         Self {
             epsilon,
             hold_cycles: 1,
+            ensemble: None,
         }
     }
+}
+
+/// Exploration that uses an ensemble's disagreement: where the data is thin the members'
+/// Q̂ differ, so acting on one member, or on the members' spread, tries what the mean would not.
+/// ε-greedy's random actions still apply on top (`epsilon` 0 turns them off).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "mode", rename_all = "snake_case")]
+pub enum EnsembleExploration {
+    /// Each episode follows one member greedily, drawn uniformly when it first decides
+    /// (bootstrapped DQN's exploration, Osband et al. 2016).
+    FollowMember,
+    /// Greedy on `mean − kappa · spread` of the members' Q̂ per action (spread: their standard
+    /// deviation), an optimism bonus: costs are minimised, so an action the members disagree
+    /// on looks cheaper.
+    Optimism {
+        /// The bonus per unit of spread; range (0, 100].
+        kappa: f32,
+    },
 }
 
 fn default_hold_cycles() -> u32 {
@@ -377,6 +403,7 @@ impl TaskSpec {
             1,
             MAX_HOLD_CYCLES,
         )?;
+        self.check_ensemble_exploration()?;
         check_range(
             "decision_cycles",
             self.decision_cycles,
@@ -390,6 +417,34 @@ impl TaskSpec {
         }
         self.rprop.validate().map_err(|m| err("rprop", m))?;
         self.check_input_scaling()
+    }
+
+    /// Ensemble exploration needs members to follow, and a positive finite κ.
+    fn check_ensemble_exploration(&self) -> Result<(), FieldError> {
+        let Some(mode) = self.exploration.ensemble else {
+            return Ok(());
+        };
+        if self.network.ensemble < 2 {
+            return Err(err(
+                "exploration.ensemble",
+                format!(
+                    "explores with an ensemble's members, so network.ensemble must be at least 2, got {}",
+                    self.network.ensemble
+                ),
+            ));
+        }
+        if let EnsembleExploration::Optimism { kappa } = mode
+            && !(kappa.is_finite() && kappa > 0.0 && kappa <= limits::MAX_OPTIMISM_KAPPA)
+        {
+            return Err(err(
+                "exploration.ensemble.kappa",
+                format!(
+                    "must be in (0, {}], got {kappa}",
+                    limits::MAX_OPTIMISM_KAPPA
+                ),
+            ));
+        }
+        Ok(())
     }
 
     /// The inputs' scaling to [−1, 1] must be finite: finite bounds can still be so wide (or an
@@ -477,6 +532,62 @@ mod tests {
         let e = spec.validate().unwrap_err();
         assert_eq!(e.field, "exploration.hold_cycles");
         assert!(e.message.contains("[1, 1000]"), "{e}");
+    }
+
+    #[test]
+    fn a_spec_without_ensemble_exploration_round_trips_to_the_old_json() {
+        use super::{EnsembleExploration, Exploration};
+        for spec in presets::Regime::ALL.into_iter().flat_map(presets::all) {
+            let json = serde_json::to_value(&spec).unwrap();
+            assert_eq!(spec.exploration.ensemble, None);
+            let exploration = json["exploration"].as_object().unwrap();
+            let keys: Vec<&str> = exploration.keys().map(String::as_str).collect();
+            assert_eq!(keys, ["epsilon", "hold_cycles"], "{}", spec.name);
+            let back: crate::TaskSpec = serde_json::from_value(json.clone()).unwrap();
+            assert_eq!(back, spec);
+            assert_eq!(serde_json::to_value(&back).unwrap(), json);
+        }
+        let member: Exploration = serde_json::from_value(serde_json::json!(
+            {"epsilon": 0.0, "ensemble": {"mode": "follow_member"}}
+        ))
+        .unwrap();
+        assert_eq!(member.ensemble, Some(EnsembleExploration::FollowMember));
+        let optimism = Exploration {
+            ensemble: Some(EnsembleExploration::Optimism { kappa: 0.5 }),
+            ..member
+        };
+        let json = serde_json::to_value(optimism).unwrap();
+        assert_eq!(
+            json["ensemble"],
+            serde_json::json!({"mode": "optimism", "kappa": 0.5})
+        );
+        assert_eq!(
+            serde_json::from_value::<Exploration>(json).unwrap(),
+            optimism
+        );
+    }
+
+    #[test]
+    fn ensemble_exploration_without_an_ensemble_is_refused_with_its_field() {
+        use super::EnsembleExploration;
+        let mut spec = presets::by_name("cartpole").unwrap();
+        spec.exploration.ensemble = Some(EnsembleExploration::FollowMember);
+        spec.validate().unwrap();
+        let mut paper = presets::cartpole();
+        assert_eq!(paper.network.ensemble, 1);
+        paper.exploration.ensemble = Some(EnsembleExploration::FollowMember);
+        let e = paper.validate().unwrap_err();
+        assert_eq!(e.field, "exploration.ensemble");
+        assert!(
+            e.message.contains("network.ensemble") && e.message.contains("got 1"),
+            "{e}"
+        );
+        for bad in [0.0, -1.0, f32::NAN, 101.0] {
+            spec.exploration.ensemble = Some(EnsembleExploration::Optimism { kappa: bad });
+            let e = spec.validate().unwrap_err();
+            assert_eq!(e.field, "exploration.ensemble.kappa", "{bad}");
+            assert!(e.message.contains("(0, 100]"), "{e}");
+        }
     }
 
     #[test]

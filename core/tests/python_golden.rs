@@ -193,7 +193,9 @@ fn write_case(case: &Case) -> (Vec<u8>, Value) {
         actions.push(action);
     }
 
-    let cases = json!({
+    let ensemble = ensemble_decisions(case, &network, &mut policy, &mut rng);
+
+    let mut cases = json!({
         "name": case.name,
         "policy_file": format!("{}.policy.json", case.name),
         "content_hash": doc.content_hash,
@@ -203,7 +205,65 @@ fn write_case(case: &Case) -> (Vec<u8>, Value) {
         "decisions": decisions,
         "held": {"states": states, "actions": actions},
     });
+    if let Some(ensemble) = ensemble {
+        cases["ensemble_exploration"] = ensemble;
+    }
     (bytes, cases)
+}
+
+/// The optimism bonuses of the golden optimistic decisions.
+const KAPPAS: [f32; 2] = [0.5, 2.0];
+
+/// For an ensemble: states with each member's greedy action (what follow-member exploration
+/// takes) and with the optimistic action for each of [`KAPPAS`], each written only where its
+/// two least values are [`MIN_GAP`] apart. Drawn after everything else, so the other vectors
+/// stay as they were.
+fn ensemble_decisions(
+    case: &Case,
+    network: &qbatch_core::QFunction,
+    policy: &mut GreedyPolicy,
+    rng: &mut ChaCha8Rng,
+) -> Option<Value> {
+    let count = network.members().len();
+    if count < 2 {
+        return None;
+    }
+    let mut members: Vec<GreedyPolicy> = network
+        .members()
+        .iter()
+        .map(|m| GreedyPolicy::new(&case.spec, m.clone().into(), case.version))
+        .collect();
+    let mut by_member = Vec::new();
+    while by_member.len() < STATES {
+        let s = state(&case.spec, rng);
+        let member = by_member.len() % count;
+        if !clear(&q_values(&mut members[member], &s)) {
+            continue;
+        }
+        let action = policy.decide_member(&s, member);
+        by_member.push(json!({"state": s, "member": member, "action": action}));
+    }
+    let mut optimistic = Vec::new();
+    while optimistic.len() < STATES {
+        let s = state(&case.spec, rng);
+        let kappa = KAPPAS[optimistic.len() % KAPPAS.len()];
+        let q: Vec<Vec<f32>> = members.iter_mut().map(|m| q_values(m, &s)).collect();
+        let scores: Vec<f32> = (0..policy.action_count())
+            .map(|a| {
+                let n = count as f32;
+                let mean = q.iter().map(|v| v[a]).sum::<f32>() / n;
+                let var = q.iter().map(|v| (v[a] - mean).powi(2)).sum::<f32>() / n;
+                mean - kappa * var.sqrt()
+            })
+            .collect();
+        if !clear(&scores) {
+            continue;
+        }
+        let action = policy.decide_optimistic(&s, kappa);
+        optimistic.push(json!({"state": s, "kappa": kappa, "action": action,
+            "greedy": policy.decide(&s)}));
+    }
+    Some(json!({"members": by_member, "optimistic": optimistic}))
 }
 
 fn deployments() -> Vec<(&'static str, Deployment)> {

@@ -11,7 +11,14 @@ import numpy as np
 import pytest
 
 from qbatch.deployment import Deployment, assign
-from qbatch.policy import GreedyPolicy, HeldDecision, PolicyDocument, content_hash, verify_policy
+from qbatch.policy import (
+    Explorer,
+    GreedyPolicy,
+    HeldDecision,
+    PolicyDocument,
+    content_hash,
+    verify_policy,
+)
 
 GOLDEN = Path(__file__).parent / "golden"
 INDEX = json.loads((GOLDEN / "index.json").read_text())
@@ -57,6 +64,49 @@ def test_held_decisions_repeat_the_libraries_actions(name: str) -> None:
     n = c["decision_cycles"]
     for start in range(0, len(actions), n):
         assert len(set(actions[start : start + n])) == 1
+
+
+ENSEMBLES = [n for n in INDEX["cases"] if case(n)["members"] > 1]
+
+
+@pytest.mark.parametrize("name", ENSEMBLES)
+def test_member_and_optimistic_decisions_are_the_libraries(name: str) -> None:
+    c = case(name)
+    policy = GreedyPolicy(PolicyDocument.decode(policy_bytes(name)))
+    golden = c["ensemble_exploration"]
+    assert golden["members"] and golden["optimistic"]
+    assert {d["member"] for d in golden["members"]} == set(range(c["members"]))
+    for d in golden["members"]:
+        assert policy.decide_member(d["state"], d["member"]) == d["action"], d
+    changed = 0
+    for d in golden["optimistic"]:
+        assert policy.decide_optimistic(d["state"], d["kappa"]) == d["action"], d
+        assert policy.decide(d["state"]) == d["greedy"], d
+        changed += d["action"] != d["greedy"]
+    assert changed > 0, "the bonus changes some decisions"
+
+
+def test_an_exploring_episode_follows_one_member_the_library_s_way() -> None:
+    name = ENSEMBLES[0]
+    c = case(name)
+    policy = GreedyPolicy(PolicyDocument.decode(policy_bytes(name)))
+    states = [d["state"] for d in c["ensemble_exploration"]["members"]]
+    by_state = {tuple(d["state"]): d for d in c["ensemble_exploration"]["members"]}
+    explorer = Explorer(0.0, 1, {"mode": "follow_member"})
+    rng = np.random.default_rng(3)
+    followed = set()
+    for _ in range(20):
+        explorer.restart()
+        chosen = [explorer.decide(policy, s, rng) for s in states]
+        member = explorer.member
+        assert member is not None
+        followed.add(member)
+        # Every golden state was written for some member; on those of the followed member the
+        # explorer takes the library's action.
+        for s, a in zip(states, chosen):
+            if by_state[tuple(s)]["member"] == member:
+                assert a == by_state[tuple(s)]["action"], (member, s)
+    assert len(followed) > 1
 
 
 def test_every_assignment_is_the_libraries() -> None:

@@ -211,7 +211,8 @@ impl Recorder {
                 .as_ref()
                 .map(|p| (p.document.version, p.received_unix_ms)),
         );
-        // Exploration is ε-greedy; evaluation (and the baseline) is greedy.
+        // Exploration is the spec's (ε-greedy, around the mean or an ensemble member);
+        // evaluation (and the baseline) is greedy on the mean.
         let exploration = match next.plan.purpose {
             Purpose::Explore => spec.exploration,
             _ => Exploration::epsilon_greedy(0.0),

@@ -11,7 +11,9 @@ version does not go backwards.
 :class:`GreedyPolicy` evaluates a verified document with numpy: Q̂(s, b) for every action b
 (the mean over the ensemble's networks), and the action of **least** Q̂, the first on ties.
 :class:`HeldDecision` holds each decision for the document's ``decision_cycles`` and
-:class:`Explorer` adds the run's held ε-greedy exploration, as the Rust control loop does.
+:class:`Explorer` adds the run's held ε-greedy exploration, as the Rust control loop does,
+with the spec's ensemble exploration (``exploration.ensemble``: follow one member per episode,
+or an optimism bonus from the members' spread) when it is set.
 """
 
 from __future__ import annotations
@@ -298,6 +300,9 @@ class TaskShape:
     max_steps: int
     epsilon: float
     hold_cycles: int
+    #: ``exploration.ensemble`` as the spec has it (``{"mode": "follow_member"}`` or
+    #: ``{"mode": "optimism", "kappa": κ}``), ``None`` for plain ε-greedy.
+    ensemble_exploration: Optional[Mapping[str, Any]] = None
 
     @classmethod
     def of(cls, spec: Mapping[str, Any]) -> "TaskShape":
@@ -323,11 +328,23 @@ class TaskShape:
                 max_steps=int(spec["max_steps"]),
                 epsilon=float(exploration.get("epsilon", 0.0)),
                 hold_cycles=int(exploration.get("hold_cycles", 1)),
+                ensemble_exploration=_ensemble_exploration(exploration.get("ensemble")),
             )
         except KeyError as e:
             raise ValueError(f"the task spec has no field {e.args[0]!r}") from None
         except (TypeError, ValueError) as e:
             raise ValueError(f"the task spec does not have the expected shape: {e}") from None
+
+
+def _ensemble_exploration(raw: Any) -> Optional[Mapping[str, Any]]:
+    """``exploration.ensemble`` checked for its mode (the server validated the rest)."""
+    if raw is None:
+        return None
+    if not isinstance(raw, dict) or raw.get("mode") not in ("follow_member", "optimism"):
+        raise ValueError(f"exploration.ensemble: unknown mode {raw!r}")
+    if raw["mode"] == "optimism":
+        return {"mode": "optimism", "kappa": float(raw["kappa"])}
+    return {"mode": "follow_member"}
 
 
 def content_hash(body: bytes) -> str:
@@ -412,29 +429,52 @@ class GreedyPolicy:
             for member in document.members
         ]
 
+    @property
+    def member_count(self) -> int:
+        """The number of networks whose mean is Q̂."""
+        return len(self._members)
+
     def q_values(self, state: Sequence[float]) -> np.ndarray:
         """Q̂(state, b) for every action b (float64)."""
+        return self.member_q_values(state).mean(axis=0)
+
+    def member_q_values(self, state: Sequence[float]) -> np.ndarray:
+        """Every member's Q̂(state, b), shape ``(members, actions)`` (float64)."""
         s = np.asarray(state, dtype=np.float32).reshape(-1)
         if s.shape[0] != self.state_dim:
             raise ValueError(f"the state has {s.shape[0]} values, the policy takes {self.state_dim}")
         scaled = ((s - self._state_offset) * self._state_scale).astype(np.float64)
         x = np.hstack([np.broadcast_to(scaled, (self.action_count, self.state_dim)), self._actions])
-        total = np.zeros(self.action_count)
+        rows = []
         for member in self._members:
             h = x
             for weights, biases, activation in member:
                 h = _activate(activation, h @ weights.T + biases)
-            total = total + h[:, 0]
-        return total / len(self._members)
+            rows.append(h[:, 0])
+        return np.stack(rows)
 
     def decide(self, state: Sequence[float]) -> int:
         """The index of the action of least Q̂ (the first on ties; a NaN is never chosen)."""
-        q = self.q_values(state)
-        best, best_q = 0, math.inf
-        for a, value in enumerate(q.tolist()):
-            if value < best_q:
-                best, best_q = a, value
-        return best
+        return _least(self.q_values(state))
+
+    def decide_member(self, state: Sequence[float], member: int) -> int:
+        """The greedy action of one member alone."""
+        return _least(self.member_q_values(state)[member])
+
+    def decide_optimistic(self, state: Sequence[float], kappa: float) -> int:
+        """The action of least ``mean − κ·spread`` over the members (spread: their population
+        standard deviation), as the library's ``decide_optimistic``."""
+        q = self.member_q_values(state)
+        return _least(q.mean(axis=0) - kappa * q.std(axis=0))
+
+
+def _least(values: np.ndarray) -> int:
+    """The index of the least value (the first on ties; a NaN is never chosen)."""
+    best, best_q = 0, math.inf
+    for a, value in enumerate(values.tolist()):
+        if value < best_q:
+            best, best_q = a, value
+    return best
 
 
 class HeldDecision:
@@ -465,25 +505,43 @@ class HeldDecision:
 class Explorer:
     """ε-greedy exploration whose random actions are held for ``hold_cycles`` decisions, as
     the library's ``Explorer``: asked once per decision; with no random action running, one
-    starts with probability ε (uniform over the actions), else the greedy action is taken."""
+    starts with probability ε (uniform over the actions), else the greedy action is taken:
+    the mean's, or with ``ensemble`` (a spec's ``exploration.ensemble``) the followed
+    member's (drawn uniformly at the episode's first decision, before its ε draw) or the
+    optimistic one. Make one per episode (or :meth:`restart`)."""
 
-    def __init__(self, epsilon: float, hold_cycles: int = 1) -> None:
+    def __init__(
+        self,
+        epsilon: float,
+        hold_cycles: int = 1,
+        ensemble: Optional[Mapping[str, Any]] = None,
+    ) -> None:
         self.epsilon = float(epsilon)
         self.hold_cycles = max(1, int(hold_cycles))
+        self.ensemble = ensemble
         self._action = 0
         self._left = 0
+        self.member: Optional[int] = None
 
     def restart(self) -> None:
         self._left = 0
+        self.member = None
 
     def decide(self, policy: GreedyPolicy, state: Sequence[float], rng: np.random.Generator) -> int:
         if self._left > 0:
             self._left -= 1
             return self._action
+        mode = self.ensemble["mode"] if self.ensemble else None
+        if mode == "follow_member" and self.member is None:
+            self.member = int(rng.integers(policy.member_count))
         if self.epsilon > 0.0 and rng.random() < self.epsilon:
             self._action = int(rng.integers(policy.action_count))
             self._left = self.hold_cycles - 1
             return self._action
+        if mode == "follow_member" and self.member is not None:
+            return policy.decide_member(state, min(self.member, policy.member_count - 1))
+        if mode == "optimism" and self.ensemble is not None:
+            return policy.decide_optimistic(state, float(self.ensemble["kappa"]))
         return policy.decide(state)
 
 

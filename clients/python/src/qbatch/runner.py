@@ -388,7 +388,12 @@ class Runner:
         """One episode from a fresh start until a terminal state or the spec's step limit."""
         robot = self.robot
         count = task.actions.shape[0]
-        explorer = Explorer(task.epsilon if p.purpose == EXPLORE else 0.0, task.hold_cycles)
+        exploring = p.purpose == EXPLORE
+        explorer = Explorer(
+            task.epsilon if exploring else 0.0,
+            task.hold_cycles,
+            task.ensemble_exploration if exploring else None,
+        )
         held = HeldDecision(task.decision_cycles)
         baseline = p.runs == BASELINE_RUNS
         episode = Episode(
