@@ -4,31 +4,18 @@
 use std::io::Read;
 
 use reqwest::StatusCode;
-use serde_json::{Value, json};
+use serde_json::Value;
 
-use crate::helpers::{TestApp, assert_error, episode, json_of, measured, tiny_run};
+use crate::helpers::{TestApp, assert_error, json_of, store_mixed_episodes, tiny_run};
 use qbatch_core::wire::RunId;
 use server::db::Target;
 
 /// More than two pages of the export.
 const EPISODES: usize = 150;
 
-/// Stores [`EPISODES`] episodes of every purpose, with and without a version and a trace.
+/// Stores [`EPISODES`] episodes of every purpose.
 async fn store_episodes(app: &TestApp, run: &crate::helpers::Run) {
-    let all: Vec<Value> = (0..EPISODES as u32)
-        .map(|i| match i % 3 {
-            0 => episode(5 + (i as usize % 7), i),
-            1 => measured(i, None, "evaluate", 0.01, i % 2 == 0),
-            _ => {
-                let mut e = measured(i, None, "baseline", 0.02, true);
-                e["trace"] = json!(vec![vec![0.5_f32, -1.0]; 11]);
-                e
-            }
-        })
-        .collect();
-    for batch in all.chunks(50) {
-        json_of(app.upload(&run.id, &run.token, batch).await, 200).await;
-    }
+    store_mixed_episodes(app, run, EPISODES as u32).await;
 }
 
 /// The export from `query` on, read whole, one JSON value per line.

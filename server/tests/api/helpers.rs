@@ -445,6 +445,25 @@ pub fn measured(salt: u32, version: Option<u64>, purpose: &str, cost: f32, succe
     e
 }
 
+/// `count` episodes of every purpose in turn (explore, evaluate, baseline), of several lengths,
+/// the baseline ones with a display trace, uploaded to `run` 50 at a time.
+pub async fn store_mixed_episodes(app: &TestApp, run: &Run, count: u32) {
+    let all: Vec<Value> = (0..count)
+        .map(|i| match i % 3 {
+            0 => episode(5 + (i as usize % 7), i),
+            1 => measured(i, None, "evaluate", 0.01, i % 2 == 0),
+            _ => {
+                let mut e = measured(i, None, "baseline", 0.02, true);
+                e["trace"] = json!(vec![vec![0.5_f32, -1.0]; 11]);
+                e
+            }
+        })
+        .collect();
+    for batch in all.chunks(50) {
+        json_of(app.upload(&run.id, &run.token, batch).await, 200).await;
+    }
+}
+
 /// The JSON body of a response expected to have `status`.
 pub async fn json_of(r: Response, status: u16) -> Value {
     let got = r.status().as_u16();

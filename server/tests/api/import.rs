@@ -8,7 +8,9 @@ use reqwest::Method;
 use serde_json::{Value, json};
 
 use crate::deployment::wait_events;
-use crate::helpers::{ADMIN, TestApp, assert_error, episode, json_of, measured, tiny_run};
+use crate::helpers::{
+    ADMIN, TestApp, assert_error, episode, json_of, measured, store_mixed_episodes, tiny_run,
+};
 
 const LIMIT: Duration = Duration::from_secs(30);
 
@@ -18,20 +20,7 @@ const EPISODES: u32 = 150;
 /// Stores [`EPISODES`] episodes of every purpose, some with a trace, and answers the export.
 async fn exported_run(app: &TestApp) -> Vec<Value> {
     let run = app.new_run(&tiny_run()).await;
-    let all: Vec<Value> = (0..EPISODES)
-        .map(|i| match i % 3 {
-            0 => episode(3 + (i as usize % 5), i),
-            1 => measured(i, None, "evaluate", 0.01, i % 2 == 0),
-            _ => {
-                let mut e = measured(i, None, "baseline", 0.02, true);
-                e["trace"] = json!(vec![vec![0.5_f32, -1.0]; 11]);
-                e
-            }
-        })
-        .collect();
-    for batch in all.chunks(50) {
-        json_of(app.upload(&run.id, &run.token, batch).await, 200).await;
-    }
+    store_mixed_episodes(app, &run, EPISODES).await;
     app.export(&run.id).await
 }
 
