@@ -575,6 +575,18 @@ mod tests {
         assert!((s[3] - (1.0 - 1.0 / 3.0 - 0.1)).abs() < 0.02, "{s:?}");
     }
 
+    /// `d` with the default settings but no baseline share.
+    fn without_baseline_share(d: Deployment) -> Deployment {
+        Deployment {
+            revision: 0,
+            config: DeploymentConfig {
+                baseline_share: 0.0,
+                ..DeploymentConfig::default()
+            },
+            ..d
+        }
+    }
+
     #[test]
     fn before_a_champion_the_baseline_runs_or_exploration_without_one() {
         let d = Deployment {
@@ -585,14 +597,7 @@ mod tests {
         };
         let s = shares(&d, 2, 0..300);
         assert!((s[2] - (1.0 - 1.0 / 3.0)).abs() < 0.02, "{s:?}");
-        let no_baseline = Deployment {
-            revision: 0,
-            config: DeploymentConfig {
-                baseline_share: 0.0,
-                ..DeploymentConfig::default()
-            },
-            ..d
-        };
+        let no_baseline = without_baseline_share(d);
         let s = shares(&no_baseline, 2, 0..300);
         assert_eq!(s[2], 0.0);
         assert!((s[1] - 1.0).abs() < 1e-9, "{s:?}");
@@ -608,14 +613,7 @@ mod tests {
         let s = shares(&d, 1, 0..300);
         assert!((s[0] - 1.0 / 3.0).abs() < 0.02, "{s:?}");
         assert!((s[2] - (1.0 - 1.0 / 3.0 - 1.0 / 3.0)).abs() < 0.02, "{s:?}");
-        let no_baseline = Deployment {
-            revision: 0,
-            config: DeploymentConfig {
-                baseline_share: 0.0,
-                ..DeploymentConfig::default()
-            },
-            ..d
-        };
+        let no_baseline = without_baseline_share(d);
         let s = shares(&no_baseline, 1, 0..300);
         assert!((s[0] - (1.0 - 1.0 / 3.0)).abs() < 0.02, "{s:?}");
         assert_eq!((s[2], s[3]), (0.0, 0.0));
