@@ -148,11 +148,25 @@ impl GreedyPolicy {
     /// An ensemble's mean Q̂ of the scaled state, per action, into `mean`: the members summed in
     /// order, then divided by their count.
     fn ensemble_mean(&mut self) {
+        self.ensemble_moments(false);
+    }
+
+    /// [`Self::ensemble_mean`], and with `squares` also the members' summed squares of Q̂ per
+    /// action into `squares`, from the same evaluations.
+    fn ensemble_moments(&mut self, squares: bool) {
         self.mean.fill(0.0);
+        if squares {
+            self.squares.fill(0.0);
+        }
         for values in &mut self.values {
             values.evaluate(&self.input, &mut self.member);
             for (m, q) in self.mean.iter_mut().zip(&self.member) {
                 *m += q;
+            }
+            if squares {
+                for (s, q) in self.squares.iter_mut().zip(&self.member) {
+                    *s += q * q;
+                }
             }
         }
         let count = self.values.len() as f32;
@@ -193,23 +207,9 @@ impl GreedyPolicy {
     /// the members disagree. With one network the spread is 0 and this is [`Self::decide`].
     pub fn decide_optimistic(&mut self, state: &[f32], kappa: f32) -> usize {
         self.scale(state);
-        self.mean.fill(0.0);
-        self.squares.fill(0.0);
-        for values in &mut self.values {
-            values.evaluate(&self.input, &mut self.member);
-            for ((m, s), q) in self
-                .mean
-                .iter_mut()
-                .zip(&mut self.squares)
-                .zip(&self.member)
-            {
-                *m += q;
-                *s += q * q;
-            }
-        }
+        self.ensemble_moments(true);
         let count = self.values.len() as f32;
         for (m, s) in self.mean.iter_mut().zip(&self.squares) {
-            *m /= count;
             let spread = (s / count - *m * *m).max(0.0).sqrt();
             *m -= kappa * spread;
         }
