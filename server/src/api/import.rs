@@ -124,10 +124,9 @@ fn imported(upload: EpisodeUpload) -> Draft {
     }
 }
 
-/// Validated episodes waiting to be stored, with the line of the first.
+/// Validated episodes waiting to be stored, with their lines.
 #[derive(Default)]
 struct Batch {
-    first_line: u64,
     episodes: Vec<NewEpisode>,
     lines: Vec<u64>,
     bytes: usize,
@@ -135,9 +134,6 @@ struct Batch {
 
 impl Batch {
     fn push(&mut self, line: u64, episode: NewEpisode, bytes: usize) {
-        if self.episodes.is_empty() {
-            self.first_line = line;
-        }
         self.episodes.push(episode);
         self.lines.push(line);
         self.bytes += bytes;
@@ -159,14 +155,11 @@ async fn store(
     totals: &mut ImportResult,
 ) -> Result<(), ApiError> {
     let Batch {
-        first_line,
-        episodes,
-        lines,
-        ..
+        episodes, lines, ..
     } = std::mem::take(batch);
-    if episodes.is_empty() {
+    let Some(&first_line) = lines.first() else {
         return Ok(());
-    }
+    };
     let retry_after = state.settings.limits.retry_after;
     let writer = &state.writer;
     match writer
