@@ -6,7 +6,9 @@
 use clap::{Parser, Subcommand};
 use serde_json::Value;
 
-use crate::{decision, deploy_sim, export, fit, ingest, memory, phase, scale_out, stream, targets};
+use crate::{
+    decision, deploy_sim, export, fit, fit_wide, ingest, memory, phase, scale_out, stream, targets,
+};
 
 /// Benchmarks of the qbatch trainer and policy; every figure is one JSON line on stdout.
 #[derive(Debug, Parser)]
@@ -22,6 +24,9 @@ pub struct Cli {
 pub enum Command {
     /// One full-batch RProp fit of the 8-20-20-1 network, repeated.
     Fit(fit::FitArgs),
+    /// Adam on minibatches of the wide 8-256-256-100-1 network (the `nfq2` regime's fit),
+    /// and its forward pass over six times the patterns.
+    FitWide(fit_wide::FitWideArgs),
     /// Building the Q-Batch and Q-learning targets of a stored transition set.
     Targets(targets::TargetsArgs),
     /// One control-cycle decision of the greedy policy.
@@ -49,6 +54,7 @@ pub enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     let figures: Vec<Value> = match cli.command {
         Command::Fit(args) => fit::run(&args)?,
+        Command::FitWide(args) => fit_wide::run(&args)?,
         Command::Targets(args) => targets::run(&args)?,
         Command::Decision(args) => decision::run(&args)?,
         Command::Phase(args) => phase::run(&args)?,

@@ -27,6 +27,7 @@ pub mod decision;
 pub mod deploy_sim;
 pub mod export;
 pub mod fit;
+pub mod fit_wide;
 pub mod fixed_look;
 pub mod harness;
 pub mod ingest;

@@ -60,7 +60,8 @@ pub struct PhaseArgs {
 }
 
 fn parse_regime(name: &str) -> Result<Regime, String> {
-    Regime::from_name(name).ok_or_else(|| format!("{name:?} is not a preset: paper or ensemble"))
+    Regime::from_name(name)
+        .ok_or_else(|| format!("{name:?} is not a preset: paper, ensemble or nfq2"))
 }
 
 /// Where a phase reads its episodes.

@@ -12,6 +12,8 @@ pub enum Activation {
     Sigmoid,
     /// `x`.
     Linear,
+    /// `max(x, 0)`, the rectifier of wide networks (NFQ2.0's hidden units).
+    Relu,
 }
 
 /// Logits are clipped to this magnitude before the sigmoid: beyond it the output is
@@ -30,16 +32,19 @@ impl Activation {
                 1.0 / (1.0 + (-x).exp())
             }
             Activation::Linear => x,
+            Activation::Relu => x.max(0.0),
         }
     }
 
-    /// The derivative, written in terms of the unit's output `y = apply(x)`.
+    /// The derivative, written in terms of the unit's output `y = apply(x)` (for the rectifier:
+    /// 1 where the unit is active, 0 where it is not, including at 0).
     #[inline(always)]
     pub fn derivative_from_output(self, y: f32) -> f32 {
         match self {
             Activation::Tanh => 1.0 - y * y,
             Activation::Sigmoid => y * (1.0 - y),
             Activation::Linear => 1.0,
+            Activation::Relu => f32::from(y > 0.0),
         }
     }
 
@@ -52,6 +57,7 @@ impl Activation {
                 1.0 / (1.0 + (-x).exp())
             }
             Activation::Linear => x,
+            Activation::Relu => x.max(0.0),
         }
     }
 
@@ -61,6 +67,7 @@ impl Activation {
             Activation::Tanh => 1.0 - y * y,
             Activation::Sigmoid => y * (1.0 - y),
             Activation::Linear => 1.0,
+            Activation::Relu => f64::from(u8::from(y > 0.0)),
         }
     }
 
@@ -70,6 +77,7 @@ impl Activation {
             Activation::Tanh => "tanh",
             Activation::Sigmoid => "sigmoid",
             Activation::Linear => "linear",
+            Activation::Relu => "relu",
         }
     }
 
@@ -78,7 +86,7 @@ impl Activation {
         match self {
             Activation::Tanh => Some((-1.0, 1.0)),
             Activation::Sigmoid => Some((0.0, 1.0)),
-            Activation::Linear => None,
+            Activation::Linear | Activation::Relu => None,
         }
     }
 }

@@ -12,12 +12,12 @@ use std::time::Instant;
 use rand::Rng;
 
 use crate::episode::Episode;
-use crate::fit::fit;
+use crate::fit::{fit, fit_minibatches};
 use crate::kernel::{Isa, PackedPatterns, TrainKernel};
 use crate::mlp::Mlp;
 use crate::q_function::QFunction;
 use crate::scaling::InputScaling;
-use crate::spec::{EnsembleFit, FitStart, TaskSpec};
+use crate::spec::{EnsembleFit, FitStart, Optimizer, TaskSpec};
 use crate::successor_values::SuccessorValues;
 
 /// How a phase uses the machine.
@@ -241,7 +241,12 @@ fn fit_members(
             (FitStart::Warm, Some(member)) => member.clone(),
             _ => fresh_member(spec, rng),
         };
-        let report = fit(&mut candidate, kernel, patterns, spec.epochs, spec.rprop);
+        let report = match spec.optimizer {
+            Optimizer::Rprop => fit(&mut candidate, kernel, patterns, spec.epochs, spec.rprop),
+            Optimizer::Adam(adam) => {
+                fit_minibatches(&mut candidate, kernel, patterns, spec.epochs, adam, rng)
+            }
+        };
         (!report.diverged && candidate.is_finite()).then_some((candidate, report.mse))
     };
     match spec.network.ensemble_fit {
@@ -265,11 +270,9 @@ fn fit_members(
     }
 }
 
-/// The activations of a spec's network: the hidden one per hidden layer, then the output one.
+/// The activations of a spec's network: each hidden layer's, then the output one.
 pub fn network_activations(spec: &TaskSpec) -> Vec<crate::activation::Activation> {
-    let mut acts = vec![spec.network.hidden_activation; spec.network.hidden.len()];
-    acts.push(spec.network.output_activation);
-    acts
+    spec.network.activations()
 }
 
 #[cfg(test)]
@@ -452,6 +455,33 @@ mod tests {
                 assert!((a - b).abs() <= 0.1 + 1e-6, "{a} {b}");
             }
         }
+    }
+
+    #[test]
+    fn an_nfq2_phase_trains_on_from_its_start_with_adam_steps() {
+        let spec = TaskSpec {
+            loops: 2,
+            ..presets::in_regime("rotate", presets::Regime::Nfq2).unwrap()
+        };
+        let episodes = short_episodes(&spec);
+        let mut learner = FittedQ::new(&spec, FitOptions { threads: 2 });
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let start = learner.fresh_network(&mut rng);
+        let phase = learner.run_phase(&episodes, &start, &mut rng, &|| false);
+        assert!(!phase.diverged && phase.loops.len() == 2);
+        // The patterns fit in one minibatch, so the phase is 16 Adam steps of a few learning
+        // rates (10⁻³) each from the start's weights; a fresh network's first layer would differ
+        // by up to 1/√3 from them.
+        let (after, before) = (phase.network.first().params(), start.first().params());
+        let moved = after.iter().zip(before).map(|(a, b)| (a - b).abs());
+        let largest = moved.fold(0.0f32, f32::max);
+        assert!(largest > 1e-4 && largest <= 0.05, "{largest}");
+        // The same phase again from the same seed is the same network (the shuffles are seeded).
+        let mut again = FittedQ::new(&spec, FitOptions { threads: 2 });
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let start = again.fresh_network(&mut rng);
+        let replay = again.run_phase(&episodes, &start, &mut rng, &|| false);
+        assert_eq!(replay.network, phase.network);
     }
 
     #[test]

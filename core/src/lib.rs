@@ -13,7 +13,8 @@
 //! - [`mlp`], [`activation`]: the Q-network; [`q_function`]: one network or an ensemble whose
 //!   mean is Q̂; [`kernel`]: the fast batched f32 passes;
 //!   [`linalg`]: the f64 faer reference they are checked against.
-//! - [`rprop`]: full-batch iRprop⁻; [`fit`]: one E-epoch fit.
+//! - [`rprop`]: full-batch iRprop⁻; [`adam`]: Adam on minibatches; [`fit`]: one E-epoch fit
+//!   with either.
 //! - [`targets`]: the update rules (batch Q-learning, Q-Batch); [`successor_values`]: the
 //!   batched `V(s')` and the targets of a phase; [`fitted_q`]: one phase of K loops.
 //! - [`scaling`]: input scaling; [`greedy`]: the argmin policy with ε-greedy exploration;
@@ -25,6 +26,7 @@
 
 pub mod action_values;
 pub mod activation;
+pub mod adam;
 pub mod decisions;
 pub mod episode;
 pub mod field_error;

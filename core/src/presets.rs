@@ -7,18 +7,21 @@
 //! exploration, output unit), the choice is documented in `docs/tasks.md` and
 //! `docs/algorithms.md`.
 //!
-//! Each task is offered under two [`Regime`]s: the paper's ([`rotate`], [`dribble`], [`pass`],
-//! [`cartpole`], [`acrobot`] as written here) and the project's default, which changes only how
-//! the Q-function is learned (`docs/algorithms.md`, "Training regimes"). [`by_name`] gives the
-//! default.
+//! Each task is offered under three [`Regime`]s: the paper's ([`rotate`], [`dribble`], [`pass`],
+//! [`cartpole`], [`acrobot`] as written here), the project's default and NFQ2.0's, which
+//! change only how the Q-function is learned (`docs/algorithms.md`, "Training regimes").
+//! [`by_name`] gives the default.
 
 use std::f32::consts::PI;
 
 use serde::{Deserialize, Serialize};
 
 use crate::activation::Activation;
+use crate::adam::AdamConfig;
 use crate::rprop::RpropConfig;
-use crate::spec::{Bounds, EnsembleFit, Exploration, FitStart, Hint, NetworkSpec, TaskSpec};
+use crate::spec::{
+    Bounds, EnsembleFit, Exploration, FitStart, Hint, NetworkSpec, Optimizer, TaskSpec,
+};
 use crate::targets::UpdateRule;
 
 /// A built-in task: the paper's three and the two classic control benchmarks. In JSON it is
@@ -114,7 +117,18 @@ pub enum Regime {
     /// that mean. Measured in `docs/results.md` ("Training regimes").
     #[default]
     Ensemble,
+    /// NFQ2.0's recipe (Lange, Hafner and Riedmiller, 2025): a wide ReLU network
+    /// ([`NFQ2_HIDDEN`], the last hidden layer tanh) trained on across loops and phases with
+    /// [`NFQ2_EPOCHS`] passes of Adam on minibatches per loop. What is and is not taken from
+    /// it: `docs/algorithms.md` ("The nfq2 regime").
+    Nfq2,
 }
+
+/// The hidden layers of the nfq2 regime's network, as in NFQ2.0's code (psipy).
+pub const NFQ2_HIDDEN: [usize; 3] = [256, 256, 100];
+
+/// Passes of Adam over the patterns per loop in the nfq2 regime (psipy's per-iteration count).
+pub const NFQ2_EPOCHS: u32 = 8;
 
 /// Fits in the ensemble regime's Q-function: as many as a phase has loops, so a phase's policy
 /// is the mean of all its fits.
@@ -122,13 +136,14 @@ pub const ENSEMBLE_MEMBERS: u32 = 10;
 
 impl Regime {
     /// Every regime, the paper's first.
-    pub const ALL: [Regime; 2] = [Regime::Paper, Regime::Ensemble];
+    pub const ALL: [Regime; 3] = [Regime::Paper, Regime::Ensemble, Regime::Nfq2];
 
-    /// The regime's name (`paper`, `ensemble`), as on the command line and in the API.
+    /// The regime's name (`paper`, `ensemble`, `nfq2`), as on the command line and in the API.
     pub fn name(self) -> &'static str {
         match self {
             Regime::Paper => "paper",
             Regime::Ensemble => "ensemble",
+            Regime::Nfq2 => "nfq2",
         }
     }
 
@@ -147,6 +162,22 @@ impl Regime {
                     ensemble_fit: EnsembleFit::Rolling,
                     ..paper.network
                 },
+                ..paper
+            },
+            Regime::Nfq2 => TaskSpec {
+                network: NetworkSpec {
+                    hidden: NFQ2_HIDDEN.to_vec(),
+                    hidden_activation: Activation::Relu,
+                    hidden_activations: Some(vec![
+                        Activation::Relu,
+                        Activation::Relu,
+                        Activation::Tanh,
+                    ]),
+                    ..paper.network
+                },
+                optimizer: Optimizer::Adam(AdamConfig::default()),
+                epochs: NFQ2_EPOCHS,
+                fit_start: FitStart::Warm,
                 ..paper
             },
         }
@@ -176,6 +207,7 @@ fn network(hidden: usize) -> NetworkSpec {
         init_scale: 1.0,
         ensemble: 1,
         ensemble_fit: EnsembleFit::Independent,
+        hidden_activations: None,
     }
 }
 
@@ -203,6 +235,7 @@ pub fn rotate() -> TaskSpec {
         target_range: Some(SIGMOID_TARGETS),
         max_steps: 70,
         rprop: RpropConfig::default(),
+        optimizer: Optimizer::Rprop,
         decision_cycles: 1,
     }
 }
@@ -255,6 +288,7 @@ pub fn dribble() -> TaskSpec {
         target_range: None,
         max_steps: 100,
         rprop: RpropConfig::default(),
+        optimizer: Optimizer::Rprop,
         decision_cycles: 3,
     }
 }
@@ -295,6 +329,7 @@ pub fn pass() -> TaskSpec {
         target_range: Some(SIGMOID_TARGETS),
         max_steps: 100,
         rprop: RpropConfig::default(),
+        optimizer: Optimizer::Rprop,
         decision_cycles: 8,
     }
 }
@@ -374,6 +409,7 @@ fn classic(
         target_range: Some(SIGMOID_TARGETS),
         max_steps: 500,
         rprop: RpropConfig::default(),
+        optimizer: Optimizer::Rprop,
         decision_cycles: 1,
     }
 }

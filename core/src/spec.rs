@@ -6,6 +6,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::activation::Activation;
+use crate::adam::AdamConfig;
 use crate::field_error::FieldError;
 use crate::rprop::RpropConfig;
 use crate::scaling::InputScaling;
@@ -84,6 +85,39 @@ pub struct NetworkSpec {
     /// reads (and writes) as `independent`.
     #[serde(default, skip_serializing_if = "EnsembleFit::is_independent")]
     pub ensemble_fit: EnsembleFit,
+    /// One activation per hidden layer, in place of `hidden_activation` (NFQ2.0's ReLU, ReLU,
+    /// tanh); absent (the default, and not written): every hidden layer's is `hidden_activation`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hidden_activations: Option<Vec<Activation>>,
+}
+
+impl NetworkSpec {
+    /// The activation of every layer, the hidden ones first and the output unit's last.
+    pub fn activations(&self) -> Vec<Activation> {
+        let mut acts = match &self.hidden_activations {
+            Some(per_layer) => per_layer.clone(),
+            None => vec![self.hidden_activation; self.hidden.len()],
+        };
+        acts.push(self.output_activation);
+        acts
+    }
+}
+
+/// How each fit moves the network's weights.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Optimizer {
+    /// The paper's: `epochs` full-batch iRprop⁻ epochs with the spec's `rprop` parameters.
+    #[default]
+    Rprop,
+    /// NFQ2.0's: `epochs` passes of Adam over reshuffled minibatches ([`AdamConfig`]).
+    Adam(AdamConfig),
+}
+
+impl Optimizer {
+    fn is_rprop(&self) -> bool {
+        *self == Optimizer::Rprop
+    }
 }
 
 /// How each policy-evaluation loop fits an ensemble's members.
@@ -228,6 +262,10 @@ pub struct TaskSpec {
     /// RProp parameters.
     #[serde(default)]
     pub rprop: RpropConfig,
+    /// How each fit moves the weights ([`Optimizer`]); absent (the default, and not written):
+    /// full-batch RProp.
+    #[serde(default, skip_serializing_if = "Optimizer::is_rprop")]
+    pub optimizer: Optimizer,
     /// Control cycles each decision of the learned controller is held (1: a decision every
     /// cycle, the paper's); range [1, 100] and at most `max_steps`. The learner's step is then
     /// this many cycles: a stored transition runs from one decision to the next, its cost is
@@ -353,6 +391,18 @@ impl TaskSpec {
         for (i, &h) in self.network.hidden.iter().enumerate() {
             check_range(&format!("network.hidden[{i}]"), h, 1, MAX_HIDDEN_UNITS)?;
         }
+        if let Some(per_layer) = &self.network.hidden_activations
+            && per_layer.len() != self.network.hidden.len()
+        {
+            return Err(err(
+                "network.hidden_activations",
+                format!(
+                    "needs one activation per hidden layer ({}), got {}",
+                    self.network.hidden.len(),
+                    per_layer.len()
+                ),
+            ));
+        }
         check_range("network.ensemble", self.network.ensemble, 1, MAX_ENSEMBLE)?;
         let s = self.network.init_scale;
         if !(s.is_finite() && s > 0.0 && s <= 10.0) {
@@ -416,6 +466,9 @@ impl TaskSpec {
             return Err(err("target_range", "needs finite low < high"));
         }
         self.rprop.validate().map_err(|m| err("rprop", m))?;
+        if let Optimizer::Adam(adam) = self.optimizer {
+            adam.validate().map_err(|m| err("optimizer", m))?;
+        }
         self.check_input_scaling()
     }
 
@@ -565,6 +618,58 @@ mod tests {
             serde_json::from_value::<Exploration>(json).unwrap(),
             optimism
         );
+    }
+
+    #[test]
+    fn the_nfq2_fields_are_written_only_when_set_and_checked() {
+        use super::Optimizer;
+        use crate::activation::Activation;
+        let paper = serde_json::to_value(presets::rotate()).unwrap();
+        assert!(paper.get("optimizer").is_none());
+        assert!(paper["network"].get("hidden_activations").is_none());
+        let nfq2 = presets::in_regime("rotate", presets::Regime::Nfq2).unwrap();
+        let json = serde_json::to_value(&nfq2).unwrap();
+        let text = serde_json::to_string(&nfq2).unwrap();
+        assert!(
+            text.contains(r#""optimizer":{"kind":"adam","learning_rate":0.001,"batch_size":2048}"#),
+            "{text}"
+        );
+        assert_eq!(
+            json["network"]["hidden_activations"],
+            serde_json::json!(["relu", "relu", "tanh"])
+        );
+        assert_eq!(
+            serde_json::from_value::<crate::TaskSpec>(json).unwrap(),
+            nfq2
+        );
+        assert_eq!(
+            nfq2.network.activations(),
+            [
+                Activation::Relu,
+                Activation::Relu,
+                Activation::Tanh,
+                Activation::Sigmoid
+            ]
+        );
+
+        let mut short = nfq2.clone();
+        short.network.hidden_activations = Some(vec![Activation::Relu]);
+        let e = short.validate().unwrap_err();
+        assert_eq!(e.field, "network.hidden_activations");
+        assert!(e.message.contains("(3), got 1"), "{e}");
+        let mut bad = nfq2;
+        bad.optimizer = Optimizer::Adam(crate::adam::AdamConfig {
+            learning_rate: 2.0,
+            batch_size: 64,
+        });
+        let e = bad.validate().unwrap_err();
+        assert_eq!(e.field, "optimizer");
+        assert!(
+            e.message.contains("learning_rate") && e.message.contains('2'),
+            "{e}"
+        );
+        let unknown = serde_json::from_value::<Optimizer>(serde_json::json!({"kind": "sgd"}));
+        assert!(unknown.unwrap_err().to_string().contains("sgd"));
     }
 
     #[test]

@@ -76,6 +76,7 @@ fn cases() -> Vec<Case> {
             init_scale: 3.0,
             ensemble: 3,
             ensemble_fit: Default::default(),
+            hidden_activations: None,
         },
         gamma: 0.99,
         target_range: None,
@@ -92,8 +93,24 @@ fn cases() -> Vec<Case> {
             init_scale: 3.0,
             ensemble: 1,
             ensemble_fit: Default::default(),
+            hidden_activations: None,
         },
         ..presets::rotate()
+    };
+    // The nfq2 regime's layers (ReLU, ReLU, tanh) on a network small enough to commit.
+    let relu_layers = TaskSpec {
+        name: "relu-layers".into(),
+        network: NetworkSpec {
+            hidden: vec![6, 5, 4],
+            hidden_activation: Activation::Relu,
+            hidden_activations: Some(vec![Activation::Relu, Activation::Relu, Activation::Tanh]),
+            init_scale: 3.0,
+            ensemble: 2,
+            ..presets::in_regime("dribble", presets::Regime::Nfq2)
+                .expect("a preset")
+                .network
+        },
+        ..presets::in_regime("dribble", presets::Regime::Nfq2).expect("a preset")
     };
     vec![
         Case {
@@ -125,6 +142,12 @@ fn cases() -> Vec<Case> {
             spec: linear_hidden,
             seed: 15,
             version: 2,
+        },
+        Case {
+            name: "relu-layers",
+            spec: relu_layers,
+            seed: 16,
+            version: 5,
         },
     ]
 }

@@ -52,6 +52,8 @@ pub enum PresetArg {
     Paper,
     /// The default: an ensemble of networks, greedy on their mean Q̂.
     Ensemble,
+    /// NFQ2.0's recipe: a wide ReLU network trained on with Adam on minibatches.
+    Nfq2,
 }
 
 impl From<PresetArg> for Regime {
@@ -59,6 +61,7 @@ impl From<PresetArg> for Regime {
         match p {
             PresetArg::Paper => Regime::Paper,
             PresetArg::Ensemble => Regime::Ensemble,
+            PresetArg::Nfq2 => Regime::Nfq2,
         }
     }
 }

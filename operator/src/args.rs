@@ -100,7 +100,7 @@ pub struct Create {
     #[arg(long, value_name = "FILE")]
     pub spec: Option<PathBuf>,
     /// The training regime of the task's preset (with --task; default: ensemble).
-    #[arg(long, value_parser = ["ensemble", "paper"], conflicts_with = "spec")]
+    #[arg(long, value_parser = ["ensemble", "paper", "nfq2"], conflicts_with = "spec")]
     pub preset: Option<String>,
     /// The update rule (default: the spec's).
     #[arg(long, value_parser = ["q-batch", "q-learning"])]

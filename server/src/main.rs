@@ -71,7 +71,7 @@ fn parse_rule(name: &str) -> Result<qbatch_core::UpdateRule, String> {
 
 fn parse_regime(name: &str) -> Result<qbatch_core::presets::Regime, String> {
     qbatch_core::presets::Regime::from_name(name)
-        .ok_or_else(|| format!("unknown preset {name:?}: paper or ensemble"))
+        .ok_or_else(|| format!("unknown preset {name:?}: paper, ensemble or nfq2"))
 }
 
 /// The flags of `export`.

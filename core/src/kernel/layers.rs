@@ -32,6 +32,8 @@ pub struct TanhUnit;
 pub struct SigmoidUnit;
 /// The identity, with derivative 1.
 pub struct LinearUnit;
+/// The rectifier `max(z, 0)`, with derivative 1 where `y > 0` and 0 elsewhere.
+pub struct ReluUnit;
 
 impl Unit for TanhUnit {
     #[inline(always)]
@@ -66,6 +68,17 @@ impl Unit for LinearUnit {
     }
 }
 
+impl Unit for ReluUnit {
+    #[inline(always)]
+    fn activate<S: Simd>(s: S, z: S::V) -> S::V {
+        s.max(z, s.splat(0.0))
+    }
+    #[inline(always)]
+    fn derivative<S: Simd>(s: S, y: S::V) -> S::V {
+        s.positive(y)
+    }
+}
+
 /// The activation applied to a vector of pre-activations, chosen at run time (for loops that
 /// apply it once per vector of outputs, not per multiply-add).
 #[inline(always)]
@@ -74,6 +87,7 @@ pub fn activate<S: Simd>(s: S, act: Activation, z: S::V) -> S::V {
         Activation::Tanh => TanhUnit::activate(s, z),
         Activation::Sigmoid => SigmoidUnit::activate(s, z),
         Activation::Linear => LinearUnit::activate(s, z),
+        Activation::Relu => ReluUnit::activate(s, z),
     }
 }
 
@@ -84,6 +98,7 @@ fn derivative<S: Simd>(s: S, act: Activation, y: S::V) -> S::V {
         Activation::Tanh => TanhUnit::derivative(s, y),
         Activation::Sigmoid => SigmoidUnit::derivative(s, y),
         Activation::Linear => LinearUnit::derivative(s, y),
+        Activation::Relu => ReluUnit::derivative(s, y),
     }
 }
 
@@ -101,6 +116,7 @@ pub fn forward<S: Simd, const C: usize>(
         Activation::Tanh => forward_with::<S, C, TanhUnit>(s, params, shape, input, output),
         Activation::Sigmoid => forward_with::<S, C, SigmoidUnit>(s, params, shape, input, output),
         Activation::Linear => forward_with::<S, C, LinearUnit>(s, params, shape, input, output),
+        Activation::Relu => forward_with::<S, C, ReluUnit>(s, params, shape, input, output),
     }
 }
 
@@ -349,6 +365,9 @@ pub fn back_propagate<S: Simd, const C: usize>(
         }
         Activation::Linear => {
             back_propagate_with::<S, C, LinearUnit>(s, params, shape, delta, input, delta_prev)
+        }
+        Activation::Relu => {
+            back_propagate_with::<S, C, ReluUnit>(s, params, shape, delta, input, delta_prev)
         }
     }
 }

@@ -83,6 +83,45 @@ impl PackedPatterns {
         }
     }
 
+    /// Room for `capacity` patterns of `dim` inputs, holding none: a buffer for [`Self::gather`].
+    pub fn with_capacity(dim: usize, capacity: usize) -> Self {
+        let room = capacity.div_ceil(BLOCK) * BLOCK;
+        Self {
+            dim,
+            len: 0,
+            inputs: AlignedBuf::zeroed(room * dim),
+            targets: AlignedBuf::zeroed(room),
+            mask: AlignedBuf::zeroed(room),
+        }
+    }
+
+    /// Makes `into` hold the patterns `rows` of `self`, in that order (a minibatch), reusing its
+    /// buffers; they grow when `rows` does not fit. Panics on a row out of range.
+    pub fn gather(&self, rows: &[u32], into: &mut PackedPatterns) {
+        let dim = self.dim;
+        if into.dim != dim || into.mask.len() < rows.len() {
+            *into = PackedPatterns::with_capacity(dim, rows.len());
+        }
+        for (p, &row) in rows.iter().enumerate() {
+            let row = row as usize;
+            assert!(row < self.len, "row {row} of {} patterns", self.len);
+            let (from_block, from_lane) = (row / BLOCK, row % BLOCK);
+            let (to_block, to_lane) = (p / BLOCK, p % BLOCK);
+            let from = from_block * BLOCK * dim + from_lane;
+            let to = to_block * BLOCK * dim + to_lane;
+            for f in 0..dim {
+                into.inputs[to + f * BLOCK] = self.inputs[from + f * BLOCK];
+            }
+            into.targets[p] = self.targets[row];
+            into.mask[p] = 1.0;
+        }
+        // The rest of the last block is padding: masked out, its (finite) inputs left as they were.
+        let padded = rows.len().div_ceil(BLOCK) * BLOCK;
+        into.mask[rows.len()..padded].fill(0.0);
+        into.targets[rows.len()..padded].fill(0.0);
+        into.len = rows.len();
+    }
+
     /// Replaces the targets, keeping the packed inputs (the inputs of a phase never change).
     pub fn set_targets(&mut self, targets: &[f32]) {
         assert_eq!(targets.len(), self.len, "one target per pattern");
@@ -687,9 +726,14 @@ mod tests {
         use crate::mlp::Mlp;
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        for output in [Activation::Sigmoid, Activation::Linear] {
+        let (tanh, relu) = (Activation::Tanh, Activation::Relu);
+        for acts in [
+            vec![tanh, tanh, Activation::Sigmoid],
+            vec![tanh, tanh, Activation::Linear],
+            vec![relu, tanh, Activation::Sigmoid],
+            vec![relu, relu, Activation::Linear],
+        ] {
             let sizes = vec![8, 20, 20, 1];
-            let acts = vec![Activation::Tanh, Activation::Tanh, output];
             let mlp = Mlp::random(sizes.clone(), acts.clone(), 1.0, &mut rng);
             let n = 101; // not a multiple of BLOCK
             let inputs: Vec<f32> = (0..n * 8).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -721,6 +765,44 @@ mod tests {
                     assert!((*y as f64 - r).abs() < 1e-5, "{y} vs {r}");
                 }
             }
+        }
+    }
+
+    #[test]
+    fn a_gathered_minibatch_is_the_same_patterns_packed_afresh() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (n, dim) = (3 * BLOCK + 5, 3);
+        let inputs: Vec<f32> = (0..n * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let targets: Vec<f32> = (0..n).map(|_| rng.random_range(0.0..1.0)).collect();
+        let packed = PackedPatterns::new(dim, &inputs, &targets);
+        let mut batch = PackedPatterns::with_capacity(dim, 2 * BLOCK);
+        // A full-size batch first, then a shorter one into the same buffers.
+        for rows in [
+            (0..2 * BLOCK as u32).rev().collect::<Vec<_>>(),
+            vec![7, n as u32 - 1, 0],
+        ] {
+            packed.gather(&rows, &mut batch);
+            let picked_inputs: Vec<f32> = rows
+                .iter()
+                .flat_map(|&r| inputs[r as usize * dim..(r as usize + 1) * dim].to_vec())
+                .collect();
+            let picked_targets: Vec<f32> = rows.iter().map(|&r| targets[r as usize]).collect();
+            let fresh = PackedPatterns::new(dim, &picked_inputs, &picked_targets);
+            assert_eq!(batch.len(), rows.len());
+            let live = |p: &PackedPatterns| -> Vec<f32> {
+                (0..p.len())
+                    .flat_map(|q| {
+                        let base = (q / BLOCK) * BLOCK * dim + q % BLOCK;
+                        (0..dim).map(move |f| base + f * BLOCK)
+                    })
+                    .map(|i| p.inputs[i])
+                    .collect()
+            };
+            assert_eq!(live(&batch), live(&fresh));
+            let padded = fresh.mask.len();
+            assert_eq!(batch.mask[..padded], fresh.mask[..]);
+            assert_eq!(batch.targets[..padded], fresh.targets[..]);
         }
     }
 

@@ -125,6 +125,8 @@ pub trait Simd: Copy + Send + Sync {
     fn min(self, a: Self::V, b: Self::V) -> Self::V;
     /// Lane-wise maximum.
     fn max(self, a: Self::V, b: Self::V) -> Self::V;
+    /// 1 in every lane where `a > 0`, 0 elsewhere (the rectifier's derivative).
+    fn positive(self, a: Self::V) -> Self::V;
     /// `x` with its magnitude limited to `limit` (≥ 0) and its sign kept.
     fn clamp_magnitude(self, x: Self::V, limit: f32) -> Self::V {
         self.min(self.max(x, self.splat(-limit)), self.splat(limit))
@@ -207,6 +209,13 @@ impl Simd for Portable {
     fn max(self, mut a: Self::V, b: Self::V) -> Self::V {
         for k in 0..8 {
             a[k] = if b[k] > a[k] { b[k] } else { a[k] };
+        }
+        a
+    }
+    #[inline(always)]
+    fn positive(self, mut a: Self::V) -> Self::V {
+        for x in &mut a {
+            *x = f32::from(*x > 0.0);
         }
         a
     }
@@ -299,6 +308,13 @@ mod x86 {
         #[inline(always)]
         fn max(self, a: __m256, b: __m256) -> __m256 {
             unsafe { _mm256_max_ps(a, b) }
+        }
+        #[inline(always)]
+        fn positive(self, a: __m256) -> __m256 {
+            unsafe {
+                let mask = _mm256_cmp_ps::<_CMP_GT_OQ>(a, _mm256_setzero_ps());
+                _mm256_and_ps(mask, _mm256_set1_ps(1.0))
+            }
         }
         #[inline(always)]
         fn div(self, a: __m256, b: __m256) -> __m256 {
@@ -394,6 +410,13 @@ mod x86 {
         #[inline(always)]
         fn max(self, a: __m512, b: __m512) -> __m512 {
             unsafe { _mm512_max_ps(a, b) }
+        }
+        #[inline(always)]
+        fn positive(self, a: __m512) -> __m512 {
+            unsafe {
+                let mask = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(a, _mm512_setzero_ps());
+                _mm512_maskz_mov_ps(mask, _mm512_set1_ps(1.0))
+            }
         }
         #[inline(always)]
         fn clamp_magnitude(self, x: __m512, limit: f32) -> __m512 {

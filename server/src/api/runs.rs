@@ -62,7 +62,10 @@ pub fn build_spec(req: &CreateRun) -> Result<TaskSpec, ApiError> {
             let regime = match &req.preset {
                 None => Regime::default(),
                 Some(name) => Regime::from_name(name).ok_or_else(|| {
-                    spec_error("preset", format!("must be ensemble or paper, got {name:?}"))
+                    spec_error(
+                        "preset",
+                        format!("must be ensemble, paper or nfq2, got {name:?}"),
+                    )
                 })?,
             };
             let preset = presets::in_regime(task, regime).ok_or_else(|| {

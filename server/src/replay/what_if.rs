@@ -37,9 +37,11 @@ impl Alternative {
         if let Some(regime) = self.preset {
             let task = TaskName::from_name(&spec.name)
                 .ok_or_else(|| anyhow!("--preset needs a built-in task, not {}", spec.name))?;
-            let network = regime.apply(task.paper_spec()).network;
-            spec.network.ensemble = network.ensemble;
-            spec.network.ensemble_fit = network.ensemble_fit;
+            let learner = regime.apply(task.paper_spec());
+            spec.network = learner.network;
+            spec.optimizer = learner.optimizer;
+            spec.epochs = learner.epochs;
+            spec.fit_start = learner.fit_start;
         }
         if let Some(patch) = &self.patch {
             spec = qbatch_sim::tasks::patched_spec(&spec, patch)?;

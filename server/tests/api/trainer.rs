@@ -133,17 +133,24 @@ async fn a_run_trains_in_the_preset_it_names_and_an_agent_runs_the_document() {
     for (preset, members) in [
         ("paper", 1),
         ("ensemble", presets::ENSEMBLE_MEMBERS as usize),
+        ("nfq2", 1),
     ] {
         let mut body = tiny_run();
         body["preset"] = json!(preset);
         let run = app.new_run(&body).await;
+        let spec = &app.run(&run.id).await["spec"];
         assert_eq!(
-            app.run(&run.id).await["spec"]["network"]["ensemble"]
-                .as_u64()
-                .unwrap_or(1),
+            spec["network"]["ensemble"].as_u64().unwrap_or(1),
             members as u64,
             "{preset}"
         );
+        if preset == "nfq2" {
+            assert_eq!(spec["network"]["hidden"], json!(presets::NFQ2_HIDDEN));
+            assert_eq!(spec["optimizer"]["kind"], "adam");
+            assert_eq!(spec["fit_start"], "warm");
+        } else {
+            assert!(spec.get("optimizer").is_none(), "{preset}: {spec}");
+        }
         json_of(
             app.upload(&run.id, &run.token, &[episode(8, 1), episode(8, 2)])
                 .await,

@@ -96,7 +96,7 @@ def parser() -> argparse.ArgumentParser:
     what.add_argument("--spec", type=Path, help="a file holding a full task spec (JSON)")
     create.add_argument("--name")
     create.add_argument("--rule", choices=["q-batch", "q-learning"])
-    create.add_argument("--preset", choices=["ensemble", "paper"])
+    create.add_argument("--preset", choices=["ensemble", "paper", "nfq2"])
     create.add_argument("--seed", type=int)
     create.add_argument("--deployment", help='deployment settings as JSON, e.g. \'{"baseline_share": 0}\'')
     create.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="set a field of the request (with --task; dotted keys nest, e.g. deployment.baseline_share=0)")

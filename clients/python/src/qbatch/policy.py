@@ -37,7 +37,7 @@ MAX_ENSEMBLE = 16
 MAX_POLICY_BYTES = 4 * 1024 * 1024
 #: The sigmoid's logit is clipped to this magnitude (as the library's).
 SIGMOID_LOGIT_CLIP = 30.0
-ACTIVATIONS = ("tanh", "sigmoid", "linear")
+ACTIVATIONS = ("tanh", "sigmoid", "linear", "relu")
 
 
 class PolicyError(Exception):
@@ -321,7 +321,7 @@ class TaskShape:
                 state_dim=state_dim,
                 actions=actions,
                 layer_sizes=[state_dim + actions.shape[1]] + hidden + [1],
-                activations=[str(network.get("hidden_activation", "tanh"))] * len(hidden)
+                activations=_hidden_activations(network, len(hidden))
                 + [str(network.get("output_activation", "sigmoid"))],
                 decision_cycles=int(spec.get("decision_cycles", 1)),
                 ensemble=int(network.get("ensemble", 1)),
@@ -334,6 +334,17 @@ class TaskShape:
             raise ValueError(f"the task spec has no field {e.args[0]!r}") from None
         except (TypeError, ValueError) as e:
             raise ValueError(f"the task spec does not have the expected shape: {e}") from None
+
+
+def _hidden_activations(network: Mapping[str, Any], layers: int) -> List[str]:
+    """Each hidden layer's activation: ``hidden_activations`` when the spec has it, otherwise
+    ``hidden_activation`` for every layer."""
+    per_layer = network.get("hidden_activations")
+    if per_layer is None:
+        return [str(network.get("hidden_activation", "tanh"))] * layers
+    if len(per_layer) != layers:
+        raise ValueError(f"network.hidden_activations: needs {layers} entries, got {len(per_layer)}")
+    return [str(a) for a in per_layer]
 
 
 def _ensemble_exploration(raw: Any) -> Optional[Mapping[str, Any]]:
@@ -391,6 +402,8 @@ def _activate(name: str, z: np.ndarray) -> np.ndarray:
     if name == "sigmoid":
         z = np.clip(z, -SIGMOID_LOGIT_CLIP, SIGMOID_LOGIT_CLIP)
         return 1.0 / (1.0 + np.exp(-z))
+    if name == "relu":
+        return np.maximum(z, 0.0)
     return z
 
 
