@@ -6,7 +6,6 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use clap::Args;
-use qbatch_core::fitted_q::network_activations;
 use qbatch_core::presets::TaskName;
 use qbatch_core::{GreedyPolicy, Mlp};
 use rand::{Rng, SeedableRng};
@@ -36,7 +35,7 @@ pub fn run(args: &DecisionArgs) -> anyhow::Result<Vec<Value>> {
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
     let network = Mlp::random(
         spec.layer_sizes(),
-        network_activations(&spec),
+        spec.network.activations(),
         1.0,
         &mut rng,
     );

@@ -4,7 +4,6 @@
 use std::time::Instant;
 
 use clap::Args;
-use qbatch_core::fitted_q::network_activations;
 use qbatch_core::kernel::TrainKernel;
 use qbatch_core::successor_values::SuccessorValues;
 use qbatch_core::{Mlp, QFunction, UpdateRule};
@@ -52,7 +51,7 @@ pub fn run(args: &TargetsArgs) -> anyhow::Result<Vec<Value>> {
         args.seed,
     )?;
     let isa = args.isa.resolve()?;
-    let acts = network_activations(&spec);
+    let acts = spec.network.activations();
     let mut kernel = TrainKernel::new(&spec.layer_sizes(), &acts, args.threads as usize)
         .with_isa(isa)
         .ok_or_else(|| anyhow::anyhow!("instruction set {} unavailable", isa.name()))?;

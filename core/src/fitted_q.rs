@@ -73,7 +73,7 @@ impl FittedQ {
     /// A learner for a validated spec.
     pub fn new(spec: &TaskSpec, options: FitOptions) -> Self {
         let sizes = spec.layer_sizes();
-        let activations = network_activations(spec);
+        let activations = spec.network.activations();
         Self {
             spec: spec.clone(),
             scaling: spec.input_scaling(),
@@ -217,7 +217,7 @@ impl FittedQ {
 fn fresh_member(spec: &TaskSpec, rng: &mut impl Rng) -> Mlp {
     Mlp::random(
         spec.layer_sizes(),
-        network_activations(spec),
+        spec.network.activations(),
         spec.network.init_scale,
         rng,
     )
@@ -268,11 +268,6 @@ fn fit_members(
             Some((QFunction::new(members)?, mse))
         }
     }
-}
-
-/// The activations of a spec's network: each hidden layer's, then the output one.
-pub fn network_activations(spec: &TaskSpec) -> Vec<crate::activation::Activation> {
-    spec.network.activations()
 }
 
 #[cfg(test)]
@@ -375,7 +370,7 @@ mod tests {
             }
         }
         let patterns = PackedPatterns::new(spec.input_dim(), &inputs, &targets);
-        let mut kernel = TrainKernel::new(&spec.layer_sizes(), &network_activations(&spec), 1);
+        let mut kernel = TrainKernel::new(&spec.layer_sizes(), &spec.network.activations(), 1);
         for member in phase.network.members() {
             let mut expected = fresh_member(&spec, &mut reference_rng);
             fit(

@@ -10,7 +10,6 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::activation::Activation;
-use crate::fitted_q::network_activations;
 use crate::mlp::{Mlp, layer_shapes};
 use crate::q_function::QFunction;
 use crate::scaling::InputScaling;
@@ -367,7 +366,7 @@ impl PolicyDocument {
                 self.decision_cycles, spec.decision_cycles
             )));
         }
-        if acts != network_activations(spec) {
+        if acts != spec.network.activations() {
             return Err(PolicyError::Shape(
                 "activations differ from the task's".into(),
             ));

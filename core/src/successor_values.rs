@@ -190,7 +190,6 @@ impl SuccessorValues {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::fitted_q::network_activations;
     use crate::mlp::Mlp;
     use crate::presets;
     use rand::{Rng, SeedableRng};
@@ -267,7 +266,7 @@ pub(crate) mod tests {
             let mut draw = || {
                 Mlp::random(
                     spec.layer_sizes(),
-                    network_activations(&spec),
+                    spec.network.activations(),
                     1.0,
                     &mut rng,
                 )
@@ -277,7 +276,7 @@ pub(crate) mod tests {
             for (network, threads) in [(&single, 1), (&single, 2), (&ensemble, 1), (&ensemble, 2)] {
                 for isa in crate::kernel::Isa::supported() {
                     let mut kernel =
-                        TrainKernel::new(&spec.layer_sizes(), &network_activations(&spec), threads)
+                        TrainKernel::new(&spec.layer_sizes(), &spec.network.activations(), threads)
                             .with_isa(isa)
                             .unwrap();
                     let mut values = SuccessorValues::new(&spec, &scaling, &eps);
@@ -309,7 +308,7 @@ pub(crate) mod tests {
             .map(|_| {
                 Mlp::random(
                     spec.layer_sizes(),
-                    network_activations(&spec),
+                    spec.network.activations(),
                     1.0,
                     &mut rng,
                 )
@@ -317,7 +316,7 @@ pub(crate) mod tests {
             .collect();
         let before = QFunction::new(nets[..3].to_vec()).unwrap();
         let after = QFunction::new(nets[1..].to_vec()).unwrap();
-        let mut kernel = TrainKernel::new(&spec.layer_sizes(), &network_activations(&spec), 1);
+        let mut kernel = TrainKernel::new(&spec.layer_sizes(), &spec.network.activations(), 1);
         let rule = UpdateRule::QBatch;
         let mut rolling = SuccessorValues::new(&spec, &scaling, &eps);
         let mut out = vec![0.0; rolling.transitions()];
