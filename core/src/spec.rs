@@ -26,7 +26,7 @@ pub mod limits {
     pub const MAX_HIDDEN_UNITS: usize = 256;
     /// Most evaluation loops per phase.
     pub const MAX_LOOPS: u32 = 100;
-    /// Most RProp epochs per fit.
+    /// Most epochs per fit.
     pub const MAX_EPOCHS: u32 = 10_000;
     /// Most episodes per interaction phase.
     pub const MAX_EPISODES_PER_PHASE: u32 = 10_000;
@@ -243,7 +243,8 @@ pub struct TaskSpec {
     pub rule: UpdateRule,
     /// Policy-evaluation loops K per phase; range [1, 100].
     pub loops: u32,
-    /// RProp epochs E per fit; range [1, 10000].
+    /// Epochs E per fit (full-batch RProp epochs, or Adam passes over the patterns); range
+    /// [1, 10000].
     pub epochs: u32,
     /// New episodes that trigger a learning phase; range [1, 10000].
     pub episodes_per_phase: u32,

@@ -108,6 +108,11 @@ before(async () => {
   runC = await api.createRun('dashboard test, deployment', tinySpec('q-batch'), 1, { min_episodes: 2, retire_episodes: 2, max_episodes: 10 });
   await api.uploadPurposeEpisode(runC, 0, { purpose: 'explore' });
   await waitFor('version 1 of run C', 60_000, async () => (await api.run(runC.id)).policy_version != null);
+  // Every stored episode makes a new version here (episodes_per_phase 1), and the referee opens
+  // a trial for the newest: v1's trial must be open before more episodes arrive, or a loaded
+  // machine can publish v2 first and the trial, with v1's evaluation episodes, goes nowhere.
+  await waitFor('the trial of version 1 of run C', 60_000,
+    async () => (await api.deploymentEvents(runC.id)).some((e) => e.kind === 'trial' && e.version === 1));
   await api.uploadPurposeEpisode(runC, 1, { purpose: 'baseline', cost: 0.01, success: false });
   await api.uploadPurposeEpisode(runC, 2, { purpose: 'baseline', cost: 0.009, success: false });
   await api.uploadPurposeEpisode(runC, 3, { policyVersion: 1, purpose: 'evaluate', cost: 0.001, success: true });
